@@ -1,0 +1,70 @@
+"""``fmrt-sfm`` command line: one sub-command per module in fmrt_sfm/commands/.
+
+Each command module defines ``add_parser(subparsers)`` (registering its sub-parser with
+``set_defaults(func=run)``) and ``run(args) -> int``. Errors that users can fix (bad input,
+missing files) are raised as :class:`fmrt_sfm.errors.UserError` and printed as one line.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from typing import List, Optional
+
+from . import __version__, logger
+from .errors import UserError
+
+# name → module; modules are imported lazily so `fmrt-sfm --help` stays fast
+COMMANDS = {
+    "demo": "fmrt_sfm.commands.demo",
+    "match": "fmrt_sfm.commands.match",
+    "reconstruct": "fmrt_sfm.commands.reconstruct",
+    "localize": "fmrt_sfm.commands.localize",
+    "evaluate-poses": "fmrt_sfm.commands.evaluate_poses",
+    "evaluate": "fmrt_sfm.commands.evaluate",
+    "datasets": "fmrt_sfm.commands.datasets",
+    "train": "fmrt_sfm.commands.train",
+    "benchmark": "fmrt_sfm.commands.benchmark",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fmrt-sfm", description="FMRT feature matching for SfM and visual localization.")
+    parser.add_argument("--version", action="version", version=f"fmrt-sfm {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, mod in COMMANDS.items():
+        try:
+            module = importlib.import_module(mod)
+        except ModuleNotFoundError as e:
+            if e.name == mod:  # command not implemented in this version
+                continue
+            raise
+        module.add_parser(sub)
+    return parser
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.verbose:
+        logger.setLevel(logging.DEBUG)
+    elif args.quiet:
+        logger.setLevel(logging.WARNING)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except UserError as e:
+        print(f"fmrt-sfm {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"fmrt-sfm {args.command}: interrupted; finished work is kept, re-run to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Sub-commands of the ``fmrt-sfm`` CLI (see fmrt_sfm.cli)."""

@@ -1,0 +1,121 @@
+"""Coarse Matches Block (paper §III-D, eqs. 10–11).
+
+S(i, j) = ⟨F_A(i), F_B(j)⟩ / (C · τ) (LoFTR's scaling: both sides by 1/√C, τ = 0.1); G = softmax_row(S) ⊙ softmax_col(S);
+matches are the mutual nearest neighbours of G with G > ρ. Padding cells and cells within
+``border_rm`` of the valid region's border never match.
+
+At inference the N_A×N_B matrix is never materialised: two passes over row chunks compute the
+column log-sum-exp, then G chunk by chunk with running row/column maxima, so memory stays
+O(chunk·N) (a 1600 px image pair has N ≈ 30 000 cells: a full fp32 matrix would need 3.6 GB).
+"""
+from __future__ import annotations
+
+from typing import Dict, Optional
+
+import torch
+
+NEG = -1e4  # finite "minus infinity" for logits: safe in fp16, still exp() → 0
+
+
+def score_matrix(fa: torch.Tensor, fb: torch.Tensor, temperature: float) -> torch.Tensor:
+    """fa: B×L×C, fb: B×S×C → S: B×L×S (eq. 10)."""
+    c = fa.shape[-1]
+    return torch.einsum("blc,bsc->bls", fa, fb) / (c * temperature)
+
+
+def log_dual_softmax(sim: torch.Tensor, mask_a: Optional[torch.Tensor] = None,
+                     mask_b: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """log G = log_softmax(S, rows) + log_softmax(S, cols); masked entries get NEG. sim: B×L×S.
+
+    The loss uses log G directly: exp() then log() would underflow to 0 for a randomly initialised
+    network and give no gradient to the positives.
+    """
+    sim = sim.float()
+    valid = None
+    if mask_a is not None:
+        valid = mask_a[:, :, None] & mask_b[:, None, :]
+        sim = sim.masked_fill(~valid, NEG)
+    log_g = torch.log_softmax(sim, 2) + torch.log_softmax(sim, 1)
+    if valid is not None:
+        log_g = log_g.masked_fill(~valid, 2 * NEG)
+    return log_g
+
+
+def dual_softmax(sim: torch.Tensor, mask_a: Optional[torch.Tensor] = None,
+                 mask_b: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """G = softmax(S, rows) · softmax(S, cols) (eq. 10); masked cells get G = 0. sim: B×L×S."""
+    return log_dual_softmax(sim, mask_a, mask_b).exp()
+
+
+def border_mask(mask_hw: torch.Tensor, b: int) -> torch.Tensor:
+    """B×h×w validity → B×(h·w) validity with ``b`` cells removed at the valid region's border."""
+    if b <= 0:
+        return mask_hw.flatten(1)
+    m = mask_hw.clone()
+    h_valid = mask_hw[:, :, 0].sum(1)  # padding is bottom/right, so the valid region is a rectangle
+    w_valid = mask_hw[:, 0, :].sum(1)
+    _, h, w = m.shape
+    ys = torch.arange(h, device=m.device)[None, :, None]
+    xs = torch.arange(w, device=m.device)[None, None, :]
+    inside = (ys >= b) & (xs >= b) & (ys < (h_valid[:, None, None] - b)) & (xs < (w_valid[:, None, None] - b))
+    return (m & inside).flatten(1)
+
+
+def mutual_nn_matches(g: torch.Tensor, threshold: float, sel_a: torch.Tensor, sel_b: torch.Tensor
+                      ) -> Dict[str, torch.Tensor]:
+    """Matches from a dense confidence matrix (B×L×S): MNN, G > ρ, both cells selectable (eq. 11)."""
+    g = g * (sel_a[:, :, None] & sel_b[:, None, :])
+    row_max, row_arg = g.max(2)
+    col_max, col_arg = g.max(1)
+    return _mutual(row_max, row_arg, col_arg, threshold)
+
+
+def _mutual(row_max, row_arg, col_arg, threshold):
+    b, l = row_max.shape
+    i = torch.arange(l, device=row_max.device)[None].expand(b, l)
+    mutual = col_arg.gather(1, row_arg) == i
+    keep = mutual & (row_max > threshold)
+    b_ids, i_ids = keep.nonzero(as_tuple=True)
+    return {"b_ids": b_ids, "i_ids": i_ids, "j_ids": row_arg[b_ids, i_ids], "mconf": row_max[b_ids, i_ids]}
+
+
+@torch.no_grad()
+def chunked_coarse_matches(fa: torch.Tensor, fb: torch.Tensor, mask_a: torch.Tensor, mask_b: torch.Tensor,
+                           sel_a: torch.Tensor, sel_b: torch.Tensor, temperature: float, threshold: float,
+                           chunk: int = 4096) -> Dict[str, torch.Tensor]:
+    """Same result as ``mutual_nn_matches(dual_softmax(score_matrix(...)))`` in O(chunk·S) memory.
+
+    fa: B×L×C, fb: B×S×C; mask_*: validity (padding) B×L / B×S; sel_*: cells allowed to match.
+    """
+    bsz, l, _ = fa.shape
+    s = fb.shape[1]
+    dev = fa.device
+    fa = fa.float()
+    fb = fb.float()
+    row_lse = torch.empty(bsz, l, device=dev)
+    col_lse = torch.full((bsz, s), float("-inf"), device=dev)
+    # pass 1: row log-sum-exp (exact per chunk) and column log-sum-exp (accumulated)
+    for a0 in range(0, l, chunk):
+        sim = score_matrix(fa[:, a0:a0 + chunk], fb, temperature)
+        valid = mask_a[:, a0:a0 + chunk, None] & mask_b[:, None, :]
+        sim = sim.masked_fill(~valid, NEG)
+        row_lse[:, a0:a0 + chunk] = torch.logsumexp(sim, 2)
+        col_lse = torch.logaddexp(col_lse, torch.logsumexp(sim, 1))
+    # pass 2: G = exp(2S - row_lse - col_lse), running maxima
+    row_max = torch.empty(bsz, l, device=dev)
+    row_arg = torch.empty(bsz, l, dtype=torch.long, device=dev)
+    col_max = torch.full((bsz, s), -1.0, device=dev)
+    col_arg = torch.zeros(bsz, s, dtype=torch.long, device=dev)
+    for a0 in range(0, l, chunk):
+        sim = score_matrix(fa[:, a0:a0 + chunk], fb, temperature)
+        valid = mask_a[:, a0:a0 + chunk, None] & mask_b[:, None, :]
+        g = torch.exp(2 * sim - row_lse[:, a0:a0 + chunk, None] - col_lse[:, None, :])
+        g = g * (valid & sel_a[:, a0:a0 + chunk, None] & sel_b[:, None, :])
+        rm, ra = g.max(2)
+        row_max[:, a0:a0 + chunk] = rm
+        row_arg[:, a0:a0 + chunk] = ra
+        cm, ca = g.max(1)
+        better = cm > col_max
+        col_max = torch.where(better, cm, col_max)
+        col_arg = torch.where(better, ca + a0, col_arg)
+    return _mutual(row_max, row_arg, col_arg, threshold)

@@ -1,0 +1,243 @@
+"""Reconciliatory Transformer (RecFormer, paper §III-C, eqs. 2–8).
+
+RecF(U, R) = LPFFN(U, PWL(GPAL(U, R))), with
+  * GPAL — FPL: parallel depth-wise k1×k1 / k2×k2 convs on S2I(U), each squeezed by a 1×1 conv to
+    C/2 (Ŭ3, Ŭ5); Q3,Q5 = MLP(Ŭ3,5); K3,K5,V3,V5 = MLP(R); M3,M5 = linear attention (eqs. 2–3);
+  * PWL — (α̂1, α̂2) = softmax(MLP(M3), MLP(M5)); M̆ = LN(MLP([α̂1 M3 ‖ α̂2 M5])) (eqs. 4–5);
+  * LPFFN — S2I([U ‖ M̆]) (2C) → [DW3 ‖ DW5] (4C) → [DW3 ‖ DW5] (8C) → MLP → C; M_F = U + … (eqs. 6–8).
+
+Sequences are B×N×C with their map size (h, w) passed alongside (S2I / I2S are reshapes);
+``mask`` (B×N, True = valid) marks padding cells, which are zeroed before every convolution and
+never act as keys. Shape names follow LoFTR: ``l``/``s`` = query/key lengths, ``h`` heads.
+"""
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..config import TransformerConfig
+
+
+def s2i(x: torch.Tensor, hw: Tuple[int, int]) -> torch.Tensor:
+    """B×N×C sequence → B×C×h×w map (a channels-last view: no copy, and faster DW convs on CPU)."""
+    b, n, c = x.shape
+    return x.reshape(b, hw[0], hw[1], c).permute(0, 3, 1, 2)
+
+
+def i2s(x: torch.Tensor) -> torch.Tensor:
+    """B×C×h×w map → B×N×C sequence."""
+    b, c = x.shape[:2]
+    return x.permute(0, 2, 3, 1).reshape(b, -1, c)
+
+
+def _masked(x: torch.Tensor, mask: Optional[torch.Tensor]) -> torch.Tensor:
+    return x if mask is None else x * mask[..., None].to(x.dtype)
+
+
+def elu_feature_map(x: torch.Tensor) -> torch.Tensor:
+    return F.elu(x) + 1.0
+
+
+class LinearAttention(nn.Module):
+    """M = φ(Q)(φ(K)ᵀV) / (φ(Q)·Σφ(K)), φ = elu + 1 (eq. 3; Katharopoulos et al.)."""
+
+    def __init__(self, eps: float = 1e-6):
+        super().__init__()
+        self.eps = eps
+
+    def forward(self, q, k, v, q_mask=None, kv_mask=None):
+        """q: B×L×H×D, k, v: B×S×H×D; masks B×L / B×S (True = valid). Returns B×L×H×D."""
+        dtype = q.dtype
+        q, k, v = q.float(), k.float(), v.float()  # keep the sums in fp32 (fp16 overflows here)
+        Q = elu_feature_map(q)
+        K = elu_feature_map(k)
+        if q_mask is not None:
+            Q = Q * q_mask[:, :, None, None]
+        if kv_mask is not None:
+            K = K * kv_mask[:, :, None, None]
+            v = v * kv_mask[:, :, None, None]
+        s = v.shape[1]
+        v = v / s  # LoFTR's trick against large sums
+        kv = torch.einsum("bshd,bshv->bhdv", K, v)
+        z = 1.0 / (torch.einsum("blhd,bhd->blh", Q, K.sum(dim=1)) + self.eps)
+        out = torch.einsum("blhd,bhdv,blh->blhv", Q, kv, z) * s
+        return out.to(dtype)
+
+
+class FPL(nn.Module):
+    """Feature Perception Layer: DW k×k on S2I(U), then 1×1 point-wise to C/2, back to a sequence."""
+
+    def __init__(self, d: int, kernel: int):
+        super().__init__()
+        self.dw = nn.Conv2d(d, d, kernel, padding=kernel // 2, groups=d, bias=False)
+        self.pw = nn.Conv2d(d, d // 2, 1, bias=False)  # C1(·)
+
+    def forward(self, u, hw, mask=None):
+        return i2s(self.pw(self.dw(s2i(_masked(u, mask), hw))))
+
+
+class GPAL(nn.Module):
+    """Global Perception Attention Layer: two receptive-field branches, each with linear attention (eqs. 2–3)."""
+
+    def __init__(self, d: int, nhead: int, kernels: Tuple[int, int]):
+        super().__init__()
+        half = d // 2
+        self.nhead = nhead
+        self.fpl = nn.ModuleList([FPL(d, k) for k in kernels])
+        self.q = nn.ModuleList([nn.Linear(half, half, bias=False) for _ in kernels])
+        self.k = nn.ModuleList([nn.Linear(d, half, bias=False) for _ in kernels])
+        self.v = nn.ModuleList([nn.Linear(d, half, bias=False) for _ in kernels])
+        self.attention = LinearAttention()
+
+    def forward(self, u, r, hw_u, u_mask=None, r_mask=None):
+        """Returns (M3, M5), each B×N×C/2."""
+        b, n, _ = u.shape
+        s = r.shape[1]
+        out = []
+        for fpl, q, k, v in zip(self.fpl, self.q, self.k, self.v):
+            qi = q(fpl(u, hw_u, u_mask)).view(b, n, self.nhead, -1)  # eq. 2: Q = MLP(I2S(C1(DW(S2I(U)))))
+            ki = k(r).view(b, s, self.nhead, -1)  # K = MLP(R)
+            vi = v(r).view(b, s, self.nhead, -1)  # V = MLP(R)
+            out.append(self.attention(qi, ki, vi, u_mask, r_mask).reshape(b, n, -1))  # eq. 3
+        return out
+
+
+class PlainLinearAttention(nn.Module):
+    """Ablation 'Using Linear Attention': LoFTR's single-branch attention in place of GPAL+PWL."""
+
+    def __init__(self, d: int, nhead: int):
+        super().__init__()
+        self.nhead = nhead
+        self.q = nn.Linear(d, d, bias=False)
+        self.k = nn.Linear(d, d, bias=False)
+        self.v = nn.Linear(d, d, bias=False)
+        self.merge = nn.Linear(d, d, bias=False)
+        self.norm = nn.LayerNorm(d)
+        self.attention = LinearAttention()
+
+    def forward(self, u, r, hw_u, u_mask=None, r_mask=None):
+        b, n, _ = u.shape
+        s = r.shape[1]
+        m = self.attention(self.q(u).view(b, n, self.nhead, -1), self.k(r).view(b, s, self.nhead, -1),
+                           self.v(r).view(b, s, self.nhead, -1), u_mask, r_mask)
+        return self.norm(self.merge(m.reshape(b, n, -1)))
+
+
+class PWL(nn.Module):
+    """Perception Weight Layer: softmax-reconciled branch messages, then MLP and LN (eqs. 4–5).
+
+    ``mode="channel"``: one weight per token and channel; ``"token"``: one per token; ``"none"``:
+    the ablation 'w/o PWL' (plain concatenation).
+    """
+
+    def __init__(self, d: int, mode: str = "channel"):
+        super().__init__()
+        half = d // 2
+        self.mode = mode
+        if mode != "none":
+            out = half if mode == "channel" else 1
+            self.score = nn.ModuleList([nn.Linear(half, out) for _ in range(2)])
+        self.merge = nn.Linear(d, d, bias=False)
+        self.norm = nn.LayerNorm(d)
+
+    def forward(self, m3, m5):
+        if self.mode != "none":
+            logits = torch.stack([self.score[0](m3), self.score[1](m5)], 0)  # α1, α2
+            a = torch.softmax(logits, dim=0)  # eq. 4: (α̂1, α̂2) = Softmax(MLP(M3), MLP(M5))
+            m3, m5 = a[0] * m3, a[1] * m5
+        return self.norm(self.merge(torch.cat([m3, m5], -1)))  # eq. 5: M̆ = LN(MLP([α̂1M3 ‖ α̂2M5]))
+
+
+class ParallelDW(nn.Module):
+    """[DW_k1(x) ‖ DW_k2(x)]: doubles the channels."""
+
+    def __init__(self, c: int, kernels: Tuple[int, int]):
+        super().__init__()
+        self.convs = nn.ModuleList([nn.Conv2d(c, c, k, padding=k // 2, groups=c, bias=False) for k in kernels])
+
+    def forward(self, x):
+        return torch.cat([conv(x) for conv in self.convs], 1)
+
+
+class LPFFN(nn.Module):
+    """Local Perception Feed-forward Network (eqs. 6–8); ``use_dw=False`` is the 'w/o DW' ablation."""
+
+    def __init__(self, d: int, kernels: Tuple[int, int], use_dw: bool = True, hidden: int = 0):
+        super().__init__()
+        self.use_dw = use_dw
+        hidden = hidden or d
+        if use_dw:
+            self.dw1 = ParallelDW(2 * d, kernels)  # 2C → 4C (eq. 7)
+            self.dw2 = ParallelDW(4 * d, kernels)  # 4C → 8C (eq. 8)
+            self.act = nn.GELU()
+            cin = 8 * d
+        else:
+            hidden = 2 * d  # LoFTR's FFN shape
+            cin = 2 * d
+        self.mlp = nn.Sequential(nn.Linear(cin, hidden, bias=False), nn.GELU(), nn.Linear(hidden, d, bias=False))
+
+    def forward(self, u, m, hw, mask=None):
+        x = torch.cat([u, m], -1)  # eq. 6: [U ‖ M̆]
+        if self.use_dw:
+            x = s2i(_masked(x, mask), hw)
+            x = self.act(self.dw1(x))  # eq. 7
+            x = self.act(self.dw2(x))
+            x = i2s(x)
+        return u + self.mlp(x)  # eq. 8: M_F = U + MLP(I2S([DW3 ‖ DW5]))
+
+
+class RecFormer(nn.Module):
+    """M_F = RecF(U, R)."""
+
+    def __init__(self, d: int, cfg: TransformerConfig):
+        super().__init__()
+        self.attention_kind = cfg.attention
+        if cfg.attention == "gpal":
+            self.gpal = GPAL(d, cfg.nhead, tuple(cfg.dw_kernels))
+            self.pwl = PWL(d, cfg.pwl)
+        else:
+            self.attn = PlainLinearAttention(d, cfg.nhead)
+        self.lpffn = LPFFN(d, tuple(cfg.dw_kernels), cfg.lpffn_dw, cfg.lpffn_hidden)
+
+    def forward(self, u, r, hw_u, u_mask=None, r_mask=None):
+        if self.attention_kind == "gpal":
+            m = self.pwl(*self.gpal(u, r, hw_u, u_mask, r_mask))
+        else:
+            m = self.attn(u, r, hw_u, u_mask, r_mask)
+        return self.lpffn(u, m, hw_u, u_mask)
+
+
+class RecFormerStack(nn.Module):
+    """L repetitions of the four-step update (eq. 4): self A, self B, cross A←B, cross B←A(updated).
+
+    One self and one cross RecFormer per repetition, shared by both images (as LoFTR shares its
+    layers); the cross step for B reads the already-updated A, as the paper's equation writes it.
+    """
+
+    def __init__(self, d: int, cfg: TransformerConfig, repeats: int):
+        super().__init__()
+        self.self_layers = nn.ModuleList([RecFormer(d, cfg) for _ in range(repeats)])
+        self.cross_layers = nn.ModuleList([RecFormer(d, cfg) for _ in range(repeats)])
+        self._reset_parameters()
+
+    def _reset_parameters(self):
+        for p in self.parameters():
+            if p.dim() > 1:
+                nn.init.xavier_uniform_(p)
+
+    def forward(self, fa, fb, hw_a, hw_b, mask_a=None, mask_b=None):
+        same = hw_a == hw_b and fa.shape == fb.shape
+        for self_l, cross_l in zip(self.self_layers, self.cross_layers):
+            if same:  # self-attention of A and B in one batched call (identical maths)
+                x = torch.cat([fa, fb], 0)
+                m = None if mask_a is None else torch.cat([mask_a, mask_b], 0)
+                fa, fb = self_l(x, x, hw_a, m, m).chunk(2, 0)
+            else:
+                fa = self_l(fa, fa, hw_a, mask_a, mask_a)
+                fb = self_l(fb, fb, hw_b, mask_b, mask_b)
+            fa = cross_l(fa, fb, hw_a, mask_a, mask_b)
+            fb = cross_l(fb, fa, hw_b, mask_b, mask_a)
+        return fa, fb

@@ -1,0 +1,62 @@
+"""L = L_c + β·L_f (paper eq. 12)."""
+from __future__ import annotations
+
+from typing import Dict
+
+import torch
+
+from ..config import FMRTConfig
+from .supervision import fine_targets
+
+
+def coarse_loss(log_conf: torch.Tensor, spv: Dict[str, torch.Tensor], mask0, mask1, cfg: FMRTConfig
+                ) -> torch.Tensor:
+    """Eq. 9 (BCE over GT positives and all other valid entries), or LoFTR's focal variant.
+
+    Takes log G (B×N0×N1) so that log G at the positives keeps its gradient however small G is.
+    """
+    eps = 1e-6
+    conf = log_conf.exp().clamp(max=1 - eps)
+    pos = torch.zeros_like(conf, dtype=torch.bool)
+    pos[spv["spv_b_ids"], spv["spv_i_ids"], spv["spv_j_ids"]] = True
+    valid = mask0.flatten(1)[:, :, None] & mask1.flatten(1)[:, None, :]
+    neg = valid & ~pos
+    if cfg.coarse_loss == "focal":
+        a, g = cfg.focal_alpha, cfg.focal_gamma
+        lp = -a * (1 - conf[pos]) ** g * log_conf[pos]
+        ln = -(1 - a) * conf[neg] ** g * torch.log1p(-conf[neg])
+    else:
+        lp = -log_conf[pos]
+        ln = -torch.log1p(-conf[neg])
+    loss_pos = lp.mean() if lp.numel() else conf.sum() * 0
+    loss_neg = ln.mean() if ln.numel() else conf.sum() * 0
+    return loss_pos + loss_neg
+
+
+def fine_loss(out: Dict[str, torch.Tensor], spv: Dict[str, torch.Tensor], w1: int, radius_px: float,
+              cfg: FMRTConfig) -> Dict[str, torch.Tensor]:
+    """Eq. 13: mean L2 distance between predicted and GT offsets (window units) over samples whose
+    GT offset is within γ px; targets beyond the window are clamped to its border."""
+    gt, off_px = fine_targets(spv["spv_w_pt0"], out["batch_indexes"], out["i_ids"], out["j_ids"], w1, radius_px)
+    ok = torch.isfinite(gt).all(-1) & (off_px.abs().amax(-1) <= cfg.gamma)
+    if not ok.any():
+        z = out["expec_f"].sum() * 0
+        return {"loss_f": z, "num_fine": ok.sum()}
+    err = torch.linalg.norm(out["expec_f"][ok] - gt[ok].clamp(-1, 1), dim=-1)
+    return {"loss_f": err.mean(), "num_fine": ok.sum()}
+
+
+def fmrt_loss(out: Dict[str, torch.Tensor], data: Dict[str, torch.Tensor], cfg: FMRTConfig,
+              radius_px: float) -> Dict[str, torch.Tensor]:
+    b, _, h0, w0 = data["image0"].shape
+    h1, w1 = data["image1"].shape[-2] // 8, data["image1"].shape[-1] // 8
+    m0 = data.get("mask0", torch.ones(b, h0 // 8, w0 // 8, dtype=torch.bool, device=out["conf_matrix"].device))
+    m1 = data.get("mask1", torch.ones(b, h1, w1, dtype=torch.bool, device=out["conf_matrix"].device))
+    lc = coarse_loss(out["log_conf_matrix"], data, m0, m1, cfg)
+    res = {"loss_c": lc}
+    if "expec_f" in out:
+        res.update(fine_loss(out, data, w1, radius_px, cfg))
+        res["loss"] = lc + cfg.beta * res["loss_f"]
+    else:
+        res["loss"] = lc
+    return res

@@ -1,0 +1,94 @@
+"""Training data sources and their mixture (``TrainConfig.sources``)."""
+from __future__ import annotations
+
+import zlib
+from pathlib import Path
+from typing import Any, Callable, Dict, List
+
+import numpy as np
+import torch
+
+from .homographic import HomographicPairs, list_images
+
+
+def split_photos(root: Path, val_fraction: float = 0.1):
+    """Deterministic train/validation split of a photo pool by a hash of the file name."""
+    photos = list_images(root)
+    if not photos:
+        raise FileNotFoundError(f"{root}: no photos found for the homographic source")
+    val = [p for p in photos if zlib.crc32(p.name.encode()) % 1000 < val_fraction * 1000]
+    train = [p for p in photos if p not in val]
+    return train, val
+
+
+def _homographic(spec: Dict[str, Any], cfg, seed: int):
+    train, _ = split_photos(Path(spec["root"]))
+    return HomographicPairs(train, size=tuple(cfg.size), length=cfg.epoch_steps * cfg.batch_size, seed=seed,
+                            max_angle=spec.get("max_angle", 45.0),
+                            photometric_strength=spec.get("photometric", 1.0))
+
+
+SOURCES: Dict[str, Callable] = {"homographic": _homographic}
+
+
+def register_source(name: str, factory: Callable) -> None:
+    """Add a data source: ``factory(spec, train_cfg, seed) -> torch Dataset`` of pair dicts."""
+    SOURCES[name] = factory
+
+
+class MixedPairs(torch.utils.data.Dataset):
+    """Index i draws its source by weight (deterministically from seed, epoch, i)."""
+
+    def __init__(self, datasets: List[torch.utils.data.Dataset], weights: List[float], length: int, seed: int):
+        self.datasets = datasets
+        w = np.asarray(weights, np.float64)
+        self.p = w / w.sum()
+        self.length = length
+        self.seed = seed
+        self.epoch = 0
+
+    def __len__(self):
+        return self.length
+
+    def set_epoch(self, epoch: int):
+        self.epoch = epoch
+        for d in self.datasets:
+            if hasattr(d, "set_epoch"):
+                d.set_epoch(epoch)
+
+    def __getitem__(self, i):
+        rng = np.random.default_rng([self.seed, self.epoch, i, 7])
+        k = int(rng.choice(len(self.datasets), p=self.p))
+        d = self.datasets[k]
+        return d[int(rng.integers(len(d)))] if len(self.datasets) > 1 else d[i % len(d)]
+
+
+def build_sources(cfg, rank: int = 0, world: int = 1) -> MixedPairs:
+    seed = cfg.seed * 1000 + rank  # every rank sees different pairs
+    dsets, weights = [], []
+    for name, spec in cfg.sources.items():
+        if name not in SOURCES:
+            raise KeyError(f"unknown training source {name!r}; available: {sorted(SOURCES)}")
+        if spec.get("weight", 1.0) <= 0:
+            continue
+        dsets.append(SOURCES[name](spec, cfg, seed))
+        weights.append(float(spec.get("weight", 1.0)))
+    if not dsets:
+        raise ValueError("no training source with positive weight")
+    return MixedPairs(dsets, weights, cfg.epoch_steps * cfg.batch_size, seed)
+
+
+def validation_batches(cfg) -> List[Dict[str, Any]]:
+    """Fixed held-aside pairs: homographic pairs from the validation photos (never trained on)."""
+    from .train import collate
+
+    spec = cfg.sources.get("homographic")
+    if spec is None:
+        return []
+    _, val = split_photos(Path(spec["root"]))
+    if not val:
+        return []
+    ds = HomographicPairs(val, size=tuple(cfg.size), length=cfg.val_pairs, seed=12345)
+    items = [ds[i] for i in range(cfg.val_pairs)]
+    bs = max(1, cfg.batch_size)
+    return [collate(items[i:i + bs]) for i in range(0, len(items), bs)]
