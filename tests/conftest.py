@@ -1,0 +1,36 @@
+"""Shared fixtures. Tests that need ../shared/data skip with a stated reason when it is absent."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+TEST_DATA = REPO / "tests" / "data"
+SHARED_DATA = Path(os.environ.get("FMRT_SHARED_DATA", REPO.parent / "shared" / "data"))
+
+torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """Root of the real evaluation/training photos (../shared/data next to the repo)."""
+    if not (SHARED_DATA / "README.md").is_file():
+        pytest.skip(f"needs the shared real-data folder at {SHARED_DATA} (set FMRT_SHARED_DATA to point elsewhere)")
+    return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def test_data() -> Path:
+    return TEST_DATA
+
+
+@pytest.fixture()
+def tiny_model():
+    """A randomly initialised tiny FMRT (fixed seed) for shape/invariant tests."""
+    from fmrt_sfm import FMRT, get_config
+
+    torch.manual_seed(0)
+    return FMRT(get_config("tiny")).eval()
