@@ -1,0 +1,22 @@
+"""Rendered scenes with exact geometry (issue #5, part 2).
+
+Scenes of textured planar rectangles (rooms, streets, single planes) rendered on the CPU with
+exact depth and per-pixel 3D points, photometric changes between views, and writers to the
+standard dataset formats (MegaDepth scene info, HPatches sequences, InLoc layout, COLMAP model).
+
+>>> import numpy as np
+>>> from fmrt_sfm.synthetic import TextureFactory, room_scene, intrinsics, render
+>>> rng = np.random.default_rng(0)
+>>> scene = room_scene(rng, TextureFactory())          # procedural textures only
+>>> cam = scene.sample_view(rng, intrinsics(320, 240), 320, 240)
+>>> view = render(scene, cam)                          # view.rgb, view.depth, view.xyz, view.quad
+"""
+from .render import View, covisible, covisible_share, overlap, photometric_rgb, render
+from .scene import (Camera, Focus, Quad, Scene, build_scene, intrinsics, look_at, plane_scene, relative_pose,
+                    room_scene, street_scene, yaw_pitch_rotation)
+from .textures import PhotoPool, Texture, TextureFactory, list_photos, procedural
+
+__all__ = ["Camera", "Focus", "Quad", "Scene", "View", "PhotoPool", "Texture", "TextureFactory", "build_scene",
+           "covisible", "covisible_share", "intrinsics", "list_photos", "look_at", "overlap", "photometric_rgb",
+           "plane_scene", "procedural", "relative_pose", "render", "room_scene", "street_scene",
+           "yaw_pitch_rotation"]
