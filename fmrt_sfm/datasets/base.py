@@ -11,6 +11,9 @@ K0, K1         np.ndarray float64 3×3 intrinsics for the stored resolution, or 
 T_0to1         np.ndarray float64 4×4, maps camera-0 points to camera-1 (metres), or absent
 H_0to1         np.ndarray float64 3×3, maps image-0 pixels to image-1 pixels, or absent
 depth0/1       np.ndarray float32 H×W metres, 0 where unknown, or absent
+valid0/1       np.ndarray bool H×W, True on pixels of real image content (the masks), or absent = all
+scale0/1       np.ndarray float64 (2,) original / stored size per axis (x, y) when a reader resized
+xyz0/1         np.ndarray float32 H×W×3 per-pixel 3D points (world frame), NaN where unknown, or absent
 meta           dict — source format, scene, split labels (e.g. {"split": "viewpoint"}), overlap
 =============  =================================================================================
 
@@ -38,7 +41,7 @@ def to_network_sample(sample: PairSample, size: Tuple[int, int]) -> Dict[str, to
     """Resize both images to ``size`` = (W, H) (aspect not kept) and adapt K, H and depth.
 
     Returns tensors: image0/1 (1×H×W float [0,1] gray), mask0/1 (H/8×W/8 bool), and whichever of
-    K0/K1/T_0to1/depth0/depth1/H_0to1 the sample has.
+    K0/K1/T_0to1/depth0/depth1/H_0to1/valid0/valid1 the sample has.
     """
     w, h = size
     out: Dict[str, torch.Tensor] = {}
@@ -58,6 +61,9 @@ def to_network_sample(sample: PairSample, size: Tuple[int, int]) -> Dict[str, to
         if f"depth{i}" in sample and sample[f"depth{i}"] is not None:
             d = cv2.resize(sample[f"depth{i}"].astype(np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
             out[f"depth{i}"] = torch.from_numpy(d)
+        if sample.get(f"valid{i}") is not None:
+            v = cv2.resize(sample[f"valid{i}"].astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
+            out[f"valid{i}"] = torch.from_numpy(v > 0)
     if sample.get("T_0to1") is not None:
         out["T_0to1"] = torch.from_numpy(np.asarray(sample["T_0to1"], np.float64)).float()
     if sample.get("H_0to1") is not None:
