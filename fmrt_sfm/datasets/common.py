@@ -172,9 +172,9 @@ def resize_sample(sample: PairSample, max_side: Optional[int]) -> PairSample:
         S.append(_scale_matrix(sx, sy))
         if (nw, nh) != (w, h):
             sample[f"image{i}"] = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA)
-            for k, interp in ((f"depth{i}", cv2.INTER_NEAREST),):
+            for k in (f"depth{i}", f"xyz{i}"):
                 if sample.get(k) is not None:
-                    sample[k] = cv2.resize(sample[k], (nw, nh), interpolation=interp)
+                    sample[k] = cv2.resize(sample[k], (nw, nh), interpolation=cv2.INTER_NEAREST)
             if sample.get(f"valid{i}") is not None:
                 sample[f"valid{i}"] = cv2.resize(sample[f"valid{i}"].astype(np.uint8), (nw, nh),
                                                  interpolation=cv2.INTER_NEAREST) > 0

@@ -241,8 +241,9 @@ def _check_entries(base: Path, entries: List[Dict[str, Any]], rep: CheckReport, 
             pats = " or ".join(as_str_list(e["path"]))
             what = "folder" if e.get("type") == "dir" else "file"
             have = f" (found {len(found)})" if need > 1 else ""
+            desc = e.get("description", eid)
             rep.problems.append(Problem(str(base / as_str_list(e["path"])[0]),
-                                        f"missing {what} {pats!r}{have}: {e.get('description', '')}".rstrip(": ")))
+                                        f"missing {what}{have}: {desc} (expected {pats})"))
         fmt = e.get("format")
         if fmt:
             if fmt not in VALIDATORS:
@@ -333,6 +334,9 @@ def check_report(fmt: str, root, max_decode: Optional[int] = DEFAULT_MAX_DECODE,
         impl: Dict[str, Callable] = {"reader_loads": _rule_reader_loads, **getattr(mod, "RULES", {})}
         for r in rules:
             rid = r["id"] if isinstance(r, dict) else r
+            need = r.get("requires_option") if isinstance(r, dict) else None
+            if need and opts.get(need) is None:
+                continue
             if rid not in impl:
                 raise DatasetError(f"spec {fmt}: rule {rid!r} is not implemented by {mod.__name__}.RULES")
             try:

@@ -1,0 +1,109 @@
+"""``fmrt-sfm datasets``: dataset formats — ``check`` a root against its spec, ``formats``, ``spec``.
+
+Sub-sub-commands live in :data:`SUBCOMMANDS` (name → function adding its parser to the nested
+sub-parsers and setting ``func``); add one (e.g. ``generate``) by writing ``_add_NAME(dsub)`` and
+listing it there.
+
+Exit status of ``check``: 0 when the root is valid, 1 when problems were found (each printed as
+``PATH: what is wrong``), 2 for usage errors (unknown format, bad option).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Dict, List
+
+from ..errors import UserError
+
+
+def _parse_opts(kvs: List[str]) -> Dict[str, Any]:
+    out: Dict[str, Any] = {}
+    for kv in kvs:
+        if "=" not in kv:
+            raise UserError(f"--option {kv!r}: expected KEY=VALUE (VALUE parsed as JSON when possible)")
+        k, v = kv.split("=", 1)
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
+
+
+def _add_check(dsub) -> None:
+    p = dsub.add_parser("check", help="validate a dataset root against its format spec",
+                        description="Validate ROOT against datasets_spec/FORMAT.json: layout, every file's content "
+                                    "(images, depth, .mat decoded up to --max-decode per kind unless --full) and "
+                                    "cross-file rules. Lists exactly what is missing or malformed; exit 1 if any.")
+    p.add_argument("format", metavar="FORMAT", help="dataset format (see `fmrt-sfm datasets formats`)")
+    p.add_argument("root", metavar="ROOT", type=Path, help="dataset root folder")
+    p.add_argument("--full", action="store_true", help="decode every heavy file and load every pair")
+    p.add_argument("--max-decode", type=int, default=None,
+                   help="decode at most N heavy files per kind and N pairs (default 50)")
+    p.add_argument("-o", "--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="reader option (see the spec's 'options'), e.g. -o pairs=pairs.txt -o resize_max=640")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(func=_run_check)
+
+
+def _run_check(args) -> int:
+    from ..datasets.common import DatasetError
+    from ..datasets.spec import DEFAULT_MAX_DECODE, check_report, list_formats
+
+    if args.format not in list_formats():
+        raise UserError(f"unknown dataset format {args.format!r}; known: {', '.join(list_formats())}")
+    max_decode = None if args.full else (args.max_decode if args.max_decode is not None else DEFAULT_MAX_DECODE)
+    try:
+        rep = check_report(args.format, args.root, max_decode=max_decode, **_parse_opts(args.option))
+    except DatasetError as e:
+        raise UserError(str(e)) from e
+    if args.json:
+        print(json.dumps({"format": rep.format, "root": rep.root, "layout": rep.layout, "ok": rep.ok,
+                          "pairs": rep.pairs, "counts": rep.counts, "decoded": rep.decoded,
+                          "problems": [{"path": p.path, "message": p.message} for p in rep.problems]}, indent=1))
+    else:
+        print(rep.summary())
+        for p in rep.problems:
+            print(f"  {p}")
+    return 0 if rep.ok else 1
+
+
+def _add_formats(dsub) -> None:
+    p = dsub.add_parser("formats", help="list the dataset formats fmrt-sfm reads")
+    p.set_defaults(func=_run_formats)
+
+
+def _run_formats(args) -> int:
+    from ..datasets.spec import list_formats, load_spec
+
+    for f in list_formats():
+        print(f"{f:10s} {load_spec(f)['title']}")
+    return 0
+
+
+def _add_spec(dsub) -> None:
+    p = dsub.add_parser("spec", help="print a format's machine-readable spec (JSON)")
+    p.add_argument("format", metavar="FORMAT")
+    p.set_defaults(func=_run_spec)
+
+
+def _run_spec(args) -> int:
+    from ..datasets.common import DatasetError
+    from ..datasets.spec import load_spec
+
+    try:
+        print(json.dumps(load_spec(args.format), indent=1, ensure_ascii=False))
+    except DatasetError as e:
+        raise UserError(str(e)) from e
+    return 0
+
+
+SUBCOMMANDS = {"check": _add_check, "formats": _add_formats, "spec": _add_spec}
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("datasets", help="dataset formats: check a root, list formats, print a spec",
+                       description="Dataset formats fmrt-sfm reads (specs in datasets_spec/).")
+    dsub = p.add_subparsers(dest="datasets_command", metavar="SUBCOMMAND")
+    for add in SUBCOMMANDS.values():
+        add(dsub)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])

@@ -1,0 +1,53 @@
+"""Plain image folder: images only, no ground truth (pairs for matching / reconstruction).
+
+ROOT holds images (recursively; names are POSIX paths relative to ROOT, as in hloc). Pairs:
+"sequential" (each image with the next ``window``; default window 1), "all", or a pairs file.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+from .common import DatasetError, PairDataset, PathLike, Problem, list_images, load_image, pair_indices, read_pairs_file
+
+
+class FolderDataset(PairDataset):
+    format = "folder"
+
+    def __init__(self, root: PathLike, pairs: str = "sequential", window: int = 1, recursive: bool = True,
+                 grayscale: bool = False, resize_max: Optional[int] = None):
+        super().__init__(root, resize_max)
+        self.grayscale = grayscale
+        self.images = [p.relative_to(self.root).as_posix() for p in list_images(self.root, recursive)]
+        if not self.images:
+            raise DatasetError(f"{self.root}: no images (.jpg, .png, .ppm, …) found")
+        if pairs in ("all", "sequential"):
+            self.items = [(self.images[i], self.images[j]) for i, j in pair_indices(len(self.images), pairs, window)]
+        else:
+            p = Path(pairs) if Path(pairs).is_absolute() else self.root / pairs
+            known = set(self.images)
+            for a, b in read_pairs_file(p):
+                for n in (a, b):
+                    if n not in known:
+                        raise DatasetError(f"{p}: image {n!r} not found under {self.root}")
+                self.items.append((a, b))
+
+    def _load(self, item):
+        a, b = item
+        return {"name0": a, "name1": b, "image0": load_image(self.root / a, self.grayscale),
+                "image1": load_image(self.root / b, self.grayscale), "meta": {"scene": self.root.name}}
+
+
+def _rule_pairs(root: Path, rep, max_decode=None, pairs: str = "sequential", **opts) -> List[Problem]:
+    if pairs in ("all", "sequential"):
+        return []
+    p = Path(pairs) if Path(pairs).is_absolute() else root / pairs
+    try:
+        lst = read_pairs_file(p)
+    except DatasetError as e:
+        return [Problem(str(p), str(e).split(": ", 1)[-1])]
+    return [Problem(str(root / n), f"image named in {p.name} not found") for a, b in lst for n in (a, b)
+            if not (root / n).is_file()]
+
+
+RULES = {"folder_pairs_exist": _rule_pairs}
