@@ -1,0 +1,123 @@
+"""``fmrt``: the detector-free FMRT matcher as a plugin.
+
+The per-image stage (:meth:`FMRT.extract`: backbone + positional encoding) is exposed as
+:meth:`FMRTMatcher.extract` so that the pipeline stage runs it once per image; the pair stage
+(:meth:`FMRT.match_extracted`: RecFormer, coarse matching, fine refinement) is
+:meth:`FMRTMatcher.match`.
+
+Which side moves: FMRT's fine stage refines the points of **image 1** only; image-0 points stay on
+the centres of the 8×8 coarse cells (network resolution), i.e. on a grid that repeats exactly
+across all pairs in which an image is image 0. (hloc's LoFTR wrapper swaps the inputs so that the
+refined points land on image 0; :mod:`fmrt_sfm.hloc_adapter` does the same for hloc. Our own stage
+does not need to: quantization handles either side.)
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Dict, Mapping, Optional
+
+import numpy as np
+import torch
+
+from ..image import Preprocessed, preprocess, read_image
+from ..model.fmrt import FMRT, to_original
+from .base import BaseMatcher, empty_pair, file_sha256, state_dict_sha256
+
+
+class FMRTMatcher(BaseMatcher):
+    """FMRT on one image pair. Conf:
+
+    * ``weights``: FMRT weight file (None: the shipped ``fmrt_sfm/weights/fmrt_cpu.pt``);
+    * ``match_threshold``: override the coarse confidence threshold ρ stored with the weights;
+    * ``max_num_matches``: keep only the most confident matches (None: all);
+    * ``preprocessing.resize_max``: longer image side at the network (None/0: original size).
+    """
+
+    default_conf = {
+        "name": "fmrt",
+        "weights": None,
+        "match_threshold": None,
+        "max_num_matches": None,
+        "preprocessing": {"resize_max": 840},
+    }
+    detector_free = True
+
+    def __init__(self, conf: Optional[Mapping[str, Any]] = None, model: Optional[FMRT] = None):
+        object.__setattr__(self, "_given_model", model)  # before nn.Module.__init__ runs
+        super().__init__(conf)
+
+    @classmethod
+    def from_model(cls, model: FMRT, conf: Optional[Mapping[str, Any]] = None) -> "FMRTMatcher":
+        """Wrap an FMRT instance already in memory (conf ``weights`` is then ignored)."""
+        return cls(conf, model=model)
+
+    def _init(self, conf):
+        from ..weights import load_model, read_weights
+
+        model = self.__dict__.pop("_given_model", None)
+        if model is None:
+            cfg = None
+            if conf["match_threshold"] is not None:
+                stored, _, _ = read_weights(self._weights_path())
+                cfg = stored.replace(match_threshold=float(conf["match_threshold"]))
+            model = load_model(self._weights_path(), config=cfg)
+            self._weights_sha = file_sha256(self._weights_path())
+        else:
+            if conf["match_threshold"] is not None:
+                raise ValueError("match_threshold cannot be changed on a model passed in memory; "
+                                 "build it with the desired config instead")
+            self._weights_sha = state_dict_sha256(model)
+        self.model = model.eval()
+
+    def _weights_path(self) -> Path:
+        from ..weights import DEFAULT_WEIGHTS
+
+        return Path(self.conf["weights"]) if self.conf["weights"] else DEFAULT_WEIGHTS
+
+    def fingerprint(self) -> Dict[str, Any]:
+        fp = super().fingerprint()
+        fp["conf"].pop("weights", None)  # the file's hash identifies the weights, not its path
+        fp["weights_sha256"] = self._weights_sha
+        fp["model_config"] = self.model.config.to_dict()
+        return fp
+
+    # -- per image ---------------------------------------------------------------------------
+    def load_image(self, path: Path) -> Preprocessed:
+        return self.prepare(read_image(path, grayscale=True))
+
+    def prepare(self, image) -> Preprocessed:
+        return preprocess(image, self.conf["preprocessing"]["resize_max"] or None)
+
+    @torch.inference_mode()
+    def extract(self, image_data: Preprocessed) -> Dict[str, Any]:
+        """Backbone + AWPE on one image. Returns tensors (batch of 1) plus the rescaling info."""
+        dev = self.device
+        x = self.model.extract(image_data.image.to(dev), image_data.mask.to(dev))
+        x["scale"] = image_data.scale.to(dev)
+        x["original_size"] = image_data.original_size
+        return x
+
+    # -- per pair ----------------------------------------------------------------------------
+    @torch.inference_mode()
+    def match(self, feats0: Dict[str, Any], feats1: Dict[str, Any]) -> Dict[str, np.ndarray]:
+        """Pair stage on two :meth:`extract` outputs → unified schema (original pixels).
+
+        ``keypoints0`` are coarse-cell centres of image 0 (unrefined); ``keypoints1`` are refined.
+        """
+        keys = ("feat_c", "feat_f", "mask_c")
+        out = self.model.match_extracted({k: feats0[k] for k in keys}, {k: feats1[k] for k in keys})
+        if out["keypoints0"].shape[0] == 0:
+            return empty_pair()
+        k0 = to_original(out["keypoints0"], feats0["scale"]).float().cpu().numpy()
+        k1 = to_original(out["keypoints1"], feats1["scale"]).float().cpu().numpy()
+        sc = out["confidence"].float().cpu().numpy()
+        w1, h1 = feats1["original_size"]
+        # the refined point may leave the image by a fraction of the window: clip it back
+        k1[:, 0] = k1[:, 0].clip(-0.5, w1 - 0.5)
+        k1[:, 1] = k1[:, 1].clip(-0.5, h1 - 0.5)
+        top = self.conf["max_num_matches"]
+        if top is not None and len(sc) > top:
+            keep = np.sort(np.argsort(-sc, kind="stable")[:top])
+            k0, k1, sc = k0[keep], k1[keep], sc[keep]
+        return {"keypoints0": k0.astype(np.float32), "keypoints1": k1.astype(np.float32),
+                "scores": sc.astype(np.float32)}

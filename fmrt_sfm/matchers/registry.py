@@ -1,0 +1,171 @@
+"""Matcher registry: built-in matchers, programmatic registration, and third-party plugins.
+
+Third-party packages expose matchers through the entry-point group ``fmrt_sfm.matchers``; the
+entry point's name is the matcher name and its value a :class:`~fmrt_sfm.matchers.base.BaseMatcher`
+subclass, e.g. in the plugin's ``pyproject.toml``::
+
+    [project.entry-points."fmrt_sfm.matchers"]
+    my-matcher = "my_package.matcher:MyMatcher"
+
+Named confs are plain dicts in hloc's layout::
+
+    {"output": "matches-fmrt",                       # stem used in logs / by pipelines
+     "model": {"name": "fmrt", ...},                  # the matcher's own options (its default_conf)
+     "preprocessing": {"resize_max": 840, ...},       # merged into the matcher's "preprocessing"
+     "cell_size": 4, "max_error": 2}                  # dense → sparse quantization (detector-free)
+
+:func:`get_conf` always returns a fresh copy, so callers may edit it.
+"""
+from __future__ import annotations
+
+import copy
+import importlib
+from importlib import metadata
+from typing import Any, Dict, Mapping, Optional, Type, Union
+
+from ..errors import UserError
+from .base import BaseMatcher, ConfError, to_plain
+
+ENTRY_POINT_GROUP = "fmrt_sfm.matchers"
+
+_BUILTIN: Dict[str, str] = {
+    "fmrt": "fmrt_sfm.matchers.fmrt:FMRTMatcher",
+    "sift": "fmrt_sfm.matchers.sift:SIFTMatcher",
+    "disk+lightglue": "fmrt_sfm.matchers.disk_lightglue:DiskLightGlueMatcher",
+}
+_REGISTERED: Dict[str, Type[BaseMatcher]] = {}
+
+# Quantization defaults (detector-free matchers; ignored by detector-based ones): cells of 4 px,
+# one keypoint per cell, matches farther than 2 px from their cell's keypoint dropped.
+DEFAULT_CELL_SIZE = 4.0
+DEFAULT_MAX_ERROR = 2.0
+
+_CONFS: Dict[str, Dict[str, Any]] = {
+    "fmrt": {
+        "output": "matches-fmrt",
+        "model": {"name": "fmrt", "weights": None},
+        "preprocessing": {"resize_max": 840},
+        "cell_size": DEFAULT_CELL_SIZE,
+        "max_error": DEFAULT_MAX_ERROR,
+    },
+    "fmrt-fast": {
+        "output": "matches-fmrt-r640",
+        "model": {"name": "fmrt", "weights": None},
+        "preprocessing": {"resize_max": 640},
+        "cell_size": DEFAULT_CELL_SIZE,
+        "max_error": DEFAULT_MAX_ERROR,
+    },
+    "sift": {
+        "output": "matches-sift-nn-ratio",
+        "model": {"name": "sift", "backend": "pycolmap", "max_num_features": 8192, "ratio_threshold": 0.8,
+                  "mutual_check": True},
+        "preprocessing": {"resize_max": 1600},
+    },
+    "sift-opencv": {
+        "output": "matches-sift-opencv-nn-ratio",
+        "model": {"name": "sift", "backend": "opencv", "max_num_features": 8192, "ratio_threshold": 0.8,
+                  "mutual_check": True},
+        "preprocessing": {"resize_max": 1600},
+    },
+    "disk+lightglue": {
+        "output": "matches-disk-lightglue",
+        "model": {"name": "disk+lightglue", "max_num_keypoints": 2048, "filter_threshold": 0.1},
+        "preprocessing": {"resize_max": 1024},
+    },
+}
+_TOP_LEVEL_DEFAULTS = {"output": None, "model": {}, "preprocessing": {}, "cell_size": DEFAULT_CELL_SIZE,
+                       "max_error": DEFAULT_MAX_ERROR}
+
+
+def register_matcher(name: str, cls: Type[BaseMatcher]) -> None:
+    """Register a matcher class under ``name`` for this process (plugins use the entry point)."""
+    if not (isinstance(cls, type) and issubclass(cls, BaseMatcher)):
+        raise TypeError(f"{cls!r} is not a BaseMatcher subclass")
+    _REGISTERED[name] = cls
+
+
+def _entry_points() -> Dict[str, metadata.EntryPoint]:
+    return {ep.name: ep for ep in metadata.entry_points(group=ENTRY_POINT_GROUP)}
+
+
+def available_matchers() -> Dict[str, str]:
+    """name → where it comes from ("builtin", "registered", or the plugin's ``module:attr``)."""
+    out = {name: "builtin" for name in _BUILTIN}
+    for name, ep in _entry_points().items():
+        out.setdefault(name, ep.value)
+    for name in _REGISTERED:
+        out[name] = "registered"
+    return out
+
+
+def available_confs() -> Dict[str, str]:
+    """Named confs (built-in presets plus one plain conf per plugin matcher) → matcher name."""
+    out = {k: v["model"]["name"] for k, v in _CONFS.items()}
+    for name in available_matchers():
+        out.setdefault(name, name)
+    return out
+
+
+def get_matcher_class(name: str) -> Type[BaseMatcher]:
+    """The class of matcher ``name`` (built-in, registered, or from the entry-point group)."""
+    if name in _REGISTERED:
+        return _REGISTERED[name]
+    if name in _BUILTIN:
+        mod, attr = _BUILTIN[name].split(":")
+        return getattr(importlib.import_module(mod), attr)
+    eps = _entry_points()
+    if name in eps:
+        try:
+            cls = eps[name].load()
+        except Exception as e:  # noqa: BLE001 - a broken plugin must not look like a missing one
+            raise UserError(f"matcher plugin {name!r} ({eps[name].value}) failed to load: "
+                            f"{type(e).__name__}: {e}; reinstall or fix that package") from e
+        if not (isinstance(cls, type) and issubclass(cls, BaseMatcher)):
+            raise UserError(f"matcher plugin {name!r} ({eps[name].value}) is not a fmrt_sfm BaseMatcher subclass")
+        return cls
+    raise UserError(f"unknown matcher {name!r}; available: {', '.join(sorted(available_matchers()))} "
+                    f"(third-party matchers register through the {ENTRY_POINT_GROUP!r} entry-point group)")
+
+
+def get_conf(name_or_conf: Union[str, Mapping[str, Any]]) -> Dict[str, Any]:
+    """A fresh, complete conf dict from a conf name (see :func:`available_confs`) or a conf dict.
+
+    A conf dict may be partial: missing top-level keys take their defaults, and if its
+    ``model.name`` names a built-in preset, that preset's values fill in what it leaves out.
+    """
+    if isinstance(name_or_conf, str):
+        name = name_or_conf
+        if name in _CONFS:
+            return copy.deepcopy(_CONFS[name])
+        if name in available_matchers():
+            return {"output": f"matches-{name}", "model": {"name": name}, "preprocessing": {},
+                    "cell_size": DEFAULT_CELL_SIZE, "max_error": DEFAULT_MAX_ERROR}
+        raise UserError(f"unknown matcher {name!r}; available: {', '.join(sorted(available_confs()))}")
+    conf = to_plain(name_or_conf)
+    model = conf.get("model") or {}
+    mname = model.get("name")
+    if not mname:
+        raise ConfError("matcher conf: 'model.name' is required (e.g. {'model': {'name': 'fmrt'}})")
+    base = copy.deepcopy(_CONFS.get(mname, {**_TOP_LEVEL_DEFAULTS, "output": f"matches-{mname}",
+                                            "model": {"name": mname}}))
+    for k, v in _TOP_LEVEL_DEFAULTS.items():
+        base.setdefault(k, copy.deepcopy(v))
+    unknown = set(conf) - set(base)
+    if unknown:
+        raise ConfError(f"matcher conf: unknown top-level keys {sorted(unknown)}; known: {sorted(base)}")
+    for k, v in conf.items():
+        base[k] = {**base[k], **v} if isinstance(base[k], dict) and isinstance(v, Mapping) else v
+    return base
+
+
+def load_matcher(conf: Union[str, Mapping[str, Any]], device: Union[str, "object", None] = None) -> BaseMatcher:
+    """Build the matcher a conf (or conf name) describes, in eval mode, on ``device`` (default CPU)."""
+    conf = get_conf(conf)
+    cls = get_matcher_class(conf["model"]["name"])
+    mconf = dict(conf["model"])
+    if conf.get("preprocessing"):
+        mconf["preprocessing"] = conf["preprocessing"]  # merged (and checked) by BaseMatcher
+    matcher = cls(mconf)
+    if device is not None:
+        matcher = matcher.to(device)
+    return matcher.eval()
