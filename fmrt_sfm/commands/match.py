@@ -1,0 +1,97 @@
+"""``fmrt-sfm match``: match image pairs into hloc-layout features.h5 / matches.h5 (fmrt_sfm.match)."""
+from __future__ import annotations
+
+import fnmatch
+from pathlib import Path
+
+from ..errors import UserError
+
+DESCRIPTION = """Match image pairs and write OUT/features.h5 and OUT/matches.h5 in hloc's layout
+(readable by hloc unchanged), plus OUT/pairs.txt. Resumable: re-running the same command skips
+finished pairs (an interrupted run, even killed, resumes to the same files); results of a
+different run in OUT are only replaced with --overwrite.
+
+Pair specs (--pairs):
+  exhaustive                every pair of images
+  sequential:K[:P]          each image with the next K (sorted names); with P, also loop-closure
+                            pairs among every P-th image
+  retrieval:K               each image with its K most similar images (VLAD of RootSIFT,
+                            vocabulary learnt on the images; no download)
+  file:PATH                 an hloc/COLMAP pairs file, "name0 name1" per line
+  covisibility:MODEL[:K]    the K (default 20) most covisible images in a COLMAP model folder
+"""
+
+
+def add_parser(sub):
+    p = sub.add_parser("match", help="match image pairs into hloc-layout features.h5 / matches.h5",
+                       description=DESCRIPTION, formatter_class=_formatter())
+    p.add_argument("--images", required=True, type=Path, help="image root folder (names are relative to it)")
+    p.add_argument("--pairs", required=True, metavar="SPEC",
+                   help="exhaustive | sequential:K[:P] | retrieval:K | file:PATH | covisibility:MODEL[:K]")
+    p.add_argument("--matcher", default="fmrt", metavar="NAME",
+                   help="fmrt (default), fmrt-fast (640 px), sift, sift-opencv, disk+lightglue, or a plugin's "
+                        "name (entry-point group fmrt_sfm.matchers)")
+    p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.add_argument("--weights", type=Path, help="FMRT weight file (default: the shipped fmrt_cpu.pt)")
+    p.add_argument("--resize", type=int, metavar="PX",
+                   help="longer image side for matching (fmrt: 840; 0 keeps the original size)")
+    p.add_argument("--cell-size", type=float, metavar="PX",
+                   help="quantization cell size for detector-free matches (default 4)")
+    p.add_argument("--max-error", type=float, metavar="PX",
+                   help="drop matches farther than this from their cell's keypoint (default 2)")
+    p.add_argument("--unquantized", action="append", default=[], metavar="GLOB",
+                   help="images (glob on names, e.g. 'query/*') whose keypoints are not quantized; repeatable")
+    p.add_argument("--overwrite", action="store_true", help="replace existing results in --out")
+    p.add_argument("--device", default=None, help="torch device (default cpu)")
+    p.add_argument("--cache-mb", type=float, default=None,
+                   help="memory for cached per-image features before spilling to disk (default 2048)")
+    p.add_argument("--keep-raw", action="store_true", help="keep OUT/raw (per-pair raw matches) after success")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def _formatter():
+    import argparse
+
+    return argparse.RawDescriptionHelpFormatter
+
+
+def run(args) -> int:
+    from ..match import DEFAULT_CACHE_MB, run_match_stage
+    from ..matchers.registry import get_conf
+    from ..pairs import list_images
+
+    conf = get_conf(args.matcher)
+    if args.weights is not None:
+        if conf["model"]["name"] != "fmrt":
+            raise UserError(f"--weights applies to the fmrt matcher, not {args.matcher!r}")
+        if not args.weights.is_file():
+            raise UserError(f"{args.weights}: weights file not found (--weights)")
+        conf["model"]["weights"] = str(args.weights)
+    if args.resize is not None:
+        if args.resize < 0:
+            raise UserError(f"--resize {args.resize}: must be ≥ 0")
+        conf["preprocessing"] = {**conf.get("preprocessing", {}), "resize_max": args.resize or None}
+    unquantized = []
+    if args.unquantized:
+        names = list_images(args.images)
+        for pat in args.unquantized:
+            hits = [n for n in names if fnmatch.fnmatchcase(n, pat)]
+            if not hits:
+                raise UserError(f"--unquantized {pat!r}: matches no image under {args.images}")
+            unquantized += hits
+    r = run_match_stage(args.images, args.pairs, conf, args.out, cell_size=args.cell_size, max_error=args.max_error,
+                        unquantized=unquantized, overwrite=args.overwrite, device=args.device,
+                        cache_mb=DEFAULT_CACHE_MB if args.cache_mb is None else args.cache_mb,
+                        keep_raw=args.keep_raw, progress=not args.no_progress)
+    print(f"features: {r.features_path}")
+    print(f"matches:  {r.matches_path}")
+    print(f"pairs:    {r.pairs_path} ({r.num_pairs} pairs, {r.num_images} images)")
+    s = r.stats
+    if s.get("up_to_date"):
+        print("already up to date: nothing matched")
+    elif "extract_s" in s:
+        n_img = s.get("images_computed", s.get("images_extracted", 0))
+        print(f"matched {s['pairs_matched']} pairs ({s['pairs_done_before']} done before): per-image stage "
+              f"{s['extract_s']:.1f} s for {n_img} images, pair stage {s['pair_match_s']:.1f} s")
+    return 0

@@ -1,0 +1,502 @@
+"""The matching stage: images + pairs + matcher → hloc-layout ``features.h5`` and ``matches.h5``.
+
+Python API (used by the reconstruct / localize pipelines)::
+
+    from fmrt_sfm.match import match_images_dir
+    features_h5, matches_h5 = match_images_dir(
+        "images/", "sequential:5", "fmrt", "out/matches-fmrt",   # or a list of (name0, name1)
+        unquantized=["query/q1.jpg"])                            # queries keep exact keypoints
+
+How it runs (hloc's two steps, each resumable):
+
+1. **Raw matches, per pair.** Each pair's result is written to ``OUT/raw/pairs/<hash>.npz``
+   through a temporary file and ``os.replace``, so a pair is either complete or absent; a re-run
+   skips the pairs already there. The per-image stage runs once per image: for FMRT,
+   :meth:`FMRT.extract` (backbone + positional encoding) is cached in memory within
+   ``cache_mb`` and, when evicted, spilled to ``OUT/raw/cache`` (also atomically), so only the
+   transformer and matching blocks run per pair. Detector-based matchers write their per-image
+   features once to ``OUT/raw/features``.
+2. **Files.** The raw results are turned into ``features.h5`` / ``matches.h5`` (detector-free
+   results are quantized, fmrt_sfm.quantize), written to temporary files and moved into place
+   with ``os.replace``; then ``pairs.txt`` and the state file are written and ``raw/`` removed.
+
+``OUT/match_state.json`` records what the outputs depend on (matcher conf, weights hash,
+quantization, unquantized names, the pair list). A re-run with the same inputs resumes (or does
+nothing if finished); different inputs, or hloc files not written by this stage, are refused
+unless ``overwrite=True`` (``--overwrite``), which removes this stage's outputs first.
+
+All user errors (missing/corrupt images, bad pairs, bad output folder) are raised as
+:class:`fmrt_sfm.errors.UserError` before anything is written.
+"""
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+import time
+from collections import OrderedDict
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Collection, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
+
+import cv2
+import h5py
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from . import logger
+from .errors import UserError
+from .image import ImageReadError
+from .io import h5 as h5io
+from .matchers.base import BaseMatcher, canonical_json, to_plain
+from .matchers.registry import get_conf, load_matcher
+from .pairs import Pair, check_pairs, list_images, pairs_from_spec, unique_pairs, write_pairs_file
+from .quantize import aggregate_pairs
+
+STATE_FORMAT = "fmrt-sfm-match/1"
+STATE_FILE = "match_state.json"
+FEATURES_FILE = "features.h5"
+MATCHES_FILE = "matches.h5"
+PAIRS_FILE = "pairs.txt"
+RAW_DIR = "raw"
+LOCK_FILE = ".match.lock"
+DEFAULT_CACHE_MB = 2048
+
+PathLike = Union[str, Path]
+
+
+class OutputExistsError(UserError, FileExistsError):
+    """The output folder holds results this run would replace (pass overwrite / --overwrite)."""
+
+
+@dataclass
+class MatchResult:
+    features_path: Path
+    matches_path: Path
+    pairs_path: Path
+    num_images: int
+    num_pairs: int
+    stats: Dict[str, Any] = field(default_factory=dict)
+
+
+# -- small atomic-file helpers -----------------------------------------------------------------
+def _atomic_tmp(path: Path) -> str:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name + ".", suffix=".tmp")
+    os.close(fd)
+    return tmp
+
+
+def _save_npz_atomic(path: Path, arrays: Mapping[str, Any]) -> None:
+    tmp = _atomic_tmp(path)
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _write_json_atomic(path: Path, obj: Any) -> None:
+    tmp = _atomic_tmp(path)
+    try:
+        with open(tmp, "w") as f:
+            json.dump(obj, f, indent=2, sort_keys=True)
+            f.write("\n")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _hash_name(*names: str) -> str:
+    return hashlib.sha1("\n".join(names).encode()).hexdigest()
+
+
+def _npz(path: Path) -> Dict[str, np.ndarray]:
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+@contextmanager
+def _lock(out: Path):
+    f = open(out / LOCK_FILE, "w")
+    try:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise UserError(f"{out}: another fmrt-sfm match run is writing this folder; wait for it or use "
+                            f"another --out") from None
+        yield
+    finally:
+        f.close()
+
+
+# -- per-image feature cache -------------------------------------------------------------------
+def _nbytes(x: Any) -> int:
+    if isinstance(x, torch.Tensor):
+        return x.element_size() * x.nelement()
+    if isinstance(x, np.ndarray):
+        return x.nbytes
+    if isinstance(x, Mapping):
+        return sum(_nbytes(v) for v in x.values())
+    return 64
+
+
+class FeatureCache:
+    """LRU cache of per-image features within a byte budget.
+
+    Entries evicted from memory are spilled to ``spill_dir`` (torch.save through a temporary file)
+    and read back on the next use, so an image's per-image stage runs once however the pairs are
+    ordered. ``budget_bytes = 0`` with ``spill_dir = None`` disables caching (every use recomputes).
+    """
+
+    def __init__(self, compute: Callable[[str], Dict[str, Any]], budget_bytes: int,
+                 spill_dir: Optional[Path] = None):
+        self.compute = compute
+        self.budget = int(budget_bytes)
+        self.spill_dir = spill_dir
+        self._mem: "OrderedDict[str, Tuple[Dict[str, Any], int]]" = OrderedDict()
+        self._used = 0
+        self.stats = {"computed": 0, "memory_hits": 0, "disk_hits": 0, "spilled": 0}
+
+    def _spill_path(self, name: str) -> Path:
+        return self.spill_dir / f"{_hash_name(name)}.pt"
+
+    def get(self, name: str) -> Dict[str, Any]:
+        if name in self._mem:
+            self._mem.move_to_end(name)
+            self.stats["memory_hits"] += 1
+            return self._mem[name][0]
+        feats = None
+        if self.spill_dir is not None and self._spill_path(name).is_file():
+            try:
+                feats = torch.load(self._spill_path(name), map_location="cpu", weights_only=True)
+                feats = {k: tuple(v) if k == "original_size" else v for k, v in feats.items()}
+                self.stats["disk_hits"] += 1
+            except Exception:  # noqa: BLE001 - a damaged cache entry is just recomputed
+                feats = None
+        if feats is None:
+            feats = self.compute(name)
+            self.stats["computed"] += 1
+        self._put(name, feats)
+        return feats
+
+    def _put(self, name: str, feats: Dict[str, Any]) -> None:
+        size = _nbytes(feats)
+        while self._mem and self._used + size > self.budget:
+            old, (of, osz) = self._mem.popitem(last=False)
+            self._used -= osz
+            self._spill(old, of)
+        if size <= self.budget:
+            self._mem[name] = (feats, size)
+            self._used += size
+        else:
+            self._spill(name, feats)
+
+    def _spill(self, name: str, feats: Dict[str, Any]) -> None:
+        if self.spill_dir is None or self._spill_path(name).is_file():
+            return
+        self.spill_dir.mkdir(parents=True, exist_ok=True)
+        p = self._spill_path(name)
+        tmp = _atomic_tmp(p)
+        try:
+            cpu = {k: (v.cpu() if isinstance(v, torch.Tensor) else (list(v) if isinstance(v, tuple) else v))
+                   for k, v in feats.items()}
+            torch.save(cpu, tmp)
+            os.replace(tmp, p)
+            self.stats["spilled"] += 1
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
+
+# -- input checks --------------------------------------------------------------------------------
+def check_images_readable(image_dir: Path, names: Iterable[str], progress: bool = True) -> None:
+    """Decode every image (at 1/8 size where the codec allows) so a corrupt file is reported
+    before anything is written."""
+    for n in tqdm(list(names), desc="checking images", disable=not progress, leave=False):
+        p = image_dir / n
+        try:
+            data = np.fromfile(str(p), dtype=np.uint8)
+        except OSError as e:
+            raise ImageReadError(f"{p}: cannot read image file ({e.strerror}); check its permissions") from e
+        img = cv2.imdecode(data, cv2.IMREAD_REDUCED_GRAYSCALE_8 | cv2.IMREAD_IGNORE_ORIENTATION) if data.size else None
+        if img is None:
+            raise ImageReadError(f"{p}: cannot decode image (corrupt or unsupported format); remove or replace "
+                                 f"it, or drop it from the pairs")
+
+
+# -- the stage -----------------------------------------------------------------------------------
+def _resolve_pairs(pairs: Union[str, Sequence[Pair]], image_dir: Path, progress: bool) -> Tuple[List[Pair], str]:
+    if isinstance(pairs, str):
+        names = list_images(image_dir) if not pairs.startswith(("file:", "covisibility:")) else None
+        prog = (lambda it, **kw: tqdm(it, **kw)) if progress else None
+        return pairs_from_spec(pairs, image_dir, names, progress=prog), f"--pairs {pairs}"
+    out = []
+    for p in pairs:
+        if len(p) != 2:
+            raise UserError(f"pairs: expected (name0, name1) tuples, got {p!r}")
+        out.append((str(p[0]), str(p[1])))
+    return unique_pairs(out), "pairs"
+
+
+def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf: Union[str, Mapping, None],
+                    out_dir: PathLike, *, matcher: Optional[BaseMatcher] = None,
+                    cell_size: Optional[float] = None, max_error: Optional[float] = None,
+                    unquantized: Collection[str] = (), overwrite: bool = False,
+                    device: Union[str, torch.device, None] = None, cache_mb: float = DEFAULT_CACHE_MB,
+                    keep_raw: bool = False, progress: bool = True) -> MatchResult:
+    """Match image pairs into hloc-layout files. See :func:`match_images_dir` for the arguments;
+    returns a :class:`MatchResult` with paths and timing/caching statistics."""
+    image_dir, out = Path(image_dir), Path(out_dir)
+    if not image_dir.is_dir():
+        raise UserError(f"{image_dir}: image folder not found; pass the folder that holds the images")
+    pairs, source = _resolve_pairs(pairs, image_dir, progress)
+    if not pairs:
+        raise UserError(f"{source}: no pairs to match (need at least two images)")
+    check_pairs(pairs, image_dir, source=source)
+    names = sorted({n for p in pairs for n in p})
+    unquantized = sorted(set(unquantized))
+    stray = [n for n in unquantized if n not in names]
+    if stray:
+        logger.warning("%d unquantized name(s) are in no pair, e.g. %s", len(stray), stray[0])
+
+    # matcher and conf (may raise UserError: missing weights, optional package absent)
+    if matcher is None:
+        conf = get_conf(conf if conf is not None else "fmrt")
+        matcher = load_matcher(conf, device=device)
+    else:
+        conf = get_conf(conf if conf is not None else {"model": {"name": matcher.conf["name"]}})
+        if device is not None:
+            matcher = matcher.to(device)
+    cell_size = float(conf["cell_size"] if cell_size is None else cell_size)
+    max_error = float(conf["max_error"] if max_error is None else max_error)
+    if matcher.detector_free and (cell_size <= 0 or max_error < 0):
+        raise UserError(f"quantization: cell size must be > 0 and max error ≥ 0 (got {cell_size}, {max_error})")
+    fingerprint = {
+        "state_format": STATE_FORMAT, "h5_format": h5io.FORMAT_VERSION,
+        "matcher": matcher.fingerprint(), "detector_free": matcher.detector_free,
+        "quantization": ({"cell_size": cell_size, "max_error": max_error, "unquantized": unquantized}
+                         if matcher.detector_free else None),
+        "pairs_sha256": hashlib.sha256(canonical_json(pairs).encode()).hexdigest(), "num_pairs": len(pairs),
+    }
+    fp_sha = hashlib.sha256(canonical_json(fingerprint).encode()).hexdigest()
+
+    features_path, matches_path, pairs_path = out / FEATURES_FILE, out / MATCHES_FILE, out / PAIRS_FILE
+    state_path, raw = out / STATE_FILE, out / RAW_DIR
+    result = MatchResult(features_path, matches_path, pairs_path, len(names), len(pairs))
+
+    # output folder policy (before anything is written)
+    state = None
+    if state_path.is_file():
+        try:
+            state = json.loads(state_path.read_text())
+        except (OSError, json.JSONDecodeError):
+            state = None
+    ours = state is not None and state.get("format") == STATE_FORMAT
+    exists = [p.name for p in (features_path, matches_path, state_path, raw) if p.exists()]
+    if exists and not overwrite:
+        if not ours:
+            raise OutputExistsError(f"{out}: already holds {', '.join(exists)} not written by a matching run with "
+                                    f"these inputs; pass --overwrite to replace them, or choose another --out")
+        if state.get("fingerprint_sha256") != fp_sha:
+            diff = _fingerprint_diff(state.get("fingerprint", {}), fingerprint)
+            raise OutputExistsError(f"{out}: holds results of a different matching run (differs in {diff}); pass "
+                                    f"--overwrite to replace them, or choose another --out")
+    if matcher.detector_free is False and unquantized:
+        logger.info("detector-based matcher: keypoints are never quantized, 'unquantized' has no effect")
+
+    check_images_readable(image_dir, names, progress)
+    logger.info("matching %d pairs of %d images from %s with %s -> %s", len(pairs), len(names), image_dir,
+                conf.get("output") or conf["model"]["name"], out)
+    logger.debug("matcher conf: %s", canonical_json(matcher.conf))
+
+    out.mkdir(parents=True, exist_ok=True)
+    with _lock(out):
+        if overwrite and exists:
+            logger.info("--overwrite: removing previous results in %s", out)
+            for p in (features_path, matches_path, pairs_path, state_path):
+                if p.exists():
+                    p.unlink()
+            shutil.rmtree(raw, ignore_errors=True)
+            state = None
+        if state is not None and state.get("status") == "done" and features_path.is_file() \
+                and matches_path.is_file() and state.get("fingerprint_sha256") == fp_sha:
+            shutil.rmtree(raw, ignore_errors=True)
+            logger.info("%s: up to date (%d pairs); nothing to do", out, len(pairs))
+            result.stats["up_to_date"] = True
+            return result
+        for stale in out.glob(f".{FEATURES_FILE}.*.tmp"):
+            stale.unlink()
+        for stale in out.glob(f".{MATCHES_FILE}.*.tmp"):
+            stale.unlink()
+        _write_json_atomic(state_path, {"format": STATE_FORMAT, "status": "running", "fingerprint": fingerprint,
+                                        "fingerprint_sha256": fp_sha})
+        (raw / "pairs").mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        stats = _raw_stage(matcher, image_dir, pairs, raw, cache_mb, progress)
+        stats["raw_stage_s"] = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        _final_stage(matcher, pairs, raw, features_path, matches_path, cell_size, max_error, unquantized, progress)
+        stats["file_stage_s"] = time.perf_counter() - t1
+        write_pairs_file(pairs_path, pairs)
+        _write_json_atomic(state_path, {"format": STATE_FORMAT, "status": "done", "fingerprint": fingerprint,
+                                        "fingerprint_sha256": fp_sha})
+        if not keep_raw:
+            shutil.rmtree(raw, ignore_errors=True)
+        else:
+            shutil.rmtree(raw / "cache", ignore_errors=True)
+    result.stats = stats
+    logger.info("wrote %s and %s (%d pairs, %d images; raw stage %.1f s: %s)", features_path, matches_path,
+                len(pairs), len(names), stats["raw_stage_s"],
+                ", ".join(f"{k} {v}" for k, v in stats.items() if isinstance(v, int)))
+    return result
+
+
+def _fingerprint_diff(old: Mapping, new: Mapping) -> str:
+    keys = [k for k in sorted(set(old) | set(new)) if canonical_json(old.get(k)) != canonical_json(new.get(k))]
+    return ", ".join(keys) or "format"
+
+
+def _raw_stage(matcher: BaseMatcher, image_dir: Path, pairs: List[Pair], raw: Path, cache_mb: float,
+               progress: bool) -> Dict[str, Any]:
+    pair_file = [raw / "pairs" / f"{_hash_name(a, b)}.npz" for a, b in pairs]
+    todo = [i for i, p in enumerate(pair_file) if not p.is_file()]
+    stats: Dict[str, Any] = {"pairs_done_before": len(pairs) - len(todo), "pairs_matched": len(todo)}
+    if len(todo) < len(pairs):
+        logger.info("resuming: %d of %d pairs already matched", len(pairs) - len(todo), len(pairs))
+    if not todo:
+        return stats
+    budget = int(cache_mb * 2 ** 20)
+    t_extract = [0.0]
+
+    if matcher.detector_free:
+        def compute(name: str):
+            t = time.perf_counter()
+            f = matcher.extract(matcher.load_image(image_dir / name))
+            t_extract[0] += time.perf_counter() - t
+            return f
+
+        cache = FeatureCache(compute, budget, raw / "cache" if budget > 0 else None)
+    else:
+        feat_dir = raw / "features"
+        feat_dir.mkdir(parents=True, exist_ok=True)
+        needed = sorted({n for i in todo for n in pairs[i]})
+
+        def feat_path(n):
+            return feat_dir / f"{_hash_name(n)}.npz"
+
+        missing = [n for n in needed if not feat_path(n).is_file()]
+        for n in tqdm(missing, desc="extracting features", disable=not progress):
+            t = time.perf_counter()
+            f = matcher.extract(matcher.load_image(image_dir / n))
+            t_extract[0] += time.perf_counter() - t
+            _save_npz_atomic(feat_path(n), {k: np.asarray(v) for k, v in f.items()})
+        cache = FeatureCache(lambda n: _npz(feat_path(n)), budget, None)
+        stats["images_extracted"] = len(missing)
+
+    t_match = 0.0
+    for i in tqdm(todo, desc="matching pairs", disable=not progress):
+        a, b = pairs[i]
+        f0, f1 = cache.get(a), cache.get(b)
+        t = time.perf_counter()
+        r = matcher.match(f0, f1)
+        t_match += time.perf_counter() - t
+        arrays = {"keypoints0": r["keypoints0"], "keypoints1": r["keypoints1"], "scores": r["scores"],
+                  "image_size0": np.asarray(f0.get("image_size", f0.get("original_size")), np.int64),
+                  "image_size1": np.asarray(f1.get("image_size", f1.get("original_size")), np.int64)}
+        if not matcher.detector_free:
+            arrays.update(matches0=r["matches0"], matching_scores0=r["matching_scores0"])
+        _save_npz_atomic(pair_file[i], arrays)
+    if matcher.detector_free:
+        stats.update({f"images_{k}": v for k, v in cache.stats.items()})
+    stats.update(extract_s=round(t_extract[0], 3), pair_match_s=round(t_match, 3))
+    return stats
+
+
+def _final_stage(matcher: BaseMatcher, pairs: List[Pair], raw: Path, features_path: Path, matches_path: Path,
+                 cell_size: float, max_error: float, unquantized: Sequence[str], progress: bool) -> None:
+    prog = (lambda it, **kw: tqdm(it, disable=not progress, leave=False, **kw))
+    pair_file = [raw / "pairs" / f"{_hash_name(a, b)}.npz" for a, b in pairs]
+    sizes: Dict[str, np.ndarray] = {}
+    if matcher.detector_free:
+        def load(i):
+            r = _npz(pair_file[i])
+            sizes[pairs[i][0]], sizes[pairs[i][1]] = r["image_size0"], r["image_size1"]
+            return r
+
+        feats, pair_matches = aggregate_pairs(pairs, load, cell_size, max_error, unquantized, progress=prog)
+        images = {n: {"keypoints": f["keypoints"], "scores": f["scores"], "image_size": sizes[n]}
+                  for n, f in feats.items()}
+    else:
+        names = sorted({n for p in pairs for n in p})
+        images = {}
+        for n in names:
+            f = _npz(raw / "features" / f"{_hash_name(n)}.npz")
+            images[n] = {k: f[k] for k in ("keypoints", "scores", "descriptors", "scales", "orientations",
+                                           "image_size") if k in f}
+        pair_matches = None
+    ftmp, mtmp = _atomic_tmp(features_path), _atomic_tmp(matches_path)
+    try:
+        with h5py.File(ftmp, "w", track_order=True) as f:
+            h5io._stamp(f, "features")
+            for n in prog(sorted(images), desc="writing features.h5"):
+                d = dict(images[n])
+                h5io.write_image_features(f, n, d.pop("keypoints"), d.pop("image_size"), d.pop("scores", None),
+                                          d.pop("descriptors", None), **d)
+        with h5py.File(mtmp, "w", track_order=True) as f:
+            h5io._stamp(f, "matches")
+            for i, (a, b) in enumerate(prog(pairs, desc="writing matches.h5")):
+                if pair_matches is not None:
+                    m0, s0 = pair_matches[i]
+                else:
+                    r = _npz(pair_file[i])
+                    m0, s0 = r["matches0"], r["matching_scores0"]
+                h5io.write_pair_matches(f, a, b, m0, s0)
+        os.replace(ftmp, features_path)
+        os.replace(mtmp, matches_path)
+    finally:
+        for t in (ftmp, mtmp):
+            if os.path.exists(t):
+                os.unlink(t)
+
+
+def match_images_dir(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf: Union[str, Mapping, None],
+                     out_dir: PathLike, *, matcher: Optional[BaseMatcher] = None,
+                     cell_size: Optional[float] = None, max_error: Optional[float] = None,
+                     unquantized: Collection[str] = (), overwrite: bool = False,
+                     device: Union[str, torch.device, None] = None, cache_mb: float = DEFAULT_CACHE_MB,
+                     keep_raw: bool = False, progress: bool = True) -> Tuple[Path, Path]:
+    """Match image pairs and write hloc-layout ``OUT/features.h5`` and ``OUT/matches.h5``.
+
+    Args:
+        image_dir: image root; names are paths relative to it ("/"-separated).
+        pairs: a list of (name0, name1), or a pair spec string (fmrt_sfm.pairs: ``exhaustive``,
+            ``sequential:K[:P]``, ``retrieval:K``, ``file:PATH``, ``covisibility:MODEL[:K]``).
+        conf: matcher conf name (``fmrt``, ``fmrt-fast``, ``sift``, ``sift-opencv``,
+            ``disk+lightglue``, or a plugin's) or conf dict (fmrt_sfm.matchers.registry); None →
+            ``fmrt`` (or the given ``matcher``'s plain conf).
+        out_dir: output folder (created). Also receives ``pairs.txt`` and ``match_state.json``.
+        matcher: an already-built matcher to use instead of building one from ``conf``.
+        cell_size, max_error: quantization of detector-free matches (pixels); None → the conf's.
+        unquantized: image names whose keypoints keep their exact positions (e.g. queries).
+        overwrite: replace existing outputs of this stage in ``out_dir``.
+        device: torch device for the matcher (default CPU).
+        cache_mb: memory budget of the per-image feature cache (beyond it, entries spill to
+            disk); 0 disables caching (each pair recomputes both images — for benchmarking only).
+        keep_raw: keep ``OUT/raw`` (per-pair raw matches) after success.
+        progress: show tqdm progress bars.
+
+    Returns:
+        ``(features_path, matches_path)``.
+    """
+    r = run_match_stage(image_dir, pairs, conf, out_dir, matcher=matcher, cell_size=cell_size, max_error=max_error,
+                        unquantized=unquantized, overwrite=overwrite, device=device, cache_mb=cache_mb,
+                        keep_raw=keep_raw, progress=progress)
+    return r.features_path, r.matches_path
