@@ -15,7 +15,6 @@ computed: an interrupted run resumes from it when re-run with the same arguments
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
 
@@ -37,6 +36,9 @@ def add_parser(sub):
                    help="dataset reader and root, e.g. scannet:ROOT, megadepth:ROOT, hpatches:ROOT, oxford:ROOT, "
                         f"evd:ROOT, or {SYNTH}:SHARED_DATA_ROOT (the fixed-seed warped set built from eval/ "
                         "photos); repeat to evaluate several datasets, each reported separately")
+    p.add_argument("--reader-opt", action="append", default=[], metavar="KEY=VALUE",
+                   help="option for the dataset reader(s), value parsed as JSON when it can be (e.g. "
+                        "pairs=sequential for multiview, resize_max=640); see datasets_spec/<format>.json")
     p.add_argument("--matchers", default=DEFAULT_MATCHERS,
                    help=f"comma-separated matcher confs (default {DEFAULT_MATCHERS}); see fmrt_sfm.matchers")
     p.add_argument("--resize", type=int, default=840,
@@ -72,11 +74,28 @@ def parse_dataset(spec: str) -> Tuple[str, Path]:
     return fmt, root
 
 
-def open_dataset(fmt: str, root: Path, synth_seed: int = 0, synth_sequences: Optional[int] = None):
+def parse_options(items: List[str]) -> Dict[str, Any]:
+    out: Dict[str, Any] = {}
+    for kv in items:
+        if "=" not in kv:
+            raise UserError(f"--reader-opt {kv!r}: expected KEY=VALUE")
+        k, v = kv.split("=", 1)
+        try:
+            out[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k.strip()] = v
+    return out
+
+
+def open_dataset(fmt: str, root: Path, synth_seed: int = 0, synth_sequences: Optional[int] = None,
+                 options: Optional[Dict[str, Any]] = None):
     """A random-access reader (len, [i]) for FORMAT:ROOT."""
     if fmt == SYNTH:
         from ..eval.hpatches_synth import HPatchesSynthDataset
 
+        if options:
+            raise UserError(f"--reader-opt {sorted(options)}: {SYNTH} takes no reader options "
+                            "(use --synth-seed / --synth-sequences)")
         return HPatchesSynthDataset(root, seed=synth_seed, max_sequences=synth_sequences)
     try:
         from ..datasets.registry import READERS, open_dataset as _open
@@ -85,7 +104,7 @@ def open_dataset(fmt: str, root: Path, synth_seed: int = 0, synth_sequences: Opt
     known = list(READERS) + [SYNTH]
     if fmt not in known:
         raise UserError(f"--dataset {fmt}:{root}: unknown format {fmt!r}; known: {', '.join(sorted(known))}")
-    return _open(fmt, root)
+    return _open(fmt, root, **(options or {}))
 
 
 def matcher_conf(name: str, resize: Optional[int], weights: Optional[Path]) -> Dict[str, Any]:
@@ -175,6 +194,7 @@ def run(args) -> int:
     if args.max_pairs is not None and args.max_pairs < 1:
         raise UserError("--max-pairs must be ≥ 1")
     datasets = [parse_dataset(s) for s in args.dataset]
+    reader_opts = parse_options(args.reader_opt)
     confs = {n: matcher_conf(n, args.resize, args.weights) for n in names}
     cuda = str(args.device).startswith("cuda")
     if cuda:
@@ -198,7 +218,7 @@ def run(args) -> int:
                 raise UserError(f"{p}: results exist; pass --overwrite to replace them or choose another --out")
 
     for (fmt, root), tag in zip(datasets, tags):
-        ds = open_dataset(fmt, root, args.synth_seed, args.synth_sequences)
+        ds = open_dataset(fmt, root, args.synth_seed, args.synth_sequences, reader_opts)
         n = len(ds) if args.max_pairs is None else min(len(ds), args.max_pairs)
         if n == 0:
             raise UserError(f"{root}: the {fmt} reader found no pairs")
@@ -206,6 +226,7 @@ def run(args) -> int:
         config = EvalConfig(task=args.task, resize=args.resize or None, warmup=args.warmup,
                             pose_frame=args.pose_frame, cuda=cuda)
         sig = _signature(args.task, fmt, root, pair_names, config, confs)
+        sig["reader_options"] = reader_opts
         rec_path = args.out / f"{tag}.records.jsonl"
         done: Dict[str, List[Dict[str, Any]]] = {}
         old_fps: Dict[str, Any] = {}
@@ -242,7 +263,7 @@ def run(args) -> int:
                            on_record=lambda m, r: _append(rec_path, {"matcher": m, "record": r}),
                            progress=not args.no_progress)
         title = f"{args.task} on {fmt}:{root} ({n} pairs, resize {args.resize or 'native'}, {args.device})"
-        extra = {"dataset_format": fmt, "dataset_root": str(root), "num_pairs": n,
+        extra = {"dataset_format": fmt, "dataset_root": str(root), "num_pairs": n, "reader_options": reader_opts,
                  "confs": confs, "command": "fmrt-sfm evaluate " + " ".join(_argv(args))}
         if fmt == SYNTH:
             from ..eval.hpatches_synth import GENERATOR_VERSION
@@ -260,6 +281,8 @@ def _argv(args) -> List[str]:
     out = [args.task]
     for d in args.dataset:
         out += ["--dataset", d]
+    for o in args.reader_opt:
+        out += ["--reader-opt", o]
     out += ["--matchers", args.matchers, "--resize", str(args.resize)]
     if args.weights:
         out += ["--weights", str(args.weights)]

@@ -200,7 +200,7 @@ def line_plot(curves: Dict[str, Sequence[tuple]], title: str, xlabel: str, ylabe
     _text(img, title, (l, 17), 0.48, thick=1)
     _text(img, xlabel, (l + pw / 2 - 4 * len(xlabel), H - 6), 0.4)
     if ylabel:
-        _text(img, ylabel[:7], (2, t - 3), 0.36, (90, 90, 90))
+        _text(img, ylabel[:7], (2, 12), 0.36, (90, 90, 90))
     for i, (label, pts) in enumerate(curves.items()):
         c = COLORS[i % len(COLORS)]
         p = np.array([[X(x), Y(min(max(y, ylim[0]), ylim[1]))] for x, y in pts], np.float64)
