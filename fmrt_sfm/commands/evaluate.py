@@ -37,8 +37,9 @@ def add_parser(sub):
                         f"evd:ROOT, or {SYNTH}:SHARED_DATA_ROOT (the fixed-seed warped set built from eval/ "
                         "photos); repeat to evaluate several datasets, each reported separately")
     p.add_argument("--reader-opt", action="append", default=[], metavar="KEY=VALUE",
-                   help="option for the dataset reader(s), value parsed as JSON when it can be (e.g. "
-                        "pairs=sequential for multiview, resize_max=640); see datasets_spec/<format>.json")
+                   help="option for the dataset reader(s), value parsed as JSON when it can be; KEY=VALUE applies "
+                        "to every --dataset, FORMAT.KEY=VALUE only to that format (e.g. multiview.pairs=sequential); "
+                        "see datasets_spec/<format>.json")
     p.add_argument("--matchers", default=DEFAULT_MATCHERS,
                    help=f"comma-separated matcher confs (default {DEFAULT_MATCHERS}); see fmrt_sfm.matchers")
     p.add_argument("--resize", type=int, default=840,
@@ -74,16 +75,22 @@ def parse_dataset(spec: str) -> Tuple[str, Path]:
     return fmt, root
 
 
-def parse_options(items: List[str]) -> Dict[str, Any]:
+def parse_options(items: List[str], fmt: str) -> Dict[str, Any]:
+    """Reader options for format ``fmt`` from KEY=VALUE (all formats) / FORMAT.KEY=VALUE items."""
     out: Dict[str, Any] = {}
     for kv in items:
         if "=" not in kv:
-            raise UserError(f"--reader-opt {kv!r}: expected KEY=VALUE")
+            raise UserError(f"--reader-opt {kv!r}: expected KEY=VALUE or FORMAT.KEY=VALUE")
         k, v = kv.split("=", 1)
+        k = k.strip()
+        if "." in k:
+            f, k = k.split(".", 1)
+            if f.lower() != fmt:
+                continue
         try:
-            out[k.strip()] = json.loads(v)
+            out[k] = json.loads(v)
         except json.JSONDecodeError:
-            out[k.strip()] = v
+            out[k] = v
     return out
 
 
@@ -194,7 +201,8 @@ def run(args) -> int:
     if args.max_pairs is not None and args.max_pairs < 1:
         raise UserError("--max-pairs must be ≥ 1")
     datasets = [parse_dataset(s) for s in args.dataset]
-    reader_opts = parse_options(args.reader_opt)
+    for fmt, _ in datasets:
+        parse_options(args.reader_opt, fmt)  # syntax errors before any work
     confs = {n: matcher_conf(n, args.resize, args.weights) for n in names}
     cuda = str(args.device).startswith("cuda")
     if cuda:
@@ -218,6 +226,7 @@ def run(args) -> int:
                 raise UserError(f"{p}: results exist; pass --overwrite to replace them or choose another --out")
 
     for (fmt, root), tag in zip(datasets, tags):
+        reader_opts = parse_options(args.reader_opt, fmt)
         ds = open_dataset(fmt, root, args.synth_seed, args.synth_sequences, reader_opts)
         n = len(ds) if args.max_pairs is None else min(len(ds), args.max_pairs)
         if n == 0:
