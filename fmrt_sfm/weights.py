@@ -59,7 +59,9 @@ def read_weights(path: Union[str, Path]) -> Tuple[FMRTConfig, Dict[str, torch.Te
     if not path.is_file():
         raise WeightsError(f"{path}: weights file not found (pass --weights PATH to an FMRT checkpoint)")
     try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
+        # TorchVersion (a str subclass) is allowed: cards written before it was stored as str hold one
+        with torch.serialization.safe_globals([torch.torch_version.TorchVersion]):
+            blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - report any unpickling failure the same way
         raise WeightsError(f"{path}: not a readable FMRT weights file ({type(e).__name__}: {e})") from e
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:

@@ -266,6 +266,6 @@ def training_card(cfg: TrainConfig, step: int, wall: float, val: Dict[str, float
         "pairs_seen": step * cfg.batch_size * world, "wall_time_s": round(wall, 1),
         "hardware": f"{device.type} ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
         if device.type == "cpu" else torch.cuda.get_device_name(device),
-        "torch": torch.__version__, "validation": val,
+        "torch": str(torch.__version__), "validation": val,
         "recipe": "AdamW wd 0.1, lr 8e-3·bs/64, warm-up 3 epochs from lr/10, ×0.5 every 4 epochs, clip 0.5, β 0.2",
     }
