@@ -231,12 +231,27 @@ def overlap(view0: View, view1: View, step: int = 4) -> Tuple[float, float]:
     return covisible_share(view0, view1, step), covisible_share(view1, view0, step)
 
 
-def covisible(a: View, b: View, step: int = 1) -> Tuple[np.ndarray, np.ndarray]:
-    """For view-``a`` pixels on a ``step`` grid: (visible in b: bool h×w, pixel in b: h×w×2).
+def visibility(view: View, X: np.ndarray, quad_ids: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Which world points X (N×3, lying on quads ``quad_ids``) ``view`` sees, and where (N×2).
 
-    Visible = projects inside b in front of it, and b's nearest pixel shows the same surface
-    (same quad, depth within 5 %) or one at the same depth (within 0.5 %, e.g. across a seam).
+    Visible = projects inside the image in front of the camera, and the nearest pixel shows the
+    same surface (same quad, depth within 5 %) or one at the same depth (within 0.5 %, e.g.
+    across a seam between quads).
     """
+    cam = view.camera
+    p, z = cam.project(np.asarray(X, np.float64))
+    xi, yi = np.round(p[:, 0]), np.round(p[:, 1])
+    inside = (z > 0) & (xi >= 0) & (yi >= 0) & (xi <= cam.width - 1) & (yi <= cam.height - 1)
+    xi, yi = np.where(inside, xi, 0).astype(np.int64), np.where(inside, yi, 0).astype(np.int64)
+    zb, qb = view.depth[yi, xi], view.quad[yi, xi]
+    dz = np.abs(zb - z)
+    vis = inside & (qb >= 0) & (((qb == quad_ids) & (dz <= 0.05 * z)) | (dz <= 0.005 * z))
+    return vis, p
+
+
+def covisible(a: View, b: View, step: int = 1) -> Tuple[np.ndarray, np.ndarray]:
+    """For view-``a`` pixels on a ``step`` grid: (seen by b: bool h×w, pixel in b: h×w×2, NaN
+    where a has no surface). See :func:`visibility`."""
     xyz = a.xyz[::step, ::step]
     shp = xyz.shape[:2]
     xyz = xyz.reshape(-1, 3).astype(np.float64)
@@ -245,15 +260,7 @@ def covisible(a: View, b: View, step: int = 1) -> Tuple[np.ndarray, np.ndarray]:
     uv = np.full((len(qa), 2), np.nan)
     vis = np.zeros(len(qa), bool)
     if ok.any():
-        p, z = b.camera.project(xyz[ok])
-        uv[ok] = p
-        xi, yi = np.round(p[:, 0]), np.round(p[:, 1])
-        inside = (z > 0) & (xi >= 0) & (yi >= 0) & (xi <= b.camera.width - 1) & (yi <= b.camera.height - 1)
-        xi, yi = np.where(inside, xi, 0).astype(np.int64), np.where(inside, yi, 0).astype(np.int64)
-        zb, qb = b.depth[yi, xi], b.quad[yi, xi]
-        dz = np.abs(zb - z)
-        v = inside & (qb >= 0) & (((qb == qa[ok]) & (dz <= 0.05 * z)) | (dz <= 0.005 * z))
-        vis[ok] = v
+        vis[ok], uv[ok] = visibility(b, xyz[ok], qa[ok])
     return vis.reshape(shp), uv.reshape(shp + (2,))
 
 

@@ -221,10 +221,10 @@ class Scene:
         return best, np.where(np.isfinite(best), idx, -1)
 
     def textureless(self, rng: np.random.Generator) -> "Scene":
-        """Same geometry with every surface a flat colour (for deliberately unmatchable views)."""
+        """Same geometry, every surface one flat colour and shade (for deliberately unmatchable views)."""
         c = rng.uniform(0.4, 0.8)
         tex = [flat_texture((c, c * rng.uniform(0.9, 1.05), c * rng.uniform(0.9, 1.05)))]
-        quads = [replace(q, texture=0, repeat=(1.0, 1.0)) for q in self.quads]
+        quads = [replace(q, texture=0, repeat=(1.0, 1.0), shade=1.0) for q in self.quads]
         return replace(self, quads=quads, textures=tex, name=self.name + "_textureless")
 
     # -- viewpoints ------------------------------------------------------------------------
@@ -475,11 +475,12 @@ def street_scene(rng: np.random.Generator, textures: TextureFactory, length: Opt
 
 
 def plane_scene(rng: np.random.Generator, textures: TextureFactory, size: float = 4.0, aspect: float = 4 / 3,
-                name: str = "plane", photo: Optional[bool] = None) -> Scene:
-    """One textured rectangle on z = 0 (seen from z > 0), free space above it."""
+                name: str = "plane", photo: Optional[bool] = None, texture_px: Optional[int] = None) -> Scene:
+    """One textured rectangle on z = 0 (seen from z > 0), free space above it; a photo crop of
+    ``texture_px`` texels on the longer side (most of one photo) unless ``photo`` is False."""
     w, h = size * aspect, size
     tex = textures.draw(rng, ("blobs", "bricks", "tiles", "windows"), photo=photo if photo is not None else True,
-                        aspect=aspect)
+                        aspect=aspect, px=texture_px, min_frac=0.7)
     scene = Scene([], [], "plane", free_lo=np.array([-5 * w, -5 * h, 0.05]), free_hi=np.array([5 * w, 5 * h, 10 * size]),
                   name=name)
     ti = scene.add_texture(tex)

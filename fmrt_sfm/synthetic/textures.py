@@ -137,11 +137,12 @@ class PhotoPool:
         if crop.shape[0] < 4 or crop.shape[1] < 4:
             crop = img
         interp = cv2.INTER_AREA if crop.shape[1] > tw else cv2.INTER_LINEAR
-        out = cv2.resize(crop, (tw, th), interpolation=interp).astype(np.float32) / 255.0
-        lo, hi = np.percentile(out, [1, 99])
-        if hi - lo > 0.05:  # stretch dim or flat crops to a usable contrast
-            out = (out - lo) / (hi - lo) * 0.9 + 0.05
-        return Texture(np.clip(out, 0, 1), tileable=False, name=f"photo:{self.paths[i].name}")
+        out = cv2.resize(crop, (tw, th), interpolation=interp)
+        lo, hi = np.percentile(out[::4, ::4], [1, 99])
+        if hi - lo > 12:  # stretch dim or flat crops to a usable contrast (5 %…95 %)
+            lut = np.clip((np.arange(256) - lo) / (hi - lo) * 0.9 + 0.05, 0, 1) * 255 + 0.5
+            out = cv2.LUT(out, lut.astype(np.uint8))
+        return Texture(out, tileable=False, name=f"photo:{self.paths[i].name}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -336,17 +337,20 @@ class TextureFactory:
         self.size = size
 
     def draw(self, rng, kinds: Sequence[str] = ("noise", "bricks", "tiles", "wood", "blobs"),
-             photo: Optional[bool] = None, aspect: float = 1.0) -> Texture:
-        """``aspect`` = width/height of the surface (photo crops follow it, up to 4:1)."""
+             photo: Optional[bool] = None, aspect: float = 1.0, px: Optional[int] = None,
+             min_frac: float = 0.3) -> Texture:
+        """``aspect`` = width/height of the surface (photo crops follow it, up to 4:1); ``px`` =
+        longer side of a photo crop in texels (default 2·size); ``min_frac`` = smallest crop
+        as a share of the photo."""
         use_photo = (rng.random() < self.photo_share) if photo is None else (photo and self.photos is not None)
         if use_photo:
             a = float(np.clip(aspect, 0.25, 4.0))
-            s = self.size * 2
+            s = _mult(px) if px else self.size * 2
             if a >= 1:
                 size = (s, _mult(s / a))
             else:
                 size = (_mult(s * a), s)
-            return self.photos.crop(rng, size)
+            return self.photos.crop(rng, size, min_frac=min_frac)
         return procedural(str(rng.choice(list(kinds))), rng, (self.size, self.size))
 
 
