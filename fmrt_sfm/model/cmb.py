@@ -109,8 +109,11 @@ def chunked_coarse_matches(fa: torch.Tensor, fb: torch.Tensor, mask_a: torch.Ten
     for a0 in range(0, l, chunk):
         sim = score_matrix(fa[:, a0:a0 + chunk], fb, temperature)
         valid = mask_a[:, a0:a0 + chunk, None] & mask_b[:, None, :]
-        g = torch.exp(2 * sim - row_lse[:, a0:a0 + chunk, None] - col_lse[:, None, :])
-        g = g * (valid & sel_a[:, a0:a0 + chunk, None] & sel_b[:, None, :])
+        # A padded row/column has lse ≈ NEG, so its exponent is ≈ +1e4: exp() overflows to inf and
+        # inf·0 would be NaN, which wins every max(). Mask in the log domain instead.
+        keep = valid & sel_a[:, a0:a0 + chunk, None] & sel_b[:, None, :]
+        log_g = 2 * sim - row_lse[:, a0:a0 + chunk, None] - col_lse[:, None, :]
+        g = torch.exp(log_g.masked_fill_(~keep, float("-inf")))
         rm, ra = g.max(2)
         row_max[:, a0:a0 + chunk] = rm
         row_arg[:, a0:a0 + chunk] = ra
