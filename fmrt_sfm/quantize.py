@@ -6,13 +6,17 @@ For every image, all its match points from all its pairs (either side) are poole
 
 1. each point falls into a square cell of ``cell_size`` pixels (``floor(p / cell_size)``);
 2. inside a cell the points are binned by exact position and their match scores accumulated;
-   the position with the highest accumulated score becomes the cell's one keypoint (ties: the
+   the position with the highest accumulated score is the cell's candidate keypoint (ties: the
    smallest (y, x)). FMRT's unrefined side lies on a grid that repeats exactly across pairs, so
    those positions accumulate and usually win;
-3. every match point is replaced by its cell's keypoint; points farther than ``max_error`` pixels
-   from it are dropped (their match is removed);
-4. keypoint ids are the cells in row-major (y, x) order, so they depend only on the set of points,
-   not on the order of the pairs.
+3. a candidate within ``max_error`` of a stronger candidate in a neighbouring cell is merged into
+   it (hloc's scheme stops here, so two observations of one point 0.3 px apart but on either side
+   of a cell border become two keypoints and the track breaks; this step keeps them together);
+   at most one keypoint per cell remains;
+4. every match point is replaced by the nearest keypoint within ``max_error`` pixels; a point with
+   none is dropped (its match is removed);
+5. keypoint ids follow the cells in row-major (y, x) order, so they depend only on the set of
+   points, not on the order of the pairs.
 
 Images listed as *unquantized* (e.g. queries being localized) keep their exact positions: only
 identical positions are merged.
@@ -35,6 +39,14 @@ def _float_key(p: np.ndarray) -> np.ndarray:
     return (bits[:, 1] << 32) | bits[:, 0]
 
 
+_OFF = 1 << 20  # cell coordinates are offset into [0, 2^21) to pack (x, y) into one int64
+_SPAN = 1 << 21
+
+
+def _cell_key(cells: np.ndarray) -> np.ndarray:
+    return (cells[:, 1] + _OFF) * _SPAN + (cells[:, 0] + _OFF)
+
+
 def quantize_image(kpts: np.ndarray, scores: np.ndarray, cell_size: float, max_error: float,
                    quantize: bool = True) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Keypoints of one image from all its match points.
@@ -44,7 +56,7 @@ def quantize_image(kpts: np.ndarray, scores: np.ndarray, cell_size: float, max_e
     Returns:
         ``keypoints`` (N×2 float32, row-major cell order), ``keypoint_scores`` (N, accumulated
         score of each keypoint's position) and ``ids`` (K int64: keypoint of each input point,
-        −1 where it lies farther than ``max_error`` from its cell's keypoint).
+        −1 where no keypoint lies within ``max_error``).
     """
     kpts = np.asarray(kpts, np.float32).reshape(-1, 2)
     scores = np.asarray(scores, np.float64).reshape(-1)
@@ -61,21 +73,54 @@ def quantize_image(kpts: np.ndarray, scores: np.ndarray, cell_size: float, max_e
         rank[order] = np.arange(len(pos))
         return pos[order], acc[order].astype(np.float32), rank[inv]
     cells = np.floor(pos.astype(np.float64) / cell_size).astype(np.int64)
-    # sort positions by cell (row-major), then by accumulated score desc, then (y, x)
+    # 1. one candidate per cell: the position with the highest accumulated score (ties: smallest y, x)
     order = np.lexsort((pos[:, 0], pos[:, 1], -acc, cells[:, 0], cells[:, 1]))
     c_sorted = cells[order]
     new_cell = np.ones(len(order), bool)
     new_cell[1:] = np.any(c_sorted[1:] != c_sorted[:-1], axis=1)
-    cell_of_sorted = np.cumsum(new_cell) - 1  # cell id of each sorted position
-    rep_pos_idx = order[new_cell]  # first in each cell = best accumulated score
-    keypoints = pos[rep_pos_idx]
-    kp_scores = acc[rep_pos_idx].astype(np.float32)
-    cell_of_pos = np.empty(len(pos), np.int64)
-    cell_of_pos[order] = cell_of_sorted
-    ids = cell_of_pos[inv]
-    err = np.linalg.norm(kpts.astype(np.float64) - keypoints[ids].astype(np.float64), axis=1)
-    ids = np.where(err <= max_error, ids, -1)
-    return keypoints.astype(np.float32), kp_scores, ids
+    rep = order[new_cell]  # row-major cell order → ascending cell keys
+    rep_pos = pos[rep].astype(np.float64)
+    rep_acc = acc[rep]
+    rep_cell = cells[rep]
+    rep_key = _cell_key(rep_cell)
+    ring = int(np.ceil(max_error / cell_size)) if max_error > 0 else 0
+    offsets = [(dx, dy) for dy in range(-ring, ring + 1) for dx in range(-ring, ring + 1)]
+
+    def neighbour(cells_q: np.ndarray, dx: int, dy: int) -> np.ndarray:
+        """Index of the candidate in cell (c + (dx, dy)), or -1."""
+        q = _cell_key(cells_q + np.array([dx, dy]))
+        idx = np.searchsorted(rep_key, q).clip(max=len(rep_key) - 1)
+        return np.where(rep_key[idx] == q, idx, -1)
+
+    # 2. candidates closer than max_error to a stronger candidate of a neighbouring cell are merged
+    #    into it (a point near a cell border must not split one track into two keypoints)
+    alive = np.ones(len(rep), bool)
+    n_rep = np.arange(len(rep))
+    for dx, dy in offsets:
+        if dx == 0 and dy == 0:
+            continue
+        j = neighbour(rep_cell, dx, dy)
+        ok = j >= 0
+        jj = np.where(ok, j, 0)
+        d = np.linalg.norm(rep_pos - rep_pos[jj], axis=1)
+        stronger = (rep_acc[jj] > rep_acc) | ((rep_acc[jj] == rep_acc) & (jj < n_rep))
+        alive &= ~(ok & (d <= max_error) & stronger)
+    # 3. every point goes to the nearest surviving candidate within max_error
+    new_id = np.cumsum(alive) - 1
+    pt_cell = np.floor(kpts.astype(np.float64) / cell_size).astype(np.int64)
+    best_d = np.full(len(kpts), np.inf)
+    best = np.full(len(kpts), -1, np.int64)
+    for dx, dy in offsets:
+        j = neighbour(pt_cell, dx, dy)
+        ok = j >= 0
+        jj = np.where(ok, j, 0)
+        ok &= alive[jj]
+        d = np.linalg.norm(kpts.astype(np.float64) - rep_pos[jj], axis=1)
+        better = ok & (d < best_d)
+        best_d = np.where(better, d, best_d)
+        best = np.where(better, new_id[jj], best)
+    ids = np.where(best_d <= max_error, best, -1)
+    return rep_pos[alive].astype(np.float32), rep_acc[alive].astype(np.float32), ids
 
 
 def one_to_one(ids0: np.ndarray, ids1: np.ndarray, scores: np.ndarray) -> np.ndarray:

@@ -1,0 +1,119 @@
+"""Dense → sparse aggregation: consistent keypoint ids across pairs (tracks), order independence,
+unquantized images, max_error, one-to-one matches."""
+from __future__ import annotations
+
+import numpy as np
+
+from fmrt_sfm.quantize import aggregate_pairs, one_to_one, quantize_image
+
+
+def _scene(seed=0, n=400, noise=0.3):
+    """n points seen in images A, B, C (B, C = affine maps of A); each pair observes them with its
+    own sub-pixel noise, as a detector-free matcher refining different windows would."""
+    rng = np.random.default_rng(seed)
+    pa = rng.random((n, 2)) * [600, 400] + 20
+    maps = {"A": lambda p: p, "B": lambda p: p @ [[0.9, 0.1], [-0.1, 0.95]] + [30, 10],
+            "C": lambda p: p @ [[1.05, -0.05], [0.05, 1.0]] - [10, 5]}
+    gt = {k: f(pa) for k, f in maps.items()}
+    pairs = [("A", "B"), ("B", "C"), ("A", "C")]
+    raw = []
+    for a, b in pairs:
+        raw.append({"keypoints0": (gt[a] + rng.normal(0, noise, gt[a].shape)).astype(np.float32),
+                    "keypoints1": (gt[b] + rng.normal(0, noise, gt[b].shape)).astype(np.float32),
+                    "scores": rng.uniform(0.3, 1, n).astype(np.float32)})
+    return pairs, raw
+
+
+def _tracks(pairs, matches):
+    """Union-find over (image, keypoint id) nodes."""
+    parent = {}
+
+    def find(x):
+        parent.setdefault(x, x)
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for (a, b), (m0, _) in zip(pairs, matches):
+        for i in np.nonzero(m0 >= 0)[0]:
+            parent[find((a, int(i)))] = find((b, int(m0[i])))
+    groups = {}
+    for node in list(parent):
+        groups.setdefault(find(node), []).append(node)
+    return list(groups.values())
+
+
+def test_tracks_form_across_pairs():
+    pairs, raw = _scene()
+    feats, matches = aggregate_pairs(pairs, lambda i: raw[i], cell_size=4, max_error=2)
+    # the same physical point gets the same keypoint id of B in pair (A, B) and in pair (B, C)
+    ka = feats["A"]["keypoints"]
+    full = [t for t in _tracks(pairs, matches) if sorted({img for img, _ in t}) == ["A", "B", "C"] and len(t) == 3]
+    # (hloc's cell-only scheme gets ~65 % here: noisy twins straddling a cell border split)
+    assert len(full) > 0.9 * 400, len(full)
+    # and tracks are geometrically right: the A keypoint maps to the B and C keypoints of its track
+    mb = lambda p: p @ [[0.9, 0.1], [-0.1, 0.95]] + [30, 10]  # noqa: E731
+    errs = []
+    for t in full:
+        d = dict(t)
+        errs.append(np.linalg.norm(mb(ka[d["A"]].astype(np.float64)) - feats["B"]["keypoints"][d["B"]]))
+    assert np.median(errs) < 2.0 and np.max(errs) < 6.0
+
+
+def test_result_does_not_depend_on_pair_order():
+    pairs, raw = _scene(seed=3)
+    f1, m1 = aggregate_pairs(pairs, lambda i: raw[i], 4, 2)
+    perm = [2, 0, 1]
+    f2, m2 = aggregate_pairs([pairs[i] for i in perm], lambda i: raw[perm[i]], 4, 2)
+    for n in f1:
+        np.testing.assert_array_equal(f1[n]["keypoints"], f2[n]["keypoints"])
+    for j, i in enumerate(perm):
+        np.testing.assert_array_equal(m1[i][0], m2[j][0])
+
+
+def test_one_keypoint_per_cell_and_max_error():
+    kp = np.array([[0.2, 0.2], [1.0, 1.0], [3.9, 3.9], [5.0, 0.5], [5.0, 0.5]], np.float32)
+    sc = np.array([0.5, 0.9, 0.4, 0.1, 0.3])
+    keypoints, scores, ids = quantize_image(kp, sc, cell_size=4, max_error=2)
+    # cell (0,0) holds three points; (1,1) has the highest score; (3.9,3.9) is > 2 px away → dropped
+    np.testing.assert_array_equal(keypoints, [[1.0, 1.0], [5.0, 0.5]])
+    np.testing.assert_allclose(scores, [0.9, 0.4])  # the two identical points accumulate
+    np.testing.assert_array_equal(ids, [0, 0, -1, 1, 1])
+
+
+def test_unquantized_images_keep_exact_positions():
+    pairs, raw = _scene(seed=5)
+    feats, matches = aggregate_pairs(pairs, lambda i: raw[i], 8, 4, unquantized={"B"})
+    pts_b = np.concatenate([raw[0]["keypoints1"], raw[1]["keypoints0"]])
+    assert len(feats["B"]["keypoints"]) == len(np.unique(pts_b, axis=0))
+    kb = {tuple(p) for p in feats["B"]["keypoints"]}
+    assert all(tuple(p) in kb for p in pts_b)
+    # each match of pair (A, B) points at B's exact raw position
+    m0 = matches[0][0]
+    ka = feats["A"]["keypoints"]
+    for i in np.nonzero(m0 >= 0)[0][:50]:
+        j = np.argmin(np.linalg.norm(raw[0]["keypoints0"] - ka[i], axis=1))
+        assert np.allclose(feats["B"]["keypoints"][m0[i]], raw[0]["keypoints1"][j])
+    assert len(feats["A"]["keypoints"]) < len(np.unique(np.concatenate([raw[0]["keypoints0"], raw[2]["keypoints0"]]),
+                                                       axis=0))
+
+
+def test_one_to_one_keeps_the_most_confident():
+    ids0 = np.array([0, 0, 1, 2, -1, 3])
+    ids1 = np.array([5, 6, 5, 7, 8, 7])
+    sc = np.array([0.5, 0.9, 0.8, 0.3, 1.0, 0.4])
+    keep = one_to_one(ids0, ids1, sc)
+    # id0 0 → keeps 0.9 (→6); id1 5 ← 0.8 from id0 1; id1 7 ← 0.4 from id0 3; the invalid one dropped
+    np.testing.assert_array_equal(keep, [1, 2, 5])
+
+
+def test_matches0_index_the_written_keypoints():
+    pairs, raw = _scene(seed=7, n=50)
+    feats, matches = aggregate_pairs(pairs, lambda i: raw[i], 4, 2)
+    for (a, b), (m0, s0) in zip(pairs, matches):
+        assert m0.dtype == np.int32 and len(m0) == len(feats[a]["keypoints"])
+        valid = m0 >= 0
+        assert m0[valid].max() < len(feats[b]["keypoints"])
+        assert len(np.unique(m0[valid])) == valid.sum()  # one-to-one
+        assert np.all(s0[valid] > 0) and np.all(s0[~valid] == 0)
