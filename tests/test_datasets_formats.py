@@ -258,6 +258,13 @@ def test_megadepth_training_source_feeds_supervision(tmp_path):
     assert int(spv["spv_num_gt"].min()) > 20  # geometric GT exists: depth, K and T_0to1 agree
     with pytest.raises(DatasetError, match="unknown keys"):
         SOURCES["megadepth"]({"root": str(tmp_path), "bogus": 1}, cfg, 0)
+    from fmrt_sfm.training.sources import build_sources  # the training loop's entry point finds it by name
+
+    mixed = build_sources(TrainConfig(size=[96, 64], batch_size=2, epoch_steps=2,
+                                      sources={"megadepth": {"root": str(tmp_path), "weight": 1.0}}))
+    direct = SOURCES["megadepth"]({"root": str(tmp_path)}, cfg, 0)
+    assert mixed[0]["source"] == "megadepth" and len(mixed) == 4
+    assert torch.equal(mixed[1]["image0"], direct[1]["image0"]) and torch.equal(mixed[1]["depth1"], direct[1]["depth1"])
 
 
 # ---------------------------------------------------------------------------------------- ScanNet

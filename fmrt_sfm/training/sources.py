@@ -64,6 +64,8 @@ class MixedPairs(torch.utils.data.Dataset):
 
 
 def build_sources(cfg, rank: int = 0, world: int = 1) -> MixedPairs:
+    from ..datasets import megadepth  # noqa: F401  (registers the "megadepth" source)
+
     seed = cfg.seed * 1000 + rank  # every rank sees different pairs
     dsets, weights = [], []
     for name, spec in cfg.sources.items():
