@@ -156,8 +156,18 @@ def load_xfeat_trunk(trunk: XFeatTrunk, path: Optional[Path] = None) -> Path:
     return path
 
 
+def _sep_block(c: int) -> nn.Sequential:
+    """Depth-wise-separable 3×3 refinement: DW3×3 → BN → LeakyReLU → 1×1."""
+    return nn.Sequential(nn.Conv2d(c, c, 3, padding=1, groups=c, bias=False), nn.BatchNorm2d(c), nn.LeakyReLU(),
+                         conv1x1(c, c))
+
+
 class XFeatFPN(nn.Module):
-    """Pretrained XFeat trunk + trainable neck → (C̄ @1/8, C̃ @1/2)."""
+    """Pretrained XFeat trunk + trainable neck → (C̄ @1/8, C̃ @1/2).
+
+    The neck is depth-wise separable at 1/4 and 1/2: full 3×3 convolutions at 1/2 resolution (as
+    in ResNetFPN) made the neck ~30× the cost of the frozen trunk in a CPU training step.
+    """
 
     def __init__(self, d_coarse: int, d_fine: int, freeze: bool = True):
         super().__init__()
@@ -165,16 +175,13 @@ class XFeatFPN(nn.Module):
         self.freeze = freeze
         self.coarse_proj = nn.Sequential(nn.Conv2d(64, d_coarse, 1), nn.ReLU(inplace=True),
                                          nn.Conv2d(d_coarse, d_coarse, 1))
-        half = d_fine // 2
-        self.stem = nn.Sequential(conv3x3(1, half, 2), nn.BatchNorm2d(half), nn.ReLU(inplace=True),
-                                  conv3x3(half, half), nn.BatchNorm2d(half), nn.ReLU(inplace=True))
+        stem = 16
+        self.stem = nn.Sequential(conv3x3(1, stem, 2), nn.BatchNorm2d(stem), nn.ReLU(inplace=True))
         self.lat4 = conv1x1(24, d_fine)
         self.top8 = conv1x1(d_coarse, d_fine)
-        self.out4 = nn.Sequential(conv3x3(d_fine, d_fine), nn.BatchNorm2d(d_fine), nn.LeakyReLU(),
-                                  conv3x3(d_fine, d_fine))
-        self.lat2 = conv1x1(8 + half, d_fine)
-        self.out2 = nn.Sequential(conv3x3(d_fine, d_fine), nn.BatchNorm2d(d_fine), nn.LeakyReLU(),
-                                  conv3x3(d_fine, d_fine))
+        self.out4 = _sep_block(d_fine)
+        self.lat2 = conv1x1(8 + stem, d_fine)
+        self.out2 = _sep_block(d_fine)
         if freeze:
             for p in self.trunk.parameters():
                 p.requires_grad_(False)
