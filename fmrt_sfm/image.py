@@ -24,14 +24,16 @@ def read_image(path: Union[str, Path], grayscale: bool = False) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise ImageReadError(f"{path}: image file not found")
-    flag = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR
     data = np.fromfile(str(path), dtype=np.uint8)
-    img = cv2.imdecode(data, flag | cv2.IMREAD_IGNORE_ORIENTATION) if data.size else None
+    # Always decode colour: the decoders' own grayscale paths (libjpeg's Y channel, libpng's
+    # rgb_to_gray) differ from cvtColor by up to 10 levels, and a file must give the same pixels
+    # as the RGB array a user reads from it (or gets from read_image).
+    img = cv2.imdecode(data, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION) if data.size else None
     if img is None:
         raise ImageReadError(f"{path}: cannot decode image (corrupt or unsupported format); remove or replace it")
-    if not grayscale:
-        img = img[:, :, ::-1].copy()
-    return img
+    if grayscale:
+        return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    return img[:, :, ::-1].copy()
 
 
 def to_gray_float(image: ImageLike) -> torch.Tensor:
@@ -41,6 +43,8 @@ def to_gray_float(image: ImageLike) -> torch.Tensor:
         return torch.from_numpy(read_image(image, grayscale=True)).float()[None, None] / 255.0
     if isinstance(image, np.ndarray):
         arr = image
+        if arr.dtype.kind == "f" and arr.dtype != np.float32:
+            arr = arr.astype(np.float32)  # cvtColor takes 8U, 16U and 32F only (x / 255.0 is float64)
         if arr.ndim == 3 and arr.shape[2] == 4:
             arr = arr[:, :, :3]
         if arr.ndim == 3 and arr.shape[2] == 3:
@@ -50,7 +54,12 @@ def to_gray_float(image: ImageLike) -> torch.Tensor:
         if arr.ndim != 2:
             raise ValueError(f"unsupported image array shape {image.shape}")
         t = torch.from_numpy(np.ascontiguousarray(arr))
-        t = t.float() / 255.0 if arr.dtype == np.uint8 else t.float()
+        if arr.dtype == np.uint8:
+            t = t.float() / 255.0
+        elif arr.dtype == np.uint16:  # 16-bit photos: full range is 65535, not 1
+            t = t.float() / 65535.0
+        else:
+            t = t.float()
         return t[None, None]
     if isinstance(image, torch.Tensor):
         t = image.detach()
