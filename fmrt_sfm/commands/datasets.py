@@ -97,7 +97,13 @@ def _run_spec(args) -> int:
     return 0
 
 
-SUBCOMMANDS = {"check": _add_check, "formats": _add_formats, "spec": _add_spec}
+def _add_generate(dsub) -> None:
+    from ..synthetic.cli import add_generate_parser  # rendered datasets (fmrt_sfm.synthetic)
+
+    add_generate_parser(dsub)
+
+
+SUBCOMMANDS = {"check": _add_check, "formats": _add_formats, "spec": _add_spec, "generate": _add_generate}
 
 
 def add_parser(sub) -> None:

@@ -292,11 +292,15 @@ def _rot_z(a: float) -> np.ndarray:
 
 def generate_inloc(out, seed: int = 0, scans: int = 2, yaw_step: int = 60, pitches: Sequence[int] = (0, 30),
                    cutout_size=(640, 480), query_size=(640, 480), queries: int = 4, unmatchable: int = 1,
-                   photos=None, xyz_dtype: str = "single", topk: int = 20, overwrite: bool = False) -> Dict[str, Any]:
-    """InLoc-style dataset with two floors (DUC1, DUC2). Ground truth in ``ground_truth/``:
-    ``query_poses.txt`` (hloc poses format, cam_from_world in the query's floor frame) and
-    ``queries.txt`` (``name floor kind``, kind = normal | unmatchable). Retrieval pairs by GT
-    co-visibility: ``pairs-query-covis<topk>.txt``."""
+                   photos=None, xyz_dtype: str = "double", topk: int = 20, overwrite: bool = False) -> Dict[str, Any]:
+    """InLoc-style dataset with two floors (DUC1, DUC2).
+
+    Ground truth: ``query/gt_poses.txt`` (``name qw qx qy qz tx ty tz floor``: hloc poses format,
+    cam_from_world in the query's floor frame, plus the floor for DUC1/DUC2 reporting) and
+    ``query/unmatchable.txt`` (names of the deliberately unmatchable queries: textureless
+    surfaces, a localizer should fail on them). Retrieval pairs by GT co-visibility (an oracle
+    stand-in for NetVLAD): ``pairs-query-covis<topk>.txt``. XYZcut is written as MATLAB
+    ``double`` (as in InLoc) or ``single`` (half the size)."""
     CW, CH = _check_size(cutout_size)
     QW, QH = _check_size(query_size)
     scans = _positive("--scans", scans)
@@ -369,17 +373,17 @@ def generate_inloc(out, seed: int = 0, scans: int = 2, yaw_step: int = 60, pitch
                 rgb = v.rgb if kind == "normal" else render(flat, cam).rgb
                 rgb = photometric_rgb(rgb, rng, 0.8)
                 write_image(tmp / "query" / "iphone7" / name, rgb, quality=92)
-                poses.append((name, cam.R, cam.t))
-                qrows.append(f"{name} {floor} {kind}")
+                poses.append((name, cam.R, cam.t, floor))
+                if kind == "unmatchable":
+                    qrows.append(name)
                 shares = [(covisible_share(v, cv, 8), rel) for rel, cv in cut_views]
                 ranked = [rel for s, rel in sorted(shares, key=lambda x: -x[0]) if s > 0][:topk]
                 pairs_lines += [f"query/iphone7/{name} {rel}" for rel in ranked]
                 info["queries"].append({"name": name, "floor": floor, "kind": kind, "retrieved": len(ranked)})
             info["floors"][floor] = floor_info
             logger.info("inloc %s: %d scans, %d cutouts", floor, len(scan_ids), floor_info["cutouts"])
-        gt = tmp / "ground_truth"
-        write_poses(gt / "query_poses.txt", poses)
-        (gt / "queries.txt").write_text("# name floor kind(normal|unmatchable)\n" + "\n".join(qrows) + "\n")
+        write_poses(tmp / "query" / "gt_poses.txt", poses)
+        (tmp / "query" / "unmatchable.txt").write_text("".join(f"{n}\n" for n in qrows))
         (tmp / f"pairs-query-covis{topk}.txt").write_text("\n".join(pairs_lines) + "\n")
         _summary(tmp, info)
     return info
