@@ -96,6 +96,11 @@ def test_restricted_unpickler_admits_numpy_and_refuses_code(tmp_path):
         d = load_npz_or_pickle(p)
         assert list(d["image_paths"]) == ["a.jpg", None] and d["n"] == np.float32(2.5)
         assert d["pair_infos"][0][0] == (0, 1) and d["pair_infos"][0][2].shape == (3, 2)
+    # numpy 1.x pickles spell the helpers numpy.core.multiarray.* (LoFTR's released files)
+    legacy = pickle.dumps({"poses": np.arange(3.0)}, protocol=2).replace(b"numpy._core.", b"numpy.core.")
+    assert b"numpy.core.multiarray" in legacy
+    (tmp_path / "legacy.npz").write_bytes(legacy)
+    assert np.array_equal(load_npz_or_pickle(tmp_path / "legacy.npz")["poses"], np.arange(3.0))
     evil = tmp_path / "evil.npz"
     evil.write_bytes(pickle.dumps({"image_paths": _Evil()}))
     with pytest.raises(DatasetError, match=r"evil\.npz.*refusing to unpickle (posix|os|nt)\.system"):
@@ -164,6 +169,13 @@ def _plane_scene(rng, h=96, w=128, depth_m=4.0):
     return K, [T0, T1], imgs, depths
 
 
+def _objects(items):
+    arr = np.empty(len(items), dtype=object)
+    for i, v in enumerate(items):
+        arr[i] = v
+    return arr
+
+
 def _write_megadepth(root: Path, rng, variant="pickle", n=3):
     K, (T0, T1), imgs, depths = _plane_scene(rng)
     T2 = _pose(_rot("x", -3.0), [0.2, 0.0, 0.0])
@@ -180,7 +192,7 @@ def _write_megadepth(root: Path, rng, variant="pickle", n=3):
         depth_paths.append(dp)
     info = {"image_paths": np.array(img_paths + [None], dtype=object),
             "depth_paths": np.array(depth_paths + [None], dtype=object),
-            "intrinsics": np.stack([K] * (n + 1)), "poses": np.stack(poses + [np.eye(4)]),
+            "intrinsics": _objects([K] * n + [None]), "poses": _objects(poses + [None]),  # LoFTR: None if unused
             "pair_infos": np.array([((0, 1), 0.6, np.zeros((4, 2))), ((0, 2), 0.05, np.zeros((1, 2))),
                                     ((1, 2), 0.3, np.zeros((2, 2)))], dtype=object)}
     out = root / "scene_info" / "0001.npz"

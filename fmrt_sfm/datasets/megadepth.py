@@ -129,11 +129,19 @@ class SceneInfo:
             if not (0 <= i < n and 0 <= j < n):
                 raise DatasetError(f"{self.path}: pair ({i}, {j}) indexes beyond the {n} images")
 
+    def _matrix(self, values, i: int, key: str, shape) -> np.ndarray:
+        v = values[i]
+        try:
+            return np.asarray(v, np.float64).reshape(shape)
+        except (TypeError, ValueError) as e:
+            raise DatasetError(f"{self.path}: {key}[{i}] must be a {shape[0]}x{shape[1]} matrix, got "
+                               f"{type(v).__name__} {getattr(v, 'shape', '')}") from e
+
     def K(self, i: int) -> np.ndarray:
-        return check_K(np.asarray(self.intrinsics[i], np.float64).reshape(3, 3), f"{self.path} intrinsics[{i}]")
+        return check_K(self._matrix(self.intrinsics, i, "intrinsics", (3, 3)), f"{self.path} intrinsics[{i}]")
 
     def pose(self, i: int) -> np.ndarray:
-        return check_rigid(np.asarray(self.poses[i], np.float64).reshape(4, 4), f"{self.path} poses[{i}]")
+        return check_rigid(self._matrix(self.poses, i, "poses", (4, 4)), f"{self.path} poses[{i}]")
 
 
 class MegaDepthDataset(PairDataset):
