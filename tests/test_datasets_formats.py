@@ -218,6 +218,18 @@ def test_megadepth_roundtrip(tmp_path, variant):
     assert s["meta"]["overlap"] == 0.6 and s["meta"]["format"] == "megadepth"
     assert len(registry.open_dataset("megadepth", tmp_path, min_overlap=0.1)) == 2
     assert len(registry.open_dataset("megadepth", tmp_path, max_overlap=0.5)) == 2
+    # LoFTR layout: index/ beside train/ — paths resolve under ROOT/train automatically
+    loftr = tmp_path / "loftr"
+    (loftr / "index" / "scene_info_0.1_0.7").mkdir(parents=True)
+    (tmp_path / "scene_info" / "0001.npz").rename(loftr / "index" / "scene_info_0.1_0.7" / "0001.npz")
+    (loftr / "train").mkdir()
+    for d in ("Undistorted_SfM", "phoenix"):
+        (tmp_path / d).rename(loftr / "train" / d)
+    assert check("megadepth", loftr, max_decode=None) == []
+    assert np.array_equal(registry.open_dataset("megadepth", loftr)[0]["depth1"], depths[1])
+    tmp_path = loftr / "train"
+    (tmp_path / "scene_info").mkdir()
+    (loftr / "index" / "scene_info_0.1_0.7" / "0001.npz").rename(tmp_path / "scene_info" / "0001.npz")
     small = registry.open_dataset("megadepth", tmp_path, resize_max=64)[0]
     assert small["image0"].shape[:2] == (48, 64) and small["depth0"].shape == (48, 64)
     assert np.allclose(small["scale0"], [2, 2])

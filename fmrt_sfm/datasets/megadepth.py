@@ -144,11 +144,25 @@ class SceneInfo:
         return check_rigid(self._matrix(self.poses, i, "poses", (4, 4)), f"{self.path} poses[{i}]")
 
 
+def scene_data_root(root: Path, si: "SceneInfo", data_root: Optional[str] = None) -> Path:
+    """Folder the scene's image/depth paths are relative to: ``data_root`` (relative to ROOT or
+    absolute) when given, else the first of ROOT, ROOT/train, ROOT/test (LoFTR's layout keeps
+    index/ beside train/ and test/) that holds the scene's first image."""
+    if data_root:
+        return Path(data_root) if Path(data_root).is_absolute() else root / data_root
+    first = next((p for p in si.image_paths if p), None)
+    if first is not None:
+        for cand in (root, root / "train", root / "test"):
+            if (cand / first).is_file():
+                return cand
+    return root
+
+
 class MegaDepthDataset(PairDataset):
     """MegaDepth pairs with K, T_0to1 and depth.
 
     Options: ``scene_info`` (see :func:`find_scene_infos`), ``data_root`` (where image/depth paths
-    resolve; default ROOT), ``min_overlap``/``max_overlap`` (pair overlap score filter, exclusive
+    resolve; default: see :func:`scene_data_root`), ``min_overlap``/``max_overlap`` (pair overlap score filter, exclusive
     min like LoFTR), ``max_scale_ratio`` (D2-Net files), ``max_pairs_per_scene`` (deterministic
     subsample with ``seed``), ``load_depth``, ``grayscale``, ``resize_max``.
     """
@@ -160,9 +174,7 @@ class MegaDepthDataset(PairDataset):
                  max_pairs_per_scene: Optional[int] = None, seed: int = 0, load_depth: bool = True,
                  grayscale: bool = False, resize_max: Optional[int] = None):
         super().__init__(root, resize_max)
-        self.data_root = Path(data_root) if data_root else self.root
-        if not self.data_root.is_absolute() and data_root:
-            self.data_root = self.root / data_root
+        self.data_root_opt = data_root
         self.load_depth, self.grayscale = load_depth, grayscale
         self.scenes: List[SceneInfo] = []
         for p in find_scene_infos(self.root, scene_info):
@@ -177,6 +189,7 @@ class MegaDepthDataset(PairDataset):
                 keep = np.sort(rng.choice(len(pairs), max_pairs_per_scene, replace=False))
                 pairs = [pairs[k] for k in keep]
             k = len(self.scenes)
+            si.data_root = scene_data_root(self.root, si, data_root)
             self.scenes.append(si)
             self.items += [(k, i, j, ov) for i, j, ov in pairs]
         logger.debug("megadepth: %d scenes, %d pairs", len(self.scenes), len(self.items))
@@ -190,13 +203,13 @@ class MegaDepthDataset(PairDataset):
         si = self.scenes[k]
         out: Dict[str, Any] = {"meta": {"scene": si.path.stem, "overlap": ov, "scene_info": str(si.path)}}
         for n, idx in ((0, i), (1, j)):
-            ip = self.data_root / si.image_paths[idx]
+            ip = si.data_root / si.image_paths[idx]
             img = load_image(ip, self.grayscale)
             out[f"name{n}"] = si.image_paths[idx]
             out[f"image{n}"] = img
             out[f"K{n}"] = si.K(idx)
             if self.load_depth and si.depth_paths[idx]:
-                dp = self.data_root / si.depth_paths[idx]
+                dp = si.data_root / si.depth_paths[idx]
                 depth = read_depth_h5(dp)
                 if depth.shape != img.shape[:2]:
                     raise DatasetError(f"{dp}: depth is {depth.shape[1]}x{depth.shape[0]} but its image {ip} is "
@@ -307,7 +320,6 @@ def _rule_scene_infos(root: Path, rep, max_decode=None, scene_info=None, data_ro
     """Every scene-info file loads safely; every referenced image/depth exists; K/poses valid;
     depth shape equals image shape (for up to max_decode images per scene)."""
     out: List[Problem] = []
-    droot = (root / data_root) if data_root else root
     try:
         files = find_scene_infos(root, scene_info)
     except DatasetError as e:
@@ -319,6 +331,7 @@ def _rule_scene_infos(root: Path, rep, max_decode=None, scene_info=None, data_ro
         except DatasetError as e:
             out.append(problem_of(e))
             continue
+        droot = scene_data_root(root, si, data_root)
         used = sorted({i for p in si.pair_infos for i in p[:2]})
         decoded = 0
         for i in used:
