@@ -93,7 +93,10 @@ def load_model(weights: Union[str, Path, None] = None, config: Optional[FMRTConf
         cfg = stored
     model = FMRT(cfg)
     sd = {k: v.float() if v.is_floating_point() else v for k, v in sd.items()}
-    missing, unexpected = model.load_state_dict(sd, strict=False)
+    try:
+        missing, unexpected = model.load_state_dict(sd, strict=False)
+    except RuntimeError as e:  # strict=False still raises on shape mismatches
+        raise WeightsError(f"{path}: state dict does not fit config {cfg.name!r} ({str(e)[:400]})") from e
     if missing or unexpected:
         raise WeightsError(f"{path}: state dict does not fit config {cfg.name!r} "
                            f"(missing {sorted(missing)[:4]}, unexpected {sorted(unexpected)[:4]})")
