@@ -15,7 +15,7 @@ import torch
 
 from fmrt_sfm.datasets import registry
 from fmrt_sfm.datasets.common import DatasetError
-from fmrt_sfm.datasets.spec import VALIDATORS, check, check_report, list_formats, load_spec
+from fmrt_sfm.datasets.spec import VALIDATORS, check, list_formats, load_spec
 
 MAT_DIR = Path(__file__).parent / "data" / "datasets" / "mat"
 
