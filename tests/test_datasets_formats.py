@@ -542,6 +542,7 @@ def _write_inloc(root: Path, rng):
         lines = ["scan alignment", "P_before"] + [" ".join(map(str, r)) for r in np.eye(4)] + ["P_after_GICP"] + \
                 [" ".join(f"{v:.12g}" for v in r) for r in P] + [""]
         (t / f"DUC_trans_{scan}.txt").write_text("\n".join(lines))
+    (root / "query" / "gt_poses.txt").write_text("IMG_0001.JPG 0.7071067811865476 0 0.7071067811865476 0 1 2 3 DUC2\n")
     (root / "pairs.txt").write_text("query/iphone7/IMG_0001.JPG database/cutouts/DUC1/024/DUC_cutout_024_30_0.jpg\n"
                                     "query/iphone7/IMG_0001.JPG database/cutouts/DUC2/100/DUC_cutout_100_30_0.jpg\n")
     return P, xyz
@@ -571,6 +572,12 @@ def test_inloc_helpers_and_reader(tmp_path):
     s = ds[1]
     assert s["image1"].shape == (6, 8, 3) and s["xyz1"].shape == (6, 8, 3) and s["meta"]["floor"] == "DUC2"
     assert np.allclose(s["K0"], inloc.query_K(80, 60))
+    T = s["meta"]["T_world0"]  # from query/gt_poses.txt, looked up by basename (hloc's InLoc naming)
+    assert np.allclose(T[:3, :3], _rot("y", 90), atol=1e-9) and np.allclose(T[:3, 3], [1, 2, 3])
+    assert s["meta"]["gt_floor"] == "DUC2"
+    gt = tmp_path / "query" / "gt_poses.txt"
+    gt.write_text(gt.read_text() + "IMG_9999.JPG 1 0 0 0 0 0 0\n")
+    assert f"{gt}: pose for unknown query 'IMG_9999.JPG'" in _problems_text(check("inloc", tmp_path))
     # malformed: missing .mat, broken alignment
     (tmp_path / "database/cutouts/DUC1/024/DUC_cutout_024_30_0.jpg.mat").unlink()
     al = tmp_path / "database/alignments/DUC2/transformations/DUC_trans_100.txt"

@@ -11,7 +11,9 @@ Layout (reference-conventions §6), names relative to ROOT as in hloc's InLoc pa
   four lines after a 'P_after_GICP' header) mapping scan points to the floor frame:
   X_floor = P · [X_scan; 1].
 * optional ``query/gt_poses.txt`` (fmrt-sfm extension for rendered sets with known cameras):
-  hloc poses format ``name qw qx qy qz tx ty tz [floor]``, cam_from_world in the floor frame.
+  hloc poses format ``name qw qx qy qz tx ty tz [floor]``, cam_from_world in the floor frame;
+  ``name`` is the query basename (``IMG_0731.JPG``, as in hloc's InLoc results) or its
+  ROOT-relative path.
 
 Query camera: SIMPLE_PINHOLE, f = 4032·28/36 px scaled to the query width, principal point at the
 image centre. :func:`query_camera` gives it in COLMAP's convention (cx = W/2), :func:`query_K` in
@@ -211,6 +213,16 @@ def read_gt_poses(root: PathLike) -> Dict[str, Dict]:
     return out
 
 
+def gt_pose_of(gt: Dict[str, Dict], query: str) -> Optional[Dict]:
+    """GT entry of a query given by its ROOT-relative name or basename (hloc's InLoc poses use
+    basenames, e.g. IMG_0731.JPG); None when absent."""
+    for key in (query, Path(query).name, Path(query).relative_to("query").as_posix()
+                if query.startswith("query/") else query):
+        if key in gt:
+            return gt[key]
+    return None
+
+
 class InLocDataset(PairDataset):
     """(query, cutout) pairs from a retrieval pairs file (hloc format, names relative to ROOT).
 
@@ -252,8 +264,10 @@ class InLocDataset(PairDataset):
                 raise DatasetError(f"{self.root / (c.name + '.mat')}: XYZcut is {xyz.shape[1]}x{xyz.shape[0]} but the "
                                    f"cutout image is {img1.shape[1]}x{img1.shape[0]}")
             out["xyz1"] = xyz
-        if q in self.gt:
-            out["meta"]["T_world0"] = self.gt[q]["cam_from_world"]
+        gt = gt_pose_of(self.gt, q)
+        if gt is not None:
+            out["meta"]["T_world0"] = gt["cam_from_world"]
+            out["meta"]["gt_floor"] = gt["floor"]
         return out
 
 
@@ -293,7 +307,12 @@ def _rule_cutouts(root: Path, rep, max_decode=None, pairs=None, **opts) -> List[
                 out.append(problem_of(e, str(alignment_path(root, *key))))
     rep.decoded["xyzcut"] = decoded
     try:
-        read_gt_poses(root)
+        gt = read_gt_poses(root)
+        queries = set(list_queries(root)) if gt else set()
+        names = {Path(q).name for q in queries} | queries | {q[len("query/"):] for q in queries}
+        for name in gt:
+            if name not in names:
+                out.append(Problem(str(root / "query" / "gt_poses.txt"), f"pose for unknown query {name!r}"))
     except DatasetError as e:
         out.append(problem_of(e))
     if pairs:
