@@ -12,27 +12,16 @@ dataset formats (MegaDepth scene info, HPatches sequences, InLoc layout, COLMAP 
 >>> cam = scene.sample_view(rng, intrinsics(320, 240), 320, 240)
 >>> view = render(scene, cam)                          # view.rgb, view.depth, view.xyz, view.quad
 
-Names are imported lazily (PEP 562) so that the CLI can register its parser cheaply.
 """
-import importlib
+from .render import View, covisible, covisible_share, overlap, photometric_rgb, render, visibility
+from .scene import (Camera, Focus, Quad, Scene, build_scene, intrinsics, look_at, plane_scene, relative_pose,
+                    room_scene, street_scene, yaw_pitch_rotation)
+from .textures import PhotoPool, Texture, TextureFactory, list_photos, procedural
+from .generate import GENERATORS, generate_colmap, generate_hpatches, generate_inloc, generate_megadepth
+from .source import RenderedPairs
 
-_EXPORTS = {
-    "render": ["View", "covisible", "covisible_share", "overlap", "photometric_rgb", "render", "visibility"],
-    "scene": ["Camera", "Focus", "Quad", "Scene", "build_scene", "intrinsics", "look_at", "plane_scene",
-              "relative_pose", "room_scene", "street_scene", "yaw_pitch_rotation"],
-    "textures": ["PhotoPool", "Texture", "TextureFactory", "list_photos", "procedural"],
-    "generate": ["GENERATORS", "generate_colmap", "generate_hpatches", "generate_inloc", "generate_megadepth"],
-    "source": ["RenderedPairs"],
-}
-_WHERE = {name: mod for mod, names in _EXPORTS.items() for name in names}
-__all__ = sorted(_WHERE)
-
-
-def __getattr__(name):
-    if name in _WHERE:
-        return getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return __all__
+__all__ = ["Camera", "Focus", "GENERATORS", "PhotoPool", "Quad", "RenderedPairs", "Scene", "Texture",
+           "TextureFactory", "View", "build_scene", "covisible", "covisible_share", "generate_colmap",
+           "generate_hpatches", "generate_inloc", "generate_megadepth", "intrinsics", "list_photos", "look_at",
+           "overlap", "photometric_rgb", "plane_scene", "procedural", "relative_pose", "render", "room_scene",
+           "street_scene", "visibility", "yaw_pitch_rotation"]

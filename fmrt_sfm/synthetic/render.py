@@ -67,32 +67,49 @@ def render(scene: Scene, cam: Camera, with_rgb: bool = True, near: float = NEAR)
     xs = np.arange(W, dtype=np.float64)
     ys = np.arange(H, dtype=np.float64)
     R, t = cam.R, cam.t
-    for qi, q in enumerate(scene.quads):
-        o = R @ q.origin + t
-        u = R @ q.u
-        v = R @ q.v
-        n = np.cross(u, v)
-        n /= np.linalg.norm(n)
-        h = float(n @ o)
-        if abs(h) < 1e-9:  # camera in the plane
-            continue
-        poly = _clip_near(np.stack([o, o + u, o + u + v, o + v]), near)
-        if len(poly) < 3:
-            continue
-        pix = poly @ cam.K.T
-        pix = pix[:, :2] / pix[:, 2:]
-        x0, y0 = max(0, int(math.floor(pix[:, 0].min()))), max(0, int(math.floor(pix[:, 1].min())))
-        x1, y1 = min(W - 1, int(math.ceil(pix[:, 0].max()))), min(H - 1, int(math.ceil(pix[:, 1].max())))
+    A = scene.arrays()
+    # all quads in camera coordinates at once
+    O = A["O"] @ R.T + t
+    U = A["U"] @ R.T
+    V = A["V"] @ R.T
+    N = A["N"] @ R.T
+    h_all = (N * O).sum(1)
+    corners = np.stack([O, O + U, O + U + V, O + V], 1)  # Q×4×3
+    cz = corners[..., 2]
+    front = cz >= near
+    all_front = front.all(1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pc = corners @ cam.K.T
+        pc = pc[..., :2] / pc[..., 2:]
+    lo = np.where(all_front[:, None], pc.min(1), 0)
+    hi = np.where(all_front[:, None], pc.max(1), 0)
+    CN = N @ Ki
+    CU = (U @ Ki) / A["UU"][:, None]
+    CV = (V @ Ki) / A["VV"][:, None]
+    su0 = (U * O).sum(1) / A["UU"]
+    tv0 = (V * O).sum(1) / A["VV"]
+    for qi in np.nonzero(front.any(1) & (np.abs(h_all) > 1e-9))[0]:
+        if all_front[qi]:
+            (px0, py0), (px1, py1) = lo[qi], hi[qi]
+        else:  # crosses the near plane: clip, then project
+            poly = _clip_near(corners[qi], near)
+            if len(poly) < 3:
+                continue
+            pix = poly @ cam.K.T
+            pix = pix[:, :2] / pix[:, 2:]
+            (px0, py0), (px1, py1) = pix.min(0), pix.max(0)
+        x0, y0 = max(0, int(math.floor(px0))), max(0, int(math.floor(py0)))
+        x1, y1 = min(W - 1, int(math.ceil(px1))), min(H - 1, int(math.ceil(py1)))
         if x0 > x1 or y0 > y1:
             continue
         # affine coefficients in pixel coordinates: (a·K⁻¹)·(x, y, 1)
-        cn, cu, cv_ = n @ Ki, u @ Ki / (u @ u), v @ Ki / (v @ v)
+        cn, cu, cv_ = CN[qi], CU[qi], CV[qi]
         xx, yy = xs[x0:x1 + 1], ys[y0:y1 + 1]
         denom = (cn[0] * xx)[None] + (cn[1] * yy + cn[2])[:, None]
         with np.errstate(divide="ignore", invalid="ignore"):
-            z = h / denom
-        s = z * ((cu[0] * xx)[None] + (cu[1] * yy + cu[2])[:, None]) - (u @ o) / (u @ u)
-        tt = z * ((cv_[0] * xx)[None] + (cv_[1] * yy + cv_[2])[:, None]) - (v @ o) / (v @ v)
+            z = h_all[qi] / denom
+        s = z * ((cu[0] * xx)[None] + (cu[1] * yy + cu[2])[:, None]) - su0[qi]
+        tt = z * ((cv_[0] * xx)[None] + (cv_[1] * yy + cv_[2])[:, None]) - tv0[qi]
         zb = zbuf[y0:y1 + 1, x0:x1 + 1]
         m = (z > near) & (s >= 0) & (s <= 1) & (tt >= 0) & (tt <= 1) & (z < zb)
         if not m.any():
@@ -143,10 +160,9 @@ def shade_pixels(scene: Scene, cam: Camera, qid, S, T, depth) -> np.ndarray:
     s, t, z = S.ravel()[order], T.ravel()[order], depth.ravel()[order]
     # texel footprint per pixel: ρ·z/(f·sqrt(cosθ·|r|)), r = K⁻¹p, n·r = cosθ·|r| (n unit), plus an
     # anisotropy bias 0.25·log2(1/cosθ)
-    CN = np.stack([(cam.R @ q.normal) @ Ki for q in scene.quads]).astype(np.float32)
-    rho = np.array([math.sqrt(scene.textures[q.texture].size[0] * q.repeat[0] / np.linalg.norm(q.u)
-                              * scene.textures[q.texture].size[1] * q.repeat[1] / np.linalg.norm(q.v))
-                    for q in scene.quads], np.float32)
+    A = scene.arrays()
+    CN = ((A["N"] @ cam.R.T) @ Ki).astype(np.float32)
+    rho = A["rho"].astype(np.float32)
     cn = CN[qs]
     ndr = np.abs(cn[:, 0] * xs + cn[:, 1] * ys + cn[:, 2])
     rnorm = np.sqrt((Ki[0, 0] * xs + Ki[0, 1] * ys + Ki[0, 2]) ** 2 + (Ki[1, 1] * ys + Ki[1, 2]) ** 2 + 1)

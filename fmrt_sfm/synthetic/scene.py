@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -199,21 +199,40 @@ class Scene:
                 return False
         return True
 
+    def arrays(self) -> Dict[str, np.ndarray]:
+        """Per-quad arrays (cached; rebuilt when quads are added): O, U, V (Q×3 origin and edge
+        vectors), N (unit normals), UU, VV (squared edge lengths), rho (texels per metre)."""
+        key = (id(self.quads), len(self.quads), id(self.textures), len(self.textures))
+        cache = self.__dict__.get("_arrays")
+        if cache is None or cache[0] != key:
+            O = np.stack([q.origin for q in self.quads])
+            U = np.stack([q.u for q in self.quads])
+            V = np.stack([q.v for q in self.quads])
+            N = np.cross(U, V)
+            N /= np.linalg.norm(N, axis=1, keepdims=True)
+            UU, VV = (U * U).sum(1), (V * V).sum(1)
+            tw = np.array([self.textures[q.texture].size[0] * q.repeat[0] for q in self.quads], np.float64)
+            th = np.array([self.textures[q.texture].size[1] * q.repeat[1] for q in self.quads], np.float64)
+            rho = np.sqrt(tw / np.sqrt(UU) * th / np.sqrt(VV))
+            cache = (key, {"O": O, "U": U, "V": V, "N": N, "UU": UU, "VV": VV, "rho": rho})
+            self.__dict__["_arrays"] = cache
+        return cache[1]
+
     def raycast(self, origin: np.ndarray, dirs: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """Nearest hit of rays origin + λ·dir (dirs M×3) → (λ M, quad index M; inf/-1 when none)."""
         origin = np.asarray(origin, np.float64)
         dirs = np.atleast_2d(np.asarray(dirs, np.float64))
-        O = np.stack([q.origin for q in self.quads])
-        U = np.stack([q.u for q in self.quads])
-        V = np.stack([q.v for q in self.quads])
-        N = np.stack([q.normal for q in self.quads])
+        a = self.arrays()
+        O, U, V, N = a["O"], a["U"], a["V"], a["N"]
         denom = dirs @ N.T  # M×Q
         num = ((O - origin) * N).sum(1)  # Q
         with np.errstate(divide="ignore", invalid="ignore"):
             lam = num[None] / denom
-        P = origin[None, None] + lam[..., None] * dirs[:, None]  # M×Q×3
-        s = ((P - O[None]) * U[None]).sum(-1) / (U * U).sum(1)[None]
-        t = ((P - O[None]) * V[None]).sum(-1) / (V * V).sum(1)[None]
+            # P − O = (origin − O) + λ·dir, projected on U and V
+            s = ((origin - O) * U).sum(1)[None] + lam * (dirs @ U.T)
+            t = ((origin - O) * V).sum(1)[None] + lam * (dirs @ V.T)
+        s /= a["UU"][None]
+        t /= a["VV"][None]
         ok = (lam > 1e-6) & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1) & np.isfinite(lam)
         lam = np.where(ok, lam, np.inf)
         idx = np.argmin(lam, 1)

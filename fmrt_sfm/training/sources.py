@@ -65,6 +65,7 @@ class MixedPairs(torch.utils.data.Dataset):
 
 def build_sources(cfg, rank: int = 0, world: int = 1) -> MixedPairs:
     from ..datasets import megadepth  # noqa: F401  (registers the "megadepth" source)
+    from ..synthetic import source  # noqa: F401  (registers the "rendered" source)
 
     seed = cfg.seed * 1000 + rank  # every rank sees different pairs
     dsets, weights = [], []
