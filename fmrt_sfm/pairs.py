@@ -215,7 +215,10 @@ def _rootsift(image_path: Path, resize_max: int, max_features: int) -> np.ndarra
     if desc is None:
         return np.zeros((0, 128), np.float32)
     desc = desc / np.maximum(desc.sum(1, keepdims=True), 1e-8)  # RootSIFT: L1, then sqrt
-    return np.sqrt(desc).astype(np.float32)
+    desc = np.sqrt(desc).astype(np.float32)
+    # OpenCV's multi-threaded detector may list keypoints in any order: sort, so that the
+    # vocabulary (sampled from the pooled descriptors) is the same on every run
+    return desc[np.lexsort(desc.T[::-1])]
 
 
 def vlad_descriptors(image_dir: PathLike, names: Sequence[str], num_words: int = 64, resize_max: int = 640,

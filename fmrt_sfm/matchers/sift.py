@@ -2,7 +2,9 @@
 nearest-neighbour matching and Lowe's ratio test (hloc's ``NN-ratio`` matcher).
 
 Keypoints are returned in hloc's pixel-centre convention: COLMAP puts the centre of the top-left
-pixel at (0.5, 0.5), so pycolmap keypoints are shifted by −0.5; OpenCV's already use (0, 0).
+pixel at (0.5, 0.5), so pycolmap keypoints are shifted by −0.5; OpenCV's use (0, 0) once its
+first-octave upscaling is pixel-centre aligned (``enable_precise_upscale``; without it, OpenCV
+keypoints are 0.25 px off, which older versions get corrected for).
 """
 from __future__ import annotations
 
@@ -91,7 +93,7 @@ def nearest_neighbour_matches(desc0: torch.Tensor, desc1: torch.Tensor, ratio_th
     dist1 = (2 - 2 * best_s).clamp(min=0)
     if ratio_threshold is not None and n1 >= 2:
         dist2 = (2 - 2 * second_s).clamp(min=0)
-        valid &= dist1 <= (ratio_threshold ** 2) * dist2
+        valid &= dist1 < (ratio_threshold ** 2) * dist2  # strict: exact duplicates (0 < 0) are ambiguous
     if distance_threshold is not None:
         valid &= dist1 <= distance_threshold ** 2
     if mutual_check:
@@ -166,12 +168,16 @@ class SIFTMatcher(BaseMatcher):
 
     def _opencv_extract(self, image: np.ndarray):
         if self._extractor is None:
-            self._extractor = cv2.SIFT_create(nfeatures=int(self.conf["max_num_features"]))
+            n = int(self.conf["max_num_features"])
+            try:  # OpenCV ≥ 4.8: upscale the first octave with pixel centres aligned
+                self._extractor, self._cv_offset = cv2.SIFT_create(nfeatures=n, enable_precise_upscale=True), 0.0
+            except TypeError:  # older OpenCV doubles the image without it: keypoints sit 0.25 px too far
+                self._extractor, self._cv_offset = cv2.SIFT_create(nfeatures=n), 0.25
         kps, desc = self._extractor.detectAndCompute(image, None)
         if desc is None or not kps:
             z = np.zeros((0,), np.float32)
             return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), z, z, z
-        xy = np.array([k.pt for k in kps], np.float32)
+        xy = np.array([k.pt for k in kps], np.float32) - self._cv_offset
         resp = np.array([k.response for k in kps], np.float32)
         size = np.array([k.size for k in kps], np.float32)
         ori = np.deg2rad(np.array([k.angle for k in kps], np.float32))

@@ -1,0 +1,165 @@
+"""The hloc adapter against hloc's documented contract (reference-conventions §4).
+
+hloc is not on PyPI, so the package below reproduces the two pieces of hloc the adapter meets:
+``hloc/utils/base_model.py`` (``BaseModel`` and ``dynamic_load``, copied verbatim from
+cvg/Hierarchical-Localization, Apache-2.0) and an empty ``hloc.matchers`` package — exactly what
+``hloc.match_dense`` uses to load a dense matcher: ``dynamic_load(matchers, conf["model"]["name"])``
+then ``Model(conf["model"]).eval()`` and ``model({"image0": ..., "image1": ...})``.
+"""
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from fmrt_sfm import FMRT, get_config, save_weights
+from fmrt_sfm.errors import UserError
+from fmrt_sfm.model.fmb import CELL_OFFSET, COARSE_STRIDE
+
+HLOC_BASE_MODEL = '''
+import inspect
+import sys
+from abc import ABCMeta, abstractmethod
+from copy import copy
+
+from torch import nn
+
+
+class BaseModel(nn.Module, metaclass=ABCMeta):
+    default_conf = {}
+    required_inputs = []
+
+    def __init__(self, conf):
+        """Perform some logic and call the _init method of the child model."""
+        super().__init__()
+        self.conf = conf = {**self.default_conf, **conf}
+        self.required_inputs = copy(self.required_inputs)
+        self._init(conf)
+        sys.stdout.flush()
+
+    def forward(self, data):
+        """Check the data and call the _forward method of the child model."""
+        for key in self.required_inputs:
+            assert key in data, "Missing key {} in data".format(key)
+        return self._forward(data)
+
+    @abstractmethod
+    def _init(self, conf):
+        """To be implemented by the child class."""
+        raise NotImplementedError
+
+    @abstractmethod
+    def _forward(self, data):
+        """To be implemented by the child class."""
+        raise NotImplementedError
+
+
+def dynamic_load(root, model):
+    module_path = f"{root.__name__}.{model}"
+    module = __import__(module_path, fromlist=[""])
+    classes = inspect.getmembers(module, inspect.isclass)
+    # Filter classes defined in the module
+    classes = [c for c in classes if c[1].__module__ == module_path]
+    # Filter classes inherited from BaseModel
+    classes = [c for c in classes if issubclass(c[1], BaseModel)]
+    assert len(classes) == 1, classes
+    return classes[0][1]
+'''
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """2 shared CPU cores: one torch thread avoids oversubscription (restored afterwards)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture()
+def hloc_pkg(tmp_path, monkeypatch):
+    root = tmp_path / "hloc_contract"
+    (root / "matchers").mkdir(parents=True)
+    (root / "utils").mkdir()
+    (root / "__init__.py").write_text("")
+    (root / "matchers" / "__init__.py").write_text("")
+    (root / "utils" / "__init__.py").write_text("")
+    (root / "utils" / "base_model.py").write_text(HLOC_BASE_MODEL)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield "hloc_contract"
+    for m in [m for m in sys.modules if m.startswith("hloc_contract")]:
+        del sys.modules[m]
+
+
+@pytest.fixture()
+def tiny_weights(tmp_path):
+    torch.manual_seed(0)
+    return save_weights(FMRT(get_config("tiny")), tmp_path / "tiny.pt")
+
+
+def _images():
+    g = torch.Generator().manual_seed(0)
+    base = torch.nn.functional.avg_pool2d(torch.rand(1, 1, 264, 344, generator=g), 5, 1, 2)
+    return base[..., 4:244, 4:324].contiguous(), base[..., :240, 12:332].contiguous()  # 320×240, shifted
+
+
+def test_register_makes_fmrt_loadable_like_match_dense(hloc_pkg, tiny_weights):
+    from fmrt_sfm.hloc_adapter import register
+
+    confs = register(hloc_pkg, weights=str(tiny_weights))
+    import importlib
+
+    matchers = importlib.import_module(f"{hloc_pkg}.matchers")
+    base_model = importlib.import_module(f"{hloc_pkg}.utils.base_model")
+    conf = confs["fmrt"]
+    # the LoFTR-style conf layout hloc's match_dense reads
+    assert set(conf) == {"output", "model", "preprocessing", "max_error", "cell_size"}
+    assert conf["preprocessing"]["dfactor"] == 8 and conf["preprocessing"]["grayscale"] is True
+    Model = base_model.dynamic_load(matchers, conf["model"]["name"])
+    assert issubclass(Model, base_model.BaseModel)
+    model = Model({**conf["model"], "match_threshold": 0.0}).eval()
+    image0, image1 = _images()
+    with torch.no_grad():
+        pred = model({"image0": image0, "image1": image1})
+    assert set(pred) == {"keypoints0", "keypoints1", "scores"}
+    m = len(pred["scores"])
+    assert m > 0 and pred["keypoints0"].shape == (m, 2) and pred["keypoints1"].shape == (m, 2)
+    # refined points on image 0's side (hloc's convention), grid points on image 1's side
+    g1 = (pred["keypoints1"].numpy() - CELL_OFFSET) / COARSE_STRIDE
+    np.testing.assert_allclose(g1, np.round(g1), atol=1e-4)
+    g0 = (pred["keypoints0"].numpy() - CELL_OFFSET) / COARSE_STRIDE
+    assert np.abs(g0 - np.round(g0)).max() > 1e-3
+    # and it is FMRT with the images swapped
+    net = model.net
+    with torch.no_grad():
+        ref = net({"image0": image1, "image1": image0})
+    np.testing.assert_allclose(pred["keypoints1"].numpy(), ref["keypoints0"].numpy(), atol=1e-5)
+    np.testing.assert_allclose(pred["keypoints0"].numpy(), ref["keypoints1"].numpy().clip(-0.5, 319.5), atol=1e-5)
+    np.testing.assert_allclose(pred["scores"].numpy(), ref["confidence"].numpy(), atol=1e-6)
+    # hloc's pipeline then rescales with (k + .5) * scale - .5, which our pixel-centre output supports
+    assert pred["keypoints0"].min() >= -0.5 and pred["keypoints0"][:, 0].max() <= 319.5
+
+
+def test_adapter_pads_sizes_that_are_not_multiples_of_8(hloc_pkg, tiny_weights):
+    from fmrt_sfm.hloc_adapter import register
+
+    conf = register(hloc_pkg, weights=str(tiny_weights))["fmrt_aachen"]
+    import importlib
+
+    base_model = importlib.import_module(f"{hloc_pkg}.utils.base_model")
+    Model = base_model.dynamic_load(importlib.import_module(f"{hloc_pkg}.matchers"), "fmrt")
+    model = Model({**conf["model"], "match_threshold": 0.0, "max_num_matches": 3}).eval()
+    image0, image1 = _images()
+    with torch.no_grad():
+        pred = model({"image0": image0[..., :237, :317], "image1": image1[..., :235, :301]})
+    assert len(pred["scores"]) <= 3
+    assert pred["keypoints0"][:, 0].max() <= 316.5 and pred["keypoints1"][:, 1].max() <= 234.5
+
+
+def test_register_without_hloc_is_a_clear_error():
+    from fmrt_sfm.hloc_adapter import register
+
+    with pytest.raises(UserError, match="not importable.*install hloc"):
+        register("hloc_that_is_not_installed")
