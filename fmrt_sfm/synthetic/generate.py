@@ -36,7 +36,7 @@ from .render import View, covisible, covisible_share, photometric_rgb, render, v
 from .scene import Camera, Scene, build_scene, intrinsics, look_at, plane_scene, room_scene, yaw_pitch_rotation
 from .textures import PhotoPool, TextureFactory, list_photos
 from .writers import (atomic_dir, write_colmap_model, write_hpatches_sequence, write_inloc_alignment,
-                      write_inloc_cutout, write_megadepth_scene, write_poses, write_image)
+                      write_depth_h5, write_image, write_inloc_cutout, write_megadepth_scene, write_poses)
 
 # the project's photo pool: $FMRT_SHARED_DATA/photos, else ../shared/data/photos next to the repo
 DEFAULT_PHOTOS = Path(os.environ.get("FMRT_SHARED_DATA", Path(__file__).resolve().parents[2].parent / "shared" / "data")) / "photos"
@@ -74,26 +74,49 @@ def _positive(name: str, v, minimum: int = 1) -> int:
     return int(v)
 
 
+BASELINE_BANDS = ((1.0, 8.0), (8.0, 20.0), (20.0, 40.0), (40.0, 60.0))  # deg between viewing directions
+
+
 def sample_collection(scene: Scene, rng: np.random.Generator, n: int, width: int, height: int,
                       hfov: Tuple[float, float] = (50.0, 75.0), n_clusters: Optional[int] = None,
-                      max_angle: float = 55.0, prefix: str = "") -> List[Camera]:
-    """``n`` cameras like a photo collection: groups looking at the same few focus points from
-    directions within ``max_angle`` of the surface normal (pairwise baselines small to wide)."""
+                      max_angle: float = 60.0, prefix: str = "") -> List[Camera]:
+    """``n`` cameras like a photo collection: groups looking at the same few focus points.
+
+    The first view of a group looks at its focus from within ``max_angle`` of the surface
+    normal; each further one is placed relative to a random earlier view of the group, its
+    viewing direction turned by an angle from the next band of :data:`BASELINE_BANDS` (small
+    bands also keep the distance within ±15 % and the roll within ±3°), so baselines range from
+    small to wide."""
     n_clusters = n_clusters or max(2, n // 6)
     foci = list(rng.choice(len(scene.focus), n_clusters, replace=n_clusters > len(scene.focus)))
+    groups: List[List[Camera]] = [[] for _ in range(n_clusters)]
     cams: List[Camera] = []
     fails = 0
     while len(cams) < n:
         c = len(cams) % n_clusters
+        fo = scene.focus[foci[c]]
         K = intrinsics(width, height, rng.uniform(*hfov))
-        cam = scene.sample_view(rng, K, width, height, focus=scene.focus[foci[c]], max_angle=max_angle,
-                                name=f"{prefix}{len(cams):04d}.jpg")
+        name = f"{prefix}{len(cams):04d}.jpg"
+        if not groups[c]:
+            cam = scene.sample_view(rng, K, width, height, focus=fo, max_angle=max_angle, name=name)
+        else:
+            anchor = groups[c][int(rng.integers(len(groups[c])))]
+            d = anchor.center - fo.point
+            dist = float(np.linalg.norm(d))
+            band = BASELINE_BANDS[(len(groups[c]) - 1) % len(BASELINE_BANDS)]
+            small = band[1] <= 20
+            cam = scene.sample_view(rng, K, width, height, focus=fo, max_angle=max_angle, around=d / dist,
+                                    angle_range=band, name=name, tries=30,
+                                    distance=(0.85 * dist, 1.15 * dist) if small else None,
+                                    roll_deg=3.0 if small else 8.0, jitter=0.03 if small else 0.08)
         if cam is None:
             fails += 1
-            foci[c] = int(rng.integers(len(scene.focus)))
+            if not groups[c]:
+                foci[c] = int(rng.integers(len(scene.focus)))
             if fails > 50 * n:
                 raise RuntimeError(f"scene {scene.name}: cannot place {n} cameras")
             continue
+        groups[c].append(cam)
         cams.append(cam)
     return cams
 
@@ -270,6 +293,7 @@ def scene_view(sc: Scene, rng, W, H, hfov=(55, 70)) -> Camera:
 
 # ---------------------------------------------------------------------------------------------
 INLOC_FLOORS = ("DUC1", "DUC2")
+INLOC_CUTOUT_HFOV = 60.0  # cutout cameras: square pixels, principal point at the centre, 60° horizontal FOV
 
 
 def inloc_query_K(width: int, height: int) -> np.ndarray:
@@ -298,7 +322,11 @@ def generate_inloc(out, seed: int = 0, scans: int = 2, yaw_step: int = 60, pitch
     Ground truth: ``query/gt_poses.txt`` (``name qw qx qy qz tx ty tz floor``: hloc poses format,
     cam_from_world in the query's floor frame, plus the floor for DUC1/DUC2 reporting) and
     ``query/unmatchable.txt`` (names of the deliberately unmatchable queries: textureless
-    surfaces, a localizer should fail on them). Retrieval pairs by GT co-visibility (an oracle
+    surfaces, a localizer should fail on them). fmrt-sfm extension: ``query/depth/<stem>.h5``
+    (dataset ``depth``, query z-depth in metres, 0 = none) for exact match checks. Cutout
+    cameras: centre at the scan origin, cam_from_scan = yaw/pitch rotation
+    (:func:`~fmrt_sfm.synthetic.scene.yaw_pitch_rotation`), K = intrinsics(W, H, 60°) (also in
+    ``synthetic.json``). Retrieval pairs by GT co-visibility (an oracle
     stand-in for NetVLAD): ``pairs-query-covis<topk>.txt``. XYZcut is written as MATLAB
     ``double`` (as in InLoc) or ``single`` (half the size)."""
     CW, CH = _check_size(cutout_size)
@@ -315,9 +343,10 @@ def generate_inloc(out, seed: int = 0, scans: int = 2, yaw_step: int = 60, pitch
     if dtype is None:
         raise UserError(f"--xyz-dtype {xyz_dtype!r}: choose single or double")
     tf = texture_factory(photos)
-    Kc = intrinsics(CW, CH, 60.0)
+    Kc = intrinsics(CW, CH, INLOC_CUTOUT_HFOV)
     Kq = inloc_query_K(QW, QH)
     info: Dict[str, Any] = {"kind": "inloc", "seed": seed, "cutout_size": [CW, CH], "query_size": [QW, QH],
+                            "cutout_K": Kc.tolist(), "query_K": Kq.tolist(),
                             "floors": {}, "queries": []}
     rng_names = np.random.default_rng([seed, 4, 99])
     n_q_total = len(INLOC_FLOORS) * (queries + unmatchable)
@@ -366,13 +395,14 @@ def generate_inloc(out, seed: int = 0, scans: int = 2, yaw_step: int = 60, pitch
             flat = sc.textureless(np.random.default_rng([seed, 4, fi, 7]))
             for qi in _progress(range(queries + unmatchable), f"{floor} queries"):
                 kind = "normal" if qi < queries else "unmatchable"
-                cam = _query_camera(sc, rng, Kq, QW, QH, [cv.camera for _, cv in cut_views])
+                cam = _query_camera(sc, rng, Kq, QW, QH, [cv for _, cv in cut_views])
                 name = qnames[qk]
                 qk += 1
                 v = render(sc, cam)  # geometry for co-visibility (textured scene)
                 rgb = v.rgb if kind == "normal" else render(flat, cam).rgb
                 rgb = photometric_rgb(rgb, rng, 0.8)
                 write_image(tmp / "query" / "iphone7" / name, rgb, quality=92)
+                write_depth_h5(tmp / "query" / "depth" / (Path(name).stem + ".h5"), v.depth)
                 poses.append((name, cam.R, cam.t, floor))
                 if kind == "unmatchable":
                     qrows.append(name)
@@ -389,17 +419,26 @@ def generate_inloc(out, seed: int = 0, scans: int = 2, yaw_step: int = 60, pitch
     return info
 
 
-def _query_camera(sc: Scene, rng, K, W, H, db_cams: Sequence[Camera]) -> Camera:
-    """A query camera at a place no database camera sits at (≥ 0.5 m from every scan centre)."""
-    centres = np.stack([c.center for c in db_cams]) if db_cams else np.zeros((0, 3))
+def _query_camera(sc: Scene, rng, K, W, H, db_views: Sequence[View], min_share: float = 0.3) -> Camera:
+    """A query camera ≥ 0.5 m from every scan centre whose view the database covers: some cutout
+    sees ≥ ``min_share`` of its surface pixels (best effort: the best of 200 tries otherwise)."""
+    centres = np.stack([v.camera.center for v in db_views]) if db_views else np.zeros((0, 3))
+    best, best_share = None, -1.0
     for _ in range(200):
         cam = sc.sample_view(rng, K, W, H, max_angle=50, dist_scale=(1.0, 2.0))
         if cam is None:
             continue
         if len(centres) and np.min(np.linalg.norm(centres - cam.center, axis=1)) < 0.5:
             continue
-        return cam
-    raise RuntimeError(f"{sc.name}: cannot place a query camera")
+        small = render(sc, cam.resized(max(8, W // 4), max(8, H // 4)), with_rgb=False)
+        share = max((covisible_share(small, v, 2) for v in db_views), default=1.0)
+        if share > best_share:
+            best, best_share = cam, share
+        if share >= min_share:
+            break
+    if best is None:
+        raise RuntimeError(f"{sc.name}: cannot place a query camera")
+    return best
 
 
 # ---------------------------------------------------------------------------------------------

@@ -267,12 +267,16 @@ class Scene:
     def sample_view(self, rng: np.random.Generator, K, width, height, focus: Optional[Focus] = None,
                     max_angle: Optional[float] = None, around: Optional[np.ndarray] = None,
                     angle_range: Tuple[float, float] = (0.0, 60.0), dist_scale=(0.7, 1.5), roll_deg: float = 8.0,
-                    name: str = "", tries: int = 60) -> Optional[Camera]:
+                    name: str = "", tries: int = 60, distance: Optional[Tuple[float, float]] = None,
+                    jitter: float = 0.08) -> Optional[Camera]:
         """A random camera looking at ``focus`` (or a random focus).
 
         Without ``around`` the viewing direction lies within ``max_angle`` of the surface normal;
         with ``around`` (a unit direction from the focus to another camera) it lies at an angle
         drawn from ``angle_range`` (deg) from it — how baselines from small to wide are made.
+        The distance to the focus is ``distance`` (m, a range) or, by default, the distance at
+        which the focus surface spans the image times ``dist_scale``; the look-at point is
+        jittered by ``jitter``·size and the roll by ±``roll_deg``.
         """
         f = float(np.sqrt(K[0, 0] * K[1, 1]))
         hfov = 2 * math.atan(0.5 * min(width, height) / f)
@@ -287,10 +291,13 @@ class Scene:
                 if np.dot(d, fo.normal) < math.cos(math.radians(lim)):
                     continue
             # distance such that the focus surface spans about the image
-            dist = fo.size / (2 * math.tan(hfov / 2)) * rng.uniform(*dist_scale)
-            jitter = rng.normal(0, 0.08 * fo.size, 3)
+            if distance is not None:
+                dist = rng.uniform(*distance)
+            else:
+                dist = fo.size / (2 * math.tan(hfov / 2)) * rng.uniform(*dist_scale)
+            jit = rng.normal(0, jitter * fo.size, 3)
             cam = self.view_from(fo, d, dist, K, width, height, roll_deg=rng.uniform(-roll_deg, roll_deg),
-                                 jitter=jitter, name=name)
+                                 jitter=jit, name=name)
             if cam is not None:
                 return cam
         return None
