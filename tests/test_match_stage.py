@@ -1,0 +1,274 @@
+"""The matching stage end to end: hloc-readable files, one backbone pass per image, resume after
+kill -9 (real subprocess), overwrite policy, unquantized queries, detector-based matchers, and
+one clear error (with nothing written) for each kind of bad input."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from fmrt_sfm import FMRT, get_config, save_weights
+from fmrt_sfm.cli import main as cli_main
+from fmrt_sfm.errors import UserError
+from fmrt_sfm.io import h5 as h5io
+from fmrt_sfm.match import OutputExistsError, match_images_dir, run_match_stage
+from fmrt_sfm.matchers.fmrt import FMRTMatcher
+from fmrt_sfm.pairs import write_pairs_file
+
+REPO = Path(__file__).resolve().parents[1]
+LUND = REPO / "tests" / "data" / "lund_320"  # 8 real frames, 320×240
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """2 shared CPU cores: one torch thread avoids oversubscription (restored afterwards)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def tiny_weights(tmp_path_factory):
+    """A random tiny FMRT whose stored threshold is 0, so that it returns (mutual-NN) matches."""
+    torch.manual_seed(0)
+    return save_weights(FMRT(get_config("tiny", match_threshold=0.0)), tmp_path_factory.mktemp("w") / "tiny.pt")
+
+
+@pytest.fixture(scope="module")
+def images(tmp_path_factory):
+    """6 real frames, half of them in a sub-folder (nested names)."""
+    root = tmp_path_factory.mktemp("imgs")
+    for i in range(1, 7):
+        dst = root / ("sub" if i > 3 else "") / f"{i:02d}.jpg"
+        dst.parent.mkdir(exist_ok=True)
+        shutil.copy(LUND / f"{i:02d}.jpg", dst)
+    return root
+
+
+def conf(weights, **pre):
+    return {"model": {"name": "fmrt", "weights": str(weights)}, "preprocessing": {"resize_max": 320, **pre}}
+
+
+def test_files_are_hloc_readable_and_match_the_raw_matches(images, tiny_weights, tmp_path):
+    r = run_match_stage(images, "exhaustive", conf(tiny_weights), tmp_path / "out", keep_raw=True, progress=False)
+    names = ["01.jpg", "02.jpg", "03.jpg", "sub/04.jpg", "sub/05.jpg", "sub/06.jpg"]
+    assert r.num_pairs == 15 and r.num_images == 6
+    assert h5io.format_version(r.features_path) == h5io.FORMAT_VERSION
+    assert sorted(h5io.list_images(r.features_path)) == names
+    assert (tmp_path / "out" / "pairs.txt").read_text().count("\n") == 15
+    with h5py.File(r.features_path, "r") as ff, h5py.File(r.matches_path, "r") as mf:  # as hloc reads them
+        assert tuple(ff["sub"]["04.jpg"]["image_size"][()]) == (320, 240)
+        total = 0
+        for a, b in (line.split() for line in (tmp_path / "out" / "pairs.txt").read_text().splitlines()):
+            m0 = mf[h5io.pair_key(a, b)]["matches0"][()]
+            assert m0.dtype == np.int32 and len(m0) == len(ff[a]["keypoints"])
+            assert m0.max() < len(ff[b]["keypoints"])
+            total += (m0 >= 0).sum()
+    assert total > 50
+    # every written match stands for a raw match within max_error (2 px) on both sides
+    from fmrt_sfm.match import _hash_name, _npz
+
+    for a, b in [("01.jpg", "sub/04.jpg"), ("02.jpg", "03.jpg")]:
+        raw = _npz(tmp_path / "out" / "raw" / "pairs" / f"{_hash_name(a, b)}.npz")
+        matches, _ = h5io.read_matches(r.matches_path, a, b)
+        ka, kb = h5io.read_keypoints(r.features_path, a), h5io.read_keypoints(r.features_path, b)
+        for i, j in matches:
+            d = np.linalg.norm(raw["keypoints0"] - ka[i], axis=1) + np.linalg.norm(raw["keypoints1"] - kb[j], axis=1)
+            assert d.min() <= 4.0 + 1e-4
+
+
+def test_backbone_runs_once_per_image(images, tiny_weights, tmp_path):
+    from fmrt_sfm.weights import load_model
+
+    model = load_model(tiny_weights)
+    calls = []
+    model.backbone.register_forward_hook(lambda *a: calls.append(1))
+    matcher = FMRTMatcher.from_model(model, {"preprocessing": {"resize_max": 320}})
+    runs = {}
+    for label, cache_mb in (("memory", 512), ("spill", 0.05), ("off", 0)):
+        calls.clear()
+        r = run_match_stage(images, "exhaustive", None, tmp_path / label, matcher=matcher, cache_mb=cache_mb,
+                            progress=False)
+        runs[label] = (len(calls), r.stats, r)
+    assert runs["memory"][0] == 6  # 6 images, 15 pairs: one backbone pass per image
+    assert runs["spill"][0] == 6 and runs["spill"][1]["images_disk_hits"] > 0  # evicted → disk, not recomputed
+    assert runs["off"][0] == 30  # no cache: 2 passes per pair
+    for label in ("spill", "off"):  # caching changes nothing in the results
+        for name in ("features.h5", "matches.h5"):
+            assert (tmp_path / label / name).read_bytes() == (tmp_path / "memory" / name).read_bytes()
+    assert not (tmp_path / "spill" / "raw").exists()
+
+
+def test_rerun_is_a_no_op_and_different_inputs_need_overwrite(images, tiny_weights, tmp_path):
+    out = tmp_path / "out"
+    pairs = [("01.jpg", "02.jpg"), ("02.jpg", "03.jpg")]
+    f, m = match_images_dir(images, pairs, conf(tiny_weights), out, progress=False)
+    before = (f.read_bytes(), m.read_bytes(), f.stat().st_mtime_ns)
+    r = run_match_stage(images, pairs, conf(tiny_weights), out, progress=False)
+    assert r.stats.get("up_to_date") and f.stat().st_mtime_ns == before[2]
+    with pytest.raises(OutputExistsError, match="differs in quantization.*--overwrite"):
+        match_images_dir(images, pairs, conf(tiny_weights), out, cell_size=8, progress=False)
+    with pytest.raises(OutputExistsError, match="pairs_sha256"):
+        match_images_dir(images, pairs + [("01.jpg", "03.jpg")], conf(tiny_weights), out, progress=False)
+    assert (f.read_bytes(), m.read_bytes()) == before[:2]  # refused runs touch nothing
+    match_images_dir(images, pairs, conf(tiny_weights), out, cell_size=8, overwrite=True, progress=False)
+    state = json.loads((out / "match_state.json").read_text())
+    assert state["status"] == "done" and state["fingerprint"]["quantization"]["cell_size"] == 8
+    # hloc files that this stage did not write are never replaced silently
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "features.h5").write_bytes(b"someone else's")
+    with pytest.raises(OutputExistsError, match="not written by"):
+        match_images_dir(images, pairs, conf(tiny_weights), foreign, progress=False)
+    assert (foreign / "features.h5").read_bytes() == b"someone else's"
+
+
+def test_unquantized_queries_keep_exact_keypoints(images, tiny_weights, tmp_path):
+    r = run_match_stage(images, "exhaustive", conf(tiny_weights), tmp_path / "out", unquantized=["sub/04.jpg"],
+                        cell_size=8, max_error=4, keep_raw=True, progress=False)
+    from fmrt_sfm.match import _hash_name, _npz
+
+    raw_pts = {}
+    for a, b in h5io.list_pairs(r.matches_path):
+        raw = _npz(tmp_path / "out" / "raw" / "pairs" / f"{_hash_name(a, b)}.npz")
+        raw_pts.setdefault(a, []).append(raw["keypoints0"])
+        raw_pts.setdefault(b, []).append(raw["keypoints1"])
+    for name, pts in raw_pts.items():
+        exact = np.unique(np.concatenate(pts), axis=0)
+        kp = h5io.read_keypoints(r.features_path, name)
+        assert {tuple(p) for p in kp} <= {tuple(p) for p in exact}  # keypoints are observed positions
+        if name == "sub/04.jpg":  # the query: every observed position is kept
+            assert len(kp) == len(exact)
+        else:  # quantized: at most one keypoint per 8 px cell
+            cells = np.floor(kp / 8).astype(int)
+            assert len(np.unique(cells, axis=0)) == len(kp)
+
+
+def test_detector_based_matcher_writes_features_once(images, tmp_path):
+    from fmrt_sfm.matchers import load_matcher
+
+    c = {"model": {"name": "sift", "backend": "opencv", "max_num_features": 1000},
+         "preprocessing": {"resize_max": 320}}
+    pairs = [("01.jpg", "02.jpg"), ("02.jpg", "03.jpg"), ("01.jpg", "03.jpg")]
+    f, m = match_images_dir(images, pairs, c, tmp_path / "out", progress=False)
+    matcher = load_matcher(c)
+    feats = {n: matcher.extract(matcher.load_image(images / n)) for n in ("01.jpg", "02.jpg", "03.jpg")}
+    for n, ref in feats.items():
+        got = h5io.read_features(f, n)
+        np.testing.assert_array_equal(got["keypoints"], ref["keypoints"])
+        np.testing.assert_array_equal(got["descriptors"], ref["descriptors"])
+    with h5py.File(f, "r") as hf:
+        assert hf["01.jpg"]["descriptors"].shape[0] == 128  # hloc's D×N
+    for a, b in pairs:
+        ref = matcher.match(feats[a], feats[b])
+        with h5py.File(m, "r") as hf:
+            np.testing.assert_array_equal(hf[h5io.pair_key(a, b)]["matches0"][()], ref["matches0"])
+        assert (ref["matches0"] >= 0).sum() > 30
+
+
+# -- kill -9 and resume --------------------------------------------------------------------------
+def _cli(args):
+    return [sys.executable, "-m", "fmrt_sfm", "match", *map(str, args)]
+
+
+def test_kill9_then_resume_gives_the_same_files(tiny_weights, tmp_path):
+    imgs = tmp_path / "imgs"
+    shutil.copytree(LUND, imgs)  # 8 images → 28 pairs
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    common = ["--images", imgs, "--pairs", "exhaustive", "--weights", tiny_weights, "--resize", "320",
+              "--no-progress"]
+    ref = subprocess.run(_cli([*common, "--out", tmp_path / "ref"]), env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert ref.returncode == 0, ref.stderr
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(_cli([*common, "--out", out]), env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    raw = out / "raw" / "pairs"
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and proc.poll() is None:
+        if raw.is_dir() and len(list(raw.glob("*.npz"))) >= 3:
+            break
+        time.sleep(0.005)
+    assert proc.poll() is None, "the run finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = len(list(raw.glob("*.npz")))
+    assert 3 <= done < 28, done
+    assert not (out / "features.h5").exists()
+    assert json.loads((out / "match_state.json").read_text())["status"] == "running"
+    res = subprocess.run(_cli([*common, "--out", out]), env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    n_before = int(res.stdout.split(" done before")[0].rsplit("(", 1)[1])  # "matched 25 pairs (3 done before)"
+    assert n_before == done
+    for name in ("features.h5", "matches.h5", "pairs.txt"):
+        assert (out / name).read_bytes() == (tmp_path / "ref" / name).read_bytes(), name
+    assert not raw.exists()
+
+
+# -- bad input: one clear error, nothing written --------------------------------------------------
+def _err_line(capsys, argv):
+    rc = cli_main(["match", *map(str, argv), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    return rc, [line for line in err if "fmrt-sfm match: error" in line]
+
+
+def test_corrupt_image(images, tiny_weights, tmp_path, capsys):
+    imgs = tmp_path / "imgs"
+    shutil.copytree(images, imgs)
+    (imgs / "sub" / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 this is not a jpeg")
+    out = tmp_path / "out"
+    rc, lines = _err_line(capsys, ["--images", imgs, "--pairs", "exhaustive", "--weights", tiny_weights, "--out", out])
+    assert rc == 2 and len(lines) == 1 and "sub/broken.jpg" in lines[0] and "cannot decode" in lines[0]
+    assert not out.exists()
+
+
+def test_pairs_naming_a_missing_image(images, tiny_weights, tmp_path, capsys):
+    pairs = write_pairs_file(tmp_path / "pairs.txt", [("01.jpg", "02.jpg"), ("01.jpg", "sub/missing.jpg")])
+    out = tmp_path / "out"
+    rc, lines = _err_line(capsys, ["--images", images, "--pairs", f"file:{pairs}", "--weights", tiny_weights,
+                                   "--out", out])
+    assert rc == 2 and len(lines) == 1 and "'sub/missing.jpg'" in lines[0] and str(images) in lines[0]
+    assert not out.exists()
+
+
+def test_names_with_spaces_in_a_pairs_file(images, tiny_weights, tmp_path, capsys):
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("01.jpg 02.jpg\nmy photo.jpg 02.jpg\n")
+    out = tmp_path / "out"
+    rc, lines = _err_line(capsys, ["--images", images, "--pairs", f"file:{pairs}", "--weights", tiny_weights,
+                                   "--out", out])
+    assert rc == 2 and len(lines) == 1 and f"{pairs}:2" in lines[0] and "spaces" in lines[0]
+    assert not out.exists()
+
+
+def test_image_root_without_images(tiny_weights, tmp_path, capsys):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "notes.txt").write_text("nothing here")
+    out = tmp_path / "out"
+    rc, lines = _err_line(capsys, ["--images", empty, "--pairs", "exhaustive", "--weights", tiny_weights, "--out", out])
+    assert rc == 2 and len(lines) == 1 and f"{empty}: no images found" in lines[0]
+    assert not out.exists()
+
+
+def test_missing_weights_and_bad_spec(images, tmp_path, capsys):
+    out = tmp_path / "out"
+    rc, lines = _err_line(capsys, ["--images", images, "--pairs", "exhaustive", "--weights", tmp_path / "nope.pt",
+                                   "--out", out])
+    assert rc == 2 and len(lines) == 1 and "nope.pt" in lines[0]
+    rc, lines = _err_line(capsys, ["--images", images, "--pairs", "sequential:x", "--out", out])
+    assert rc == 2 and len(lines) == 1 and "sequential:x" in lines[0]
+    with pytest.raises(UserError, match="no pairs"):
+        match_images_dir(images, [], "sift", out, progress=False)
+    assert not out.exists()
