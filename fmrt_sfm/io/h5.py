@@ -182,7 +182,7 @@ def read_keypoints(path: PathLike, name: str) -> np.ndarray:
 
 
 def list_images(path: PathLike) -> List[str]:
-    """Names of all images in a features file (groups holding ``keypoints``), in file order."""
+    """Names of all images in a features file (groups holding ``keypoints``), in key order."""
     names: List[str] = []
     with _open(path) as f:
         def visit(n, obj):
@@ -207,7 +207,7 @@ def read_matches(path: PathLike, name0: str, name1: str) -> Tuple[np.ndarray, np
 
 
 def list_pairs(path: PathLike) -> List[Tuple[str, str]]:
-    """The (name0, name1) of every pair written with names stored (our files), in file order."""
+    """The (name0, name1) of every pair written with names stored (our files), in key order."""
     out: List[Tuple[str, str]] = []
     with _open(path) as f:
         def visit(n, obj):
