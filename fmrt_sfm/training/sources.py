@@ -37,14 +37,20 @@ def register_source(name: str, factory: Callable) -> None:
 
 
 class MixedPairs(torch.utils.data.Dataset):
-    """Index i draws its source by weight (deterministically from seed, epoch, i)."""
+    """Index i draws its source by weight (deterministically from seed, epoch, i // group).
 
-    def __init__(self, datasets: List[torch.utils.data.Dataset], weights: List[float], length: int, seed: int):
+    ``group`` = the batch size, so that every batch comes from one source (sources carry
+    different ground-truth keys: homographies or depth + pose).
+    """
+
+    def __init__(self, datasets: List[torch.utils.data.Dataset], weights: List[float], length: int, seed: int,
+                 group: int = 1):
         self.datasets = datasets
         w = np.asarray(weights, np.float64)
         self.p = w / w.sum()
         self.length = length
         self.seed = seed
+        self.group = max(1, group)
         self.epoch = 0
 
     def __len__(self):
@@ -57,10 +63,12 @@ class MixedPairs(torch.utils.data.Dataset):
                 d.set_epoch(epoch)
 
     def __getitem__(self, i):
-        rng = np.random.default_rng([self.seed, self.epoch, i, 7])
-        k = int(rng.choice(len(self.datasets), p=self.p))
+        if len(self.datasets) == 1:
+            d = self.datasets[0]
+            return d[i % len(d)]
+        k = int(np.random.default_rng([self.seed, self.epoch, i // self.group, 7]).choice(len(self.datasets), p=self.p))
         d = self.datasets[k]
-        return d[int(rng.integers(len(d)))] if len(self.datasets) > 1 else d[i % len(d)]
+        return d[int(np.random.default_rng([self.seed, self.epoch, i, 11]).integers(len(d)))]
 
 
 def build_sources(cfg, rank: int = 0, world: int = 1) -> MixedPairs:
@@ -78,7 +86,7 @@ def build_sources(cfg, rank: int = 0, world: int = 1) -> MixedPairs:
         weights.append(float(spec.get("weight", 1.0)))
     if not dsets:
         raise ValueError("no training source with positive weight")
-    return MixedPairs(dsets, weights, cfg.epoch_steps * cfg.batch_size, seed)
+    return MixedPairs(dsets, weights, cfg.epoch_steps * cfg.batch_size, seed, group=cfg.batch_size)
 
 
 def validation_batches(cfg) -> List[Dict[str, Any]]:

@@ -26,6 +26,7 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 import torch
+import torch.distributed as dist
 
 from .. import logger
 from ..config import get_config
@@ -55,6 +56,8 @@ class TrainConfig:
     decay_every_epochs: float = 4.0
     decay_gamma: float = 0.5
     max_steps: int = 30000
+    max_minutes: float = 0.0  # stop (with a checkpoint) after this much wall time in this process; 0 = no limit
+    amp: bool = False  # bf16 autocast on CUDA
     clip: float = 0.5
     seed: int = 0
     workers: int = 1
@@ -144,8 +147,6 @@ def train(cfg: TrainConfig) -> Path:
     device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0"))) if torch.cuda.is_available() \
         else torch.device("cpu")
     if distributed:
-        import torch.distributed as dist
-
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -199,13 +200,15 @@ def train(cfg: TrainConfig) -> Path:
     radius = model.fmb.radius_px if model.fmb is not None else 1.0
     last_val: Dict[str, float] = {}
     epoch = step // cfg.epoch_steps
+    stop = False
     while step < cfg.max_steps:
         ds.set_epoch(epoch)
         start_in_epoch = step - epoch * cfg.epoch_steps
         sampler = range((start_in_epoch * cfg.batch_size), cfg.epoch_steps * cfg.batch_size)
         loader = torch.utils.data.DataLoader(
             torch.utils.data.Subset(ds, list(sampler)), batch_size=cfg.batch_size, shuffle=False,
-            num_workers=cfg.workers, collate_fn=collate, persistent_workers=False)
+            num_workers=cfg.workers, collate_fn=collate, persistent_workers=False,
+            generator=torch.Generator().manual_seed(cfg.seed * 7919 + epoch))  # keep the global RNG for the model
         acc: Dict[str, List[float]] = {}
         for batch in loader:
             if step >= cfg.max_steps:
@@ -215,7 +218,8 @@ def train(cfg: TrainConfig) -> Path:
                 g["lr"] = lr
             batch = _to(batch, device)
             batch.update(coarse_supervision(batch))
-            res = ddp_model(batch)
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.amp and device.type == "cuda"):
+                res = ddp_model(batch)
             losses = fmrt_loss(res, batch, mcfg, radius)
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
@@ -242,18 +246,41 @@ def train(cfg: TrainConfig) -> Path:
                 log_f.write(json.dumps({"step": step, **last_val}) + "\n")
                 log_f.flush()
                 logger.info("validation @%d: %s", step, {k: round(v, 4) for k, v in last_val.items()})
-            if rank == 0 and (step % cfg.ckpt_every == 0 or step == cfg.max_steps):
+            out_of_time = cfg.max_minutes > 0 and (time.time() - t0) > cfg.max_minutes * 60
+            if distributed and cfg.max_minutes > 0:  # all ranks stop at the same step
+                flag = torch.tensor([float(out_of_time)], device=device)
+                dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+                out_of_time = bool(flag.item())
+            if out_of_time:
+                stop = True
+            if rank == 0 and (step % cfg.ckpt_every == 0 or step == cfg.max_steps or stop):
                 wall = wall_before + time.time() - t0
                 _atomic_save({"model": model.state_dict(), "optim": opt.state_dict(), "step": step,
                               "wall": wall, "rng": torch.get_rng_state(), "model_config": mcfg.to_dict()}, ckpt)
                 save_weights(model, out / cfg.export_name, card=training_card(cfg, step, wall, last_val, world,
                                                                              device))
+            if stop:
+                break
+        if stop:
+            if rank == 0:
+                logger.info("time limit of %.1f min reached at step %d", cfg.max_minutes, step)
+            break
         epoch += 1
     if log_f:
         log_f.close()
     if distributed:
-        import torch.distributed as dist
-
+        # replicas must hold identical weights: gather one checksum per rank and record them
+        flat = torch.cat([p.detach().double().flatten() for p in model.parameters()])
+        mine = torch.stack([flat.sum(), (flat * torch.arange(flat.numel(), dtype=torch.float64,
+                                                               device=flat.device) % 9973).sum()])
+        allsums = [torch.zeros_like(mine) for _ in range(world)]
+        dist.all_gather(allsums, mine)
+        if rank == 0:
+            sums = [s.tolist() for s in allsums]
+            agree = all(torch.allclose(allsums[0], s, rtol=0, atol=1e-9) for s in allsums)
+            (out / "ddp_agreement.json").write_text(json.dumps({"step": step, "world": world, "agree": agree,
+                                                                "checksums": sums}) + "\n")
+            logger.info("DDP: %d ranks %s at step %d", world, "agree" if agree else "DISAGREE", step)
         dist.barrier()
         dist.destroy_process_group()
     return out / cfg.export_name

@@ -1,0 +1,103 @@
+"""Training stack: the loss goes down, resume is exact, two gloo processes stay in sync."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from fmrt_sfm import FMRT, get_config
+from fmrt_sfm.training.homographic import HomographicPairs, list_images
+from fmrt_sfm.training.losses import fmrt_loss
+from fmrt_sfm.training.supervision import coarse_supervision
+from fmrt_sfm.training.train import TrainConfig, collate, lr_at, train
+from fmrt_sfm.weights import read_weights
+
+PHOTOS = Path(__file__).parent / "data" / "photos"
+
+
+def _cfg(out: Path, **kw) -> TrainConfig:
+    base = dict(out=str(out), preset="tiny", size=[96, 64], batch_size=2, epoch_steps=3, max_steps=4,
+                workers=0, log_every=1, val_every=0, ckpt_every=2,
+                sources={"homographic": {"root": str(PHOTOS), "weight": 1.0}})
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_homographic_pairs_are_deterministic_and_consistent():
+    ds = HomographicPairs(list_images(PHOTOS), size=(96, 64), length=4, seed=3)
+    a, b = ds[1], ds[1]
+    assert torch.equal(a["image1"], b["image1"]) and torch.equal(a["H_0to1"], b["H_0to1"])
+    spv = coarse_supervision({k: v[None] for k, v in a.items() if torch.is_tensor(v)})
+    # every GT pair maps within one cell of where H sends the cell centre
+    assert spv["spv_b_ids"].numel() > 0
+    w = spv["spv_w_pt0"][0, spv["spv_i_ids"]]
+    j = spv["spv_j_ids"]
+    jc = torch.stack([(j % 12).float() * 8 + 4.5, (j // 12).float() * 8 + 4.5], -1)
+    assert (w - jc).abs().max() <= 4.0 + 1e-4
+
+
+def test_loss_decreases_when_fitting_one_batch():
+    torch.manual_seed(0)
+    cfg = get_config("tiny")
+    model = FMRT(cfg).train()
+    ds = HomographicPairs(list_images(PHOTOS), size=(96, 64), length=2, seed=0, photometric_strength=0.0)
+    batch = collate([ds[0], ds[1]])
+    batch.update(coarse_supervision(batch))
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(25):
+        out = model(batch)
+        loss = fmrt_loss(out, batch, cfg, model.fmb.radius_px)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert losses[-1] < 0.7 * losses[0], losses
+
+
+def test_lr_schedule_follows_the_paper_shape():
+    c = TrainConfig(epoch_steps=10, warmup_epochs=3, decay_every_epochs=4, decay_gamma=0.5)
+    assert lr_at(0, c, 1.0) == pytest.approx(0.1)  # warm-up starts at lr/10 (8e-4 for 8e-3)
+    assert lr_at(30, c, 1.0) == pytest.approx(1.0)
+    assert lr_at(69, c, 1.0) == pytest.approx(1.0)
+    assert lr_at(70, c, 1.0) == pytest.approx(0.5)
+    assert lr_at(110, c, 1.0) == pytest.approx(0.25)
+
+
+def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tmp_path):
+    train(_cfg(tmp_path / "straight", max_steps=4))
+    train(_cfg(tmp_path / "resumed", max_steps=2))
+    assert json.loads((tmp_path / "resumed" / "log.jsonl").read_text().splitlines()[-1])["step"] == 2
+    train(_cfg(tmp_path / "resumed", max_steps=4))  # picks up last.pt at step 2
+    a = torch.load(tmp_path / "straight" / "last.pt", weights_only=True)
+    b = torch.load(tmp_path / "resumed" / "last.pt", weights_only=True)
+    assert a["step"] == b["step"] == 4
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    cfg, sd, card = read_weights(tmp_path / "resumed" / "fmrt_cpu.pt")
+    assert cfg.name == "tiny" and card["steps"] == 4 and all(v.dtype != torch.float32 for v in sd.values())
+
+
+def test_resume_refuses_a_different_model_config(tmp_path):
+    train(_cfg(tmp_path / "r", max_steps=2))
+    with pytest.raises(RuntimeError, match="another model config"):
+        train(_cfg(tmp_path / "r", max_steps=4, model_overrides={"l1": 2}))
+
+
+def test_two_gloo_processes_agree(tmp_path):
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29533",
+           "-m", "fmrt_sfm", "train", "--out", str(out), "--set", "preset=tiny", "size=[96,64]", "batch_size=1",
+           "epoch_steps=3", "max_steps=3", "workers=0", "val_every=0", "ckpt_every=3", "threads=1",
+           f'sources={{"homographic": {{"root": "{PHOTOS}", "weight": 1.0}}}}']
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rec = json.loads((out / "ddp_agreement.json").read_text())
+    assert rec["world"] == 2 and rec["step"] == 3 and rec["agree"] is True
+    assert rec["checksums"][0] == rec["checksums"][1]
