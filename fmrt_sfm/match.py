@@ -315,7 +315,8 @@ def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf
     check_images_readable(image_dir, names, progress)
     logger.info("matching %d pairs of %d images from %s with %s -> %s", len(pairs), len(names), image_dir,
                 conf.get("output") or conf["model"]["name"], out)
-    logger.debug("matcher conf: %s", canonical_json(matcher.conf))
+    logger.info("matcher conf: %s; quantization: %s", canonical_json(matcher.conf),
+                canonical_json(fingerprint["quantization"]))
 
     out.mkdir(parents=True, exist_ok=True)
     with _lock(out):

@@ -93,5 +93,6 @@ def run(args) -> int:
     elif "extract_s" in s:
         n_img = s.get("images_computed", s.get("images_extracted", 0))
         print(f"matched {s['pairs_matched']} pairs ({s['pairs_done_before']} done before): per-image stage "
-              f"{s['extract_s']:.1f} s for {n_img} images, pair stage {s['pair_match_s']:.1f} s")
+              f"{s['extract_s']:.1f} s for {n_img} images ({2 * s['pairs_matched']} runs without the per-image "
+              f"cache), pair stage {s['pair_match_s']:.1f} s")
     return 0
