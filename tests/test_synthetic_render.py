@@ -1,7 +1,6 @@
 """Known-answer geometry of the synthetic renderer (fmrt_sfm.synthetic)."""
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest

@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
@@ -169,6 +170,7 @@ def generate_megadepth(out, seed: int = 0, scene: str = "room", n_scenes: int = 
             cams = sample_collection(sc, rng, n_views, W, H)
             views = _render_all(sc, cams, f"{name} render")
             images = [photometric_rgb(v.rgb, rng, photometric) for v in views]
+            views = [replace(v, rgb=None, st=None) for v in views]  # overlaps need depth, xyz, quad
             pairs = []
             for i in range(len(views)):
                 for j in range(i + 1, len(views)):
@@ -388,7 +390,8 @@ def generate_inloc(out, seed: int = 0, scans: int = 2, yaw_step: int = 60, pitch
                     xyz_scan[~v.valid] = np.nan
                     rel = write_inloc_cutout(tmp, floor, scan, yaw, pitch, v.rgb, xyz_scan, dtype)
                     cam.name = rel
-                    cut_views.append((rel, v))
+                    # co-visibility with queries needs only the camera, depth and surface ids
+                    cut_views.append((rel, View(cam, None, v.depth, None, v.quad, None)))
                 floor_info["scans"].append(scan)
                 floor_info["cutouts"] += len(cuts)
             # queries of this floor

@@ -30,11 +30,12 @@ class View:
     """One rendered view. ``depth`` 0 and ``xyz`` NaN and ``quad`` -1 where no surface."""
 
     camera: Camera
-    rgb: np.ndarray  # H×W×3 uint8 (clean render, before photometric changes)
+    rgb: Optional[np.ndarray]  # H×W×3 uint8 (clean render, before photometric changes)
     depth: np.ndarray  # H×W float32, camera-frame z (m)
-    xyz: np.ndarray  # H×W×3 float32 world points
+    xyz: Optional[np.ndarray]  # H×W×3 float32 world points
     quad: np.ndarray  # H×W int32 quad index
-    st: np.ndarray  # H×W×2 float32 quad coordinates
+    st: Optional[np.ndarray]  # H×W×2 float32 quad coordinates
+    # (generators drop rgb/xyz/st of views they keep only for visibility tests)
 
     @property
     def valid(self) -> np.ndarray:
