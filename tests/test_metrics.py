@@ -76,6 +76,14 @@ def test_too_few_matches_is_failure():
     assert M.estimate_pose(np.zeros((0, 2)), np.zeros((0, 2)), K0, K1) is None
 
 
+def test_degenerate_zero_motion_is_failure_not_crash():
+    # identical points in both images: OpenCV's 5-point solver raises; this must count as a failure
+    K = np.array([[525.0, 0, 320], [0, 525, 240], [0, 0, 1]])
+    p = np.random.default_rng(0).uniform(0, 600, (20, 2))
+    assert M.estimate_pose(p, p.copy(), K, K) is None
+    assert M.estimate_homography(np.zeros((10, 2)), np.zeros((10, 2))) is None
+
+
 def test_pose_auc_hand_computed():
     # e = [0, 1, 3, 12, inf], recall = [0, .25, .5, .75, 1]
     # @5 : x=[0,1,3,5],    y=[0,.25,.5,.5]     → (0.125 + 0.75 + 1.0) / 5          = 0.375

@@ -85,7 +85,8 @@ def estimate_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.n
     may return several stacked 3×3 solutions — each is passed to ``cv2.recoverPose`` and the one
     with most cheirality inliers is kept (OpenCV narrows the shared inlier mask in place, exactly
     as in LoFTR's loop). Returns (R 3×3, t (3,), inlier mask (N,) bool).
-    Fewer than 5 matches or no E → ``None``.
+    Fewer than 5 matches, no E, or a degenerate configuration on which OpenCV raises (e.g. all
+    points unmoved; LoFTR would crash there) → ``None``.
     """
     kpts0 = np.asarray(kpts0, np.float64).reshape(-1, 2)
     kpts1 = np.asarray(kpts1, np.float64).reshape(-1, 2)
@@ -94,16 +95,19 @@ def estimate_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.n
     K0, K1 = np.asarray(K0, np.float64), np.asarray(K1, np.float64)
     k0, k1 = _normalize(kpts0, K0), _normalize(kpts1, K1)
     ransac_thr = thresh / np.mean([K0[0, 0], K1[1, 1], K0[0, 0], K1[1, 1]])
-    E, mask = cv2.findEssentialMat(k0, k1, np.eye(3), threshold=ransac_thr, prob=conf, method=cv2.RANSAC)
-    if E is None or mask is None or E.size == 0:
+    try:
+        E, mask = cv2.findEssentialMat(k0, k1, np.eye(3), threshold=ransac_thr, prob=conf, method=cv2.RANSAC)
+        if E is None or mask is None or E.size == 0:
+            return None
+        best, ret = 0, None
+        for _E in np.split(E, len(E) // 3):
+            # as in LoFTR, ``mask`` is passed (and updated in place by OpenCV) across solutions
+            n, R, t, _ = cv2.recoverPose(_E, k0, k1, np.eye(3), 1e9, mask=mask)
+            if n > best:
+                ret = (R, t[:, 0], mask.ravel() > 0)
+                best = n
+    except cv2.error:  # degenerate input (e.g. zero motion: OpenCV's 5-point solver asserts) → no E
         return None
-    best, ret = 0, None
-    for _E in np.split(E, len(E) // 3):
-        # as in LoFTR, ``mask`` is passed (and updated in place by OpenCV) across solutions
-        n, R, t, _ = cv2.recoverPose(_E, k0, k1, np.eye(3), 1e9, mask=mask)
-        if n > best:
-            ret = (R, t[:, 0], mask.ravel() > 0)
-            best = n
     return ret
 
 
@@ -200,7 +204,10 @@ def estimate_homography(kpts0: np.ndarray, kpts1: np.ndarray, scores: Optional[n
     k0, k1 = top_k_matches(kpts0, kpts1, scores, max_matches)
     if len(k0) < 4:
         return None
-    H, mask = cv2.findHomography(k0.astype(np.float64), k1.astype(np.float64), cv2.RANSAC, thresh)
+    try:
+        H, mask = cv2.findHomography(k0.astype(np.float64), k1.astype(np.float64), cv2.RANSAC, thresh)
+    except cv2.error:  # degenerate input → no H
+        return None
     if H is None or H.shape != (3, 3) or not np.all(np.isfinite(H)):
         return None
     return H, mask.ravel() > 0

@@ -165,7 +165,7 @@ def pose_record(sample: Mapping[str, Any], k0, k1, scores, ransac_px: float = 0.
     frame (keypoints and K scaled to it, so the 0.5 px threshold is at that resolution, as in
     SuperGlue's ``--resize`` evaluation); ``"original"`` uses the stored resolution (LoFTR)."""
     K0, K1, T = (np.asarray(sample[k], np.float64) for k in ("K0", "K1", "T_0to1"))
-    if frame == "resized":
+    if frame == "resized" and resize:  # native resolution: the two frames coincide
         for i, (k, K) in enumerate(((k0, K0), (k1, K1))):
             h, w = sample[f"image{i}"].shape[:2]
             nw, nh = resized_hw(sample[f"image{i}"].shape, resize)
