@@ -270,3 +270,23 @@ def test_summary_and_table_with_failures():
     js = report._clean({"x": math.inf, "y": [math.nan, np.float32(1.5)]})
     assert json.dumps(js, allow_nan=False) == '{"x": "inf", "y": [null, 1.5]}'
     assert report.restore_inf(js)["x"] == math.inf
+
+
+def test_cli_fmrt_from_weights_file_is_recorded(shared_data, tmp_path, tiny_model, capsys):
+    """FMRT through the registry from an explicit --weights file: the file's hash and training card
+    are recorded with the results (FMRT numbers are only meaningful together with their weights)."""
+    from fmrt_sfm import save_weights
+    from fmrt_sfm.matchers.base import file_sha256
+
+    w = save_weights(tiny_model, tmp_path / "tiny.pt", card={"steps": 7, "preset": "tiny"})
+    root = shared_data / "eval" / "homography" / "graffiti"
+    out = tmp_path / "ev"
+    assert _cli(["evaluate", "homography", "--dataset", f"oxford:{root}", "--matchers", "fmrt", "--weights", str(w),
+                 "--resize", "320", "--warmup", "0", "--out", str(out), "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert f"fmrt weights: {w}" in text and "7 training steps" in text
+    data = json.loads((out / "homography-oxford.json").read_text())
+    assert data["matchers"]["fmrt"]["fingerprint"]["weights_sha256"] == file_sha256(w)
+    assert data["confs"]["fmrt"]["preprocessing"]["resize_max"] == 320
+    (rec,) = data["matchers"]["fmrt"]["records"]
+    assert rec["num_matches"] >= 0 and (rec["corner_err"] == "inf" or rec["corner_err"] >= 0)

@@ -128,7 +128,8 @@ def matcher_conf(name: str, resize: Optional[int], weights: Optional[Path]) -> D
     return conf
 
 
-def _factory(conf: Dict[str, Any], device: str, fingerprints: Dict[str, Any], name: str):
+def _factory(conf: Dict[str, Any], device: str, fingerprints: Dict[str, Any], name: str,
+             notes: Optional[Dict[str, str]] = None):
     def build():
         import torch
 
@@ -136,6 +137,12 @@ def _factory(conf: Dict[str, Any], device: str, fingerprints: Dict[str, Any], na
 
         m = load_matcher(conf, device=device)
         fingerprints[name] = m.fingerprint()
+        model = getattr(m, "model", None)
+        if notes is not None and getattr(model, "weights_path", None):
+            card = getattr(model, "card", None) or {}
+            sha = fingerprints[name].get("weights_sha256", "")
+            notes[name] = (f"{name} weights: {model.weights_path} (sha256 {sha[:12]}, "
+                           f"{card.get('steps', '?')} training steps, preset {card.get('preset', '?')})")
 
         def call(image0, image1):
             with torch.inference_mode():
@@ -250,9 +257,10 @@ def run(args) -> int:
             _append(rec_path, {"signature": sig})
 
         fingerprints: Dict[str, Any] = {}
+        notes: Dict[str, str] = {}
         factories = {}
         for name in names:
-            build = _factory(confs[name], args.device, fingerprints, name)
+            build = _factory(confs[name], args.device, fingerprints, name, notes)
 
             def checked(build=build, name=name):
                 fn = build()
@@ -273,6 +281,7 @@ def run(args) -> int:
                            progress=not args.no_progress)
         title = f"{args.task} on {fmt}:{root} ({n} pairs, resize {args.resize or 'native'}, {args.device})"
         extra = {"dataset_format": fmt, "dataset_root": str(root), "num_pairs": n, "reader_options": reader_opts,
+                 "notes": list(notes.values()),
                  "confs": confs, "command": "fmrt-sfm evaluate " + " ".join(_argv(args))}
         if fmt == SYNTH:
             from ..eval.hpatches_synth import GENERATOR_VERSION
@@ -282,6 +291,8 @@ def run(args) -> int:
                                report.results_dict(args.task, f"{fmt}:{root}", config, results, fingerprints, extra))
         png = report.write_png(args.out / f"{tag}.png", args.task, results, title)
         report.print_table(args.task, results, title=title, markdown=args.markdown)
+        for line in notes.values():
+            print(line)
         print(f"results: {js}\nfigure:  {png}\n")
     return 0
 
