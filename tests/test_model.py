@@ -1,0 +1,556 @@
+"""The FMRT network (issue #2): sizes, parameter counts, invariants of each block, gradients,
+determinism and ablations. CPU, small sizes, random weights; the paper preset is only counted,
+never run (except one 64×64 forward).
+
+Parameter counts are checked against an independent derivation from the paper / docs/design.md
+(``_expected_params``), not only against the number the code prints.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from fmrt_sfm import FMRT, get_config, match_images
+from fmrt_sfm.config import ABLATIONS, FMRTConfig
+from fmrt_sfm.image import preprocess
+from fmrt_sfm.model.awpe import AWPE
+from fmrt_sfm.model.backbone import ResNetFPN_8_2
+from fmrt_sfm.model.fmb import FMB, coarse_grid
+from fmrt_sfm.model.recformer import RecFormerStack
+from fmrt_sfm.training.losses import fmrt_loss
+from fmrt_sfm.training.supervision import coarse_supervision
+
+LOFTR_PARAMS = 11_561_456  # kornia.feature.LoFTR(pretrained=None), the 11.56 M of LoFTR's paper
+PAPER_PARAMS = 14_943_216  # regression guard: the paper preset as the code builds it (derivation below)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # 2 cores shared with background training: two OpenMP threads then stall each other at every
+    # op (measured 200x slower on the tiny model); one thread is fast and deterministic.
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def n_params(m: torch.nn.Module) -> int:
+    return sum(p.numel() for p in m.parameters())
+
+
+# -- an independent parameter count, from the paper's equations as docs/design.md reads them -------
+def _recformer_params(d: int, t) -> int:
+    h = d // 2
+    ks = t.dw_kernels
+    if t.attention == "gpal":
+        fpl = sum(d * k * k + d * h for k in ks)  # DW k×k (no bias) + 1×1 to C/2 (no bias)
+        qkv = 2 * h * h + 2 * d * h + 2 * d * h  # Q3,Q5: C/2→C/2; K3,K5,V3,V5: C→C/2
+        score = {"channel": 2 * (h * h + h), "token": 2 * (h + 1), "none": 0}[t.pwl]
+        attn = fpl + qkv + score + d * d + 2 * d  # PWL merge C→C + LayerNorm
+    else:
+        attn = 4 * d * d + 2 * d  # LoFTR: q, k, v, merge + LayerNorm
+    if t.lpffn_dw:
+        hid = t.lpffn_hidden or d
+        ffn = 2 * d * sum(k * k for k in ks) + 4 * d * sum(k * k for k in ks) + 8 * d * hid + hid * d
+    else:
+        ffn = 2 * d * 2 * d + 2 * d * d
+    return attn + ffn
+
+
+def _conv1d_stack_params(cin, hidden, cout) -> int:
+    total, c = 0, cin
+    for w in list(hidden) + [cout]:
+        total += c * w + w
+        c = w
+    return total
+
+
+def _expected_params(cfg: FMRTConfig) -> int:
+    assert cfg.backbone.type == "resnetfpn"
+    backbone = n_params(ResNetFPN_8_2(cfg.backbone.initial_dim, cfg.backbone.block_dims))
+    pe = {"awpe": 2 * _conv1d_stack_params(1, cfg.awpe_hidden, cfg.d_coarse),
+          "mlp": _conv1d_stack_params(2, cfg.awpe_hidden, cfg.d_coarse), "sinusoidal": 0, "none": 0}[cfg.pos_encoding]
+    coarse = 2 * cfg.l1 * _recformer_params(cfg.d_coarse, cfg.coarse)  # one self + one cross per repetition
+    fmb = 0
+    if cfg.use_fmb:
+        fmb = 2 * cfg.l2 * _recformer_params(cfg.d_fine, cfg.fine)
+        if cfg.fine_concat_coarse:
+            fmb += cfg.d_coarse * cfg.d_fine + cfg.d_fine + 2 * cfg.d_fine * cfg.d_fine + cfg.d_fine
+    return backbone + pe + coarse + fmb
+
+
+def _texture(h, w, seed=0, cell=5, batch=1):
+    g = torch.Generator().manual_seed(seed)
+    small = torch.rand(batch, 1, h // cell + 2, w // cell + 2, generator=g)
+    return torch.nn.functional.interpolate(small, size=(h, w), mode="bicubic", align_corners=False).clamp(0, 1)
+
+
+def _pair(h=64, w=96, dx=16, dy=8, seed=0, batch=1):
+    """image1 = image0 shifted by (dx, dy) px (whole cells: GT by a translation homography)."""
+    big = _texture(h + dy + 8, w + dx + 8, seed=seed, batch=batch)
+    i0 = big[..., :h, :w].contiguous()
+    i1 = big[..., dy:dy + h, dx:dx + w].contiguous()
+    H = torch.tensor([[1.0, 0, -dx], [0, 1.0, -dy], [0, 0, 1.0]])[None].repeat(batch, 1, 1)
+    return i0, i1, H
+
+
+def _tiny(seed=0, **over) -> FMRT:
+    torch.manual_seed(seed)
+    return FMRT(get_config("tiny", **over)).eval()
+
+
+# -- parameter counts -------------------------------------------------------------------------------
+def test_backbone_is_loftr_resnetfpn_8_2():
+    ours = ResNetFPN_8_2()  # paper widths 128 / 196 / 256
+    assert abs(n_params(ours) - 5.92e6) <= 0.01e6
+    from kornia.feature.loftr.backbone import ResNetFPN_8_2 as KorniaFPN
+
+    ref = KorniaFPN({"initial_dim": 128, "block_dims": [128, 196, 256]})
+    assert n_params(ours) == n_params(ref)
+    sd_ours, sd_ref = ours.state_dict(), ref.state_dict()
+    assert sd_ours.keys() == sd_ref.keys()
+    assert all(sd_ours[k].shape == sd_ref[k].shape for k in sd_ref)
+    # with LoFTR's weights the 1/8 output is LoFTR's exactly (the 1/2 map differs only in the
+    # bilinear upsampling convention, which any-size inputs need)
+    ours.load_state_dict(sd_ref)
+    ours.eval(), ref.eval()
+    x = _texture(64, 80)
+    with torch.inference_mode():
+        c_ours, f_ours = ours(x)
+        c_ref, f_ref = ref(x)
+    torch.testing.assert_close(c_ours, c_ref, rtol=1e-4, atol=1e-4)
+    assert f_ours.shape == f_ref.shape == (1, 128, 32, 40)
+
+
+def test_paper_preset_parameter_count():
+    cfg = get_config("paper")
+    m = FMRT(cfg)
+    n = n_params(m)
+    assert n == PAPER_PARAMS
+    assert n == _expected_params(cfg)
+    assert 10e6 < n < 20e6  # LoFTR 11.56 M; FMRT adds a second attention branch, PWL and the DW LPFFN
+    # block by block
+    assert n_params(m.backbone) == 5_915_888
+    assert n_params(m.pos_encoding) == 2 * _conv1d_stack_params(1, (32, 64, 128), 256) == 87_040
+    assert n_params(m.coarse_transformer) == 8 * _recformer_params(256, cfg.coarse) == 7_833_600
+    assert n_params(m.fmb) == 1_106_688
+    assert len(m.coarse_transformer.self_layers) == len(m.coarse_transformer.cross_layers) == 4  # L1
+    assert len(m.fmb.recformer.self_layers) == 2  # L2
+    assert (cfg.d_coarse, cfg.d_fine, cfg.window, cfg.match_threshold, cfg.beta, cfg.gamma) == (256, 128, 5, 0.2, 0.2, 8.0)
+
+
+def test_tiny_and_cpu_presets_are_the_same_blocks():
+    tiny = get_config("tiny")
+    assert n_params(FMRT(tiny)) == _expected_params(tiny)
+    cpu_cfg = get_config("cpu")
+    cpu = FMRT(cpu_cfg)
+    assert n_params(cpu.coarse_transformer) == 2 * 4 * _recformer_params(128, cpu_cfg.coarse)
+    assert n_params(cpu.fmb) == 2 * 1 * _recformer_params(64, cpu_cfg.fine) + (128 * 64 + 64) + (2 * 64 * 64 + 64)
+    assert n_params(cpu.pos_encoding) == 2 * _conv1d_stack_params(1, (32, 64), 128)
+    assert n_params(cpu) < n_params(FMRT(get_config("paper"))) / 3
+
+
+# expected sign of (ablation − full) on the paper preset
+_DIRECTION = {"no_awpe": -1, "pe_sinusoidal": -1, "pe_mlp": -1, "linear_attention": -1, "no_pwl": -1,
+              "no_lpffn_dw": -1, "no_fmb": -1, "dw_3_7": +1, "dw_5_7": +1, "full": 0}
+
+
+def test_every_ablation_is_covered():
+    assert set(_DIRECTION) == set(ABLATIONS)
+
+
+@pytest.mark.parametrize("ablation", sorted(ABLATIONS))
+def test_paper_ablation_parameter_counts(ablation):
+    full = n_params(FMRT(get_config("paper")))
+    cfg = get_config("paper", ablation=ablation)
+    n = n_params(FMRT(cfg))
+    assert n == _expected_params(cfg)
+    assert np.sign(n - full) == _DIRECTION[ablation]
+
+
+def test_ablation_deltas_known_values():
+    full = get_config("paper")
+    n = lambda a: n_params(FMRT(get_config("paper", ablation=a)))  # noqa: E731
+    base = n("full")
+    assert base - n("no_awpe") == 87_040
+    assert n("pe_sinusoidal") == n("no_awpe")  # a table, no parameters
+    # PWL scores: 2·(C/2·C/2 + C/2) per RecFormer; 8 coarse (C = 256) + 4 fine (C = 128)
+    assert base - n("no_pwl") == 8 * 2 * (128 * 128 + 128) + 4 * 2 * (64 * 64 + 64)
+    # 5×5 → 7×7 in FPL (C ch) and both LPFFN stages (2C, 4C): 24 weights per channel
+    assert n("dw_3_7") - base == 24 * 7 * (8 * 256 + 4 * 128)
+    assert n("dw_5_7") - n("dw_3_7") == 16 * 7 * (8 * 256 + 4 * 128)  # then 3×3 → 5×5: 16 more
+    assert base - n("no_fmb") == n_params(FMB(full))
+
+
+@pytest.mark.parametrize("ablation", sorted(ABLATIONS))
+def test_every_ablation_builds_and_runs_tiny(ablation):
+    torch.manual_seed(0)
+    cfg = get_config("tiny", ablation=ablation, match_threshold=0.0)
+    m = FMRT(cfg).eval()
+    i0, i1, _ = _pair(48, 64)
+    with torch.inference_mode():
+        out = m({"image0": i0, "image1": i1})
+    k = out["keypoints0"].shape[0]
+    assert k > 0
+    assert out["keypoints1"].shape == (k, 2) and out["confidence"].shape == (k,)
+    assert torch.isfinite(out["keypoints1"]).all() and torch.isfinite(out["confidence"]).all()
+    if ablation == "no_fmb":
+        assert m.fmb is None and torch.equal(out["keypoints1"], out["keypoints1_coarse"])
+    else:
+        assert (out["keypoints1"] != out["keypoints1_coarse"]).any()
+
+
+def test_paper_preset_single_forward_64px():
+    torch.manual_seed(0)
+    m = FMRT(get_config("paper", match_threshold=0.0, border_rm=0)).eval()
+    i0, i1, _ = _pair(64, 64)
+    with torch.inference_mode():
+        x = m.extract(i0)
+        out = m({"image0": i0, "image1": i1})
+    assert x["feat_c"].shape == (1, 256, 8, 8) and x["feat_f"].shape == (1, 128, 32, 32)
+    assert out["keypoints0"].shape[0] > 0 and torch.isfinite(out["keypoints1"]).all()
+
+
+# -- end to end through the public API -------------------------------------------------------------
+@pytest.mark.parametrize("shape0, shape1, resize", [
+    ((333, 517), (517, 333), None),
+    ((517, 333), (333, 517), None),
+    ((333, 517), (240, 322), None),  # different sizes, both non-square
+    ((333, 517), (517, 333), 256),   # resized: scales differ per axis
+])
+def test_odd_sizes_end_to_end(shape0, shape1, resize):
+    rng = np.random.default_rng(0)
+    small = rng.random((140, 140)).astype(np.float32)
+    big = (cv2.resize(small, (700, 700), interpolation=cv2.INTER_CUBIC).clip(0, 1) * 255).astype(np.uint8)
+    a = big[5:5 + shape0[0], 11:11 + shape0[1]]
+    b = big[19:19 + shape1[0], 3:3 + shape1[1]]
+    m = _tiny(match_threshold=0.0)
+    out = match_images(m, a, b, resize=resize)
+    k0, k1, conf = out["keypoints0"], out["keypoints1"], out["confidence"]
+    assert len(conf) > 0 and k0.shape == k1.shape == (len(conf), 2)
+    assert k0.dtype == k1.dtype == np.float32
+    for k, (h, w) in ((k0, shape0), (k1, shape1)):
+        assert (k[:, 0] >= -0.5).all() and (k[:, 0] <= w - 0.5).all()
+        assert (k[:, 1] >= -0.5).all() and (k[:, 1] <= h - 0.5).all()
+    # image-0 keypoints are coarse cell centres 8·x + 4.5 in the network image, mapped back per axis
+    p0 = preprocess(a, resize)
+    sx, sy = p0.scale[0].tolist()
+    cx = ((k0[:, 0] + 0.5) / sx - 0.5 - 4.5) / 8
+    cy = ((k0[:, 1] + 0.5) / sy - 0.5 - 4.5) / 8
+    np.testing.assert_allclose(cx, np.round(cx), atol=1e-3)
+    np.testing.assert_allclose(cy, np.round(cy), atol=1e-3)
+    assert (np.round(cx) >= 2).all() and (np.round(cx) < p0.resized_size[0] // 8 - 2).all()  # border_rm
+
+
+def test_padding_cells_never_match_end_to_end():
+    """Padded regions holding the *same* texture in both images still produce no match."""
+    m = _tiny(match_threshold=0.0, border_rm=0)
+    tex = _texture(64, 64, seed=3)
+    i0 = torch.zeros(1, 1, 64, 96)
+    i1 = torch.zeros(1, 1, 64, 96)
+    i0[..., :, :64] = _texture(64, 64, seed=4)
+    i1[..., :, :64] = _texture(64, 64, seed=4).roll(8, -1)
+    i0[..., :, 64:] = tex[..., :, :32]  # "padding" columns 8..11, identical content in both images
+    i1[..., :, 64:] = tex[..., :, :32]
+    mask = torch.ones(1, 8, 12, dtype=torch.bool)
+    mask[..., 8:] = False
+    with torch.inference_mode():
+        free = m({"image0": i0, "image1": i1})
+        masked = m({"image0": i0, "image1": i1, "mask0": mask, "mask1": mask})
+    pad = lambda ids: (ids % 12) >= 8  # noqa: E731
+    assert pad(free["i_ids"]).any()  # without masks the padded cells do match: the test can fail
+    assert masked["i_ids"].numel() > 0
+    assert not pad(masked["i_ids"]).any() and not pad(masked["j_ids"]).any()
+
+
+@pytest.mark.xfail(strict=True, reason="BUG fmrt.py _extract_pair: with equal image shapes and only one "
+                                       "mask given, both masks are dropped (mask = None unless both exist)")
+def test_one_mask_alone_is_honoured():
+    m = _tiny(match_threshold=0.0, border_rm=0)
+    i0, i1, _ = _pair(64, 96, seed=5)
+    mask0 = torch.ones(1, 8, 12, dtype=torch.bool)
+    mask0[..., 8:] = False
+    with torch.inference_mode():
+        out = m({"image0": i0, "image1": i1, "mask0": mask0})
+    assert out["i_ids"].numel() > 0
+    assert not ((out["i_ids"] % 12) >= 8).any()
+
+
+def test_padding_tokens_cannot_leak_into_valid_tokens():
+    """RecFormer stack: changing the features of padded cells changes no valid cell's output."""
+    torch.manual_seed(0)
+    cfg = get_config("tiny")
+    stack = RecFormerStack(32, cfg.coarse, 2).eval()
+    g = torch.Generator().manual_seed(1)
+    fa, fb = torch.randn(2, 7 * 9, 32, generator=g), torch.randn(2, 6 * 10, 32, generator=g)
+    ma = torch.zeros(2, 7, 9, dtype=torch.bool)
+    ma[0, :5, :7] = True
+    ma[1, :7, :4] = True
+    mb = torch.zeros(2, 6, 10, dtype=torch.bool)
+    mb[0, :6, :10] = True
+    mb[1, :3, :8] = True
+    ma, mb = ma.flatten(1), mb.flatten(1)
+    fa2 = torch.where(ma[..., None], fa, 100 * torch.randn(fa.shape, generator=g))
+    fb2 = torch.where(mb[..., None], fb, 100 * torch.randn(fb.shape, generator=g))
+    with torch.inference_mode():
+        oa, ob = stack(fa, fb, (7, 9), (6, 10), ma, mb)
+        oa2, ob2 = stack(fa2, fb2, (7, 9), (6, 10), ma, mb)
+        oa3, _ = stack(fa2, fb2, (7, 9), (6, 10))  # without masks the padding does leak
+    torch.testing.assert_close(oa[ma], oa2[ma], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(ob[mb], ob2[mb], rtol=1e-4, atol=1e-5)
+    assert (oa3[ma] - oa[ma]).abs().max() > 1e-2
+
+
+# -- AWPE -------------------------------------------------------------------------------------------
+def test_awpe_is_fx_plus_fy():
+    torch.manual_seed(0)
+    d, h, w = 16, 5, 7
+    pe = AWPE(d, (8, 12)).eval()
+    feat = torch.randn(2, d, h, w)
+    with torch.no_grad():
+        out = pe(feat)
+        # F^X, F^Y from each coordinate alone (normalised to [-1, 1] by the map size)
+        fx = torch.stack([pe.enc_x(torch.tensor([[[2 * x / (w - 1) - 1]]]))[0, :, 0] for x in range(w)], 1)
+        fy = torch.stack([pe.enc_y(torch.tensor([[[2 * y / (h - 1) - 1]]]))[0, :, 0] for y in range(h)], 1)
+    assert fx.shape == (d, w) and fy.shape == (d, h)
+    for y in range(h):
+        for x in range(w):
+            torch.testing.assert_close(out[:, :, y, x] - feat[:, :, y, x], (fx[:, x] + fy[:, y]).expand(2, d),
+                                       rtol=1e-5, atol=1e-5)
+    # two independent stacks (not one shared encoder), and a non-constant encoding
+    assert not torch.allclose(fx[:, : min(h, w)], fy[:, : min(h, w)])
+    assert (fx[:, 0] - fx[:, -1]).abs().max() > 1e-3 and (fy[:, 0] - fy[:, -1]).abs().max() > 1e-3
+    # F^X does not depend on the height (and vice versa)
+    with torch.no_grad():
+        e1, e2 = pe.encoding(3, w), pe.encoding(9, w)
+    torch.testing.assert_close(e1[:, 0] - e1[:, 0, :1], e2[:, 0] - e2[:, 0, :1], rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.xfail(strict=True, reason="REVIEW awpe.py: coordinates are normalised by the padded map size, "
+                                       "so zero-padding an image (batching, 840x840 square eval) changes the "
+                                       "position encoding of every valid cell; LoFTR's is padding-invariant")
+def test_awpe_encoding_of_valid_cells_is_padding_invariant():
+    torch.manual_seed(0)
+    pe = AWPE(16, (8, 12)).eval()
+    with torch.no_grad():
+        e = pe.encoding(6, 8)
+        e_padded = pe.encoding(6, 16)[:, :, :8]
+    torch.testing.assert_close(e, e_padded, rtol=1e-4, atol=1e-4)
+
+
+# -- FMB ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("win", [3, 5, 7])
+def test_fmb_window_geometry_known_answer(win):
+    """Raw features (no RecFormer, no coarse merge): a unique feature at fine pixel 4·j + 2 + d of B
+    moves P_B by exactly 2·d px, i.e. onto that fine pixel's centre; never beyond 2·(w//2) px."""
+    cfg = get_config("tiny", window=win, l2=0, fine_concat_coarse=False)
+    fmb = FMB(cfg).eval()
+    r = win // 2
+    c, hc, wc = cfg.d_fine, 5, 6
+    e = torch.zeros(c)
+    e[3] = 40.0  # e·e/√C = 400: a one-hot heatmap
+    i_cell, j_cell = 2 * wc + 3, 3 * wc + 2  # A: (y=2, x=3); B: (y=3, x=2)
+    cases = [(dx, dy) for dx in range(-r, r + 1) for dy in range(-r, r + 1)] + [(r + 1, 0), (0, -(r + 2))]
+    grid1 = coarse_grid(hc, wc)
+    for dx, dy in cases:
+        f0 = torch.zeros(1, c, 4 * hc, 4 * wc)
+        f1 = torch.zeros(1, c, 4 * hc, 4 * wc)
+        f0[0, :, 4 * 2 + 2, 4 * 3 + 2] = e
+        f1[0, :, 4 * 3 + 2 + dy, 4 * 2 + 2 + dx] = e
+        with torch.no_grad():
+            out = fmb(f0, f1, None, None, torch.tensor([0]), torch.tensor([i_cell]), torch.tensor([j_cell]), wc, wc)
+        off = out["offset"][0]
+        assert off.abs().max() <= 2 * r + 1e-5
+        if max(abs(dx), abs(dy)) <= r:
+            torch.testing.assert_close(off, torch.tensor([2.0 * dx, 2.0 * dy]), rtol=0, atol=1e-4)
+            # the refined keypoint is the centre of the fine pixel holding the feature (pixel-centre convention)
+            kp = grid1[j_cell] + off
+            fine_px = torch.tensor([4 * 2 + 2 + dx, 4 * 3 + 2 + dy], dtype=torch.float32)
+            torch.testing.assert_close(kp, 2 * fine_px + 0.5, rtol=0, atol=1e-4)
+        else:  # outside the window: a flat heatmap, σ = 0
+            torch.testing.assert_close(off, torch.zeros(2), rtol=0, atol=1e-4)
+
+
+def test_fine_offsets_stay_inside_window():
+    m = _tiny(match_threshold=0.0, border_rm=0)
+    i0, i1, _ = _pair(64, 96, seed=2)
+    r_px = 2 * (m.config.window // 2)
+    with torch.inference_mode():
+        out = m({"image0": i0, "image1": i1})
+        assert out["keypoints1"].shape[0] > 0
+        d = (out["keypoints1"] - out["keypoints1_coarse"]).abs()
+        assert (d <= r_px + 1e-5).all() and (d > 0).any()
+        # extreme fine features (peaked heatmaps) still stay inside
+        x0, x1 = m.extract(i0), m.extract(i1)
+        x0["feat_f"] = x0["feat_f"] * 1e3
+        x1["feat_f"] = x1["feat_f"] * 1e3
+        out = m.match_extracted(x0, x1)
+        d = (out["keypoints1"] - out["keypoints1_coarse"]).abs()
+    assert (d <= r_px + 1e-4).all()
+    assert d.max() > 0.5 * r_px
+
+
+# -- training step ------------------------------------------------------------------------------------
+def _train_step(model, seed=0):
+    cfg = model.config
+    i0, i1, H = _pair(64, 64, seed=seed)
+    data = {"image0": i0, "image1": i1, "H_0to1": H}
+    data.update(coarse_supervision(data))
+    assert int(data["spv_num_gt"][0]) > 10
+    model.train()
+    out = model(data)
+    losses = fmrt_loss(out, data, cfg, model.fmb.radius_px)
+    assert torch.isfinite(losses["loss"]) and losses["loss_f"] > 0 and int(losses["num_fine"]) > 0
+    losses["loss"].backward()
+    return losses
+
+
+def test_one_training_step_moves_every_parameter():
+    torch.manual_seed(0)
+    model = FMRT(get_config("tiny"))
+    before = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    _train_step(model)
+    no_grad = [n for n, p in model.named_parameters() if p.grad is None or not (p.grad != 0).any()]
+    assert not no_grad, f"no gradient reaches {no_grad}"
+    # Adam as in training (AdamW), without weight decay, so that only gradients can move a weight
+    torch.optim.Adam(model.parameters(), lr=1e-3).step()
+    after = model.state_dict()
+    unmoved = [n for n, _ in model.named_parameters() if torch.equal(before[n], after[n])]
+    assert not unmoved
+    # every block is reached (by name)
+    for block in ("backbone.", "pos_encoding.enc_x", "pos_encoding.enc_y", "coarse_transformer.self_layers",
+                  "coarse_transformer.cross_layers", "fmb.recformer", "fmb.down_proj", "fmb.merge_feat",
+                  ".gpal.fpl", ".pwl.score", ".lpffn.dw1", ".lpffn.dw2"):
+        assert any(block in n for n, _ in model.named_parameters()), block
+
+
+def test_cpu_preset_training_step_frozen_trunk():
+    torch.manual_seed(0)
+    model = FMRT(get_config("cpu"))
+    trunk = model.backbone.trunk
+    before = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    _train_step(model)
+    assert not trunk.training  # frozen BN statistics even in train()
+    trunk_names = {"backbone.trunk." + n for n, _ in trunk.named_parameters()}
+    assert trunk_names
+    for n, p in model.named_parameters():
+        if n in trunk_names:
+            assert not p.requires_grad and p.grad is None, n
+        else:
+            assert p.grad is not None and (p.grad != 0).any(), f"no gradient reaches {n}"
+    # Adam (per-parameter step size): at initialisation the attention query/key gradients of this
+    # preset are ~1e-9, 4 orders below the value/FFN ones; plain SGD would not move them in fp32
+    torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3).step()
+    after = model.state_dict()
+    for k in before:
+        if k.startswith("backbone.trunk."):
+            assert torch.equal(before[k], after[k]), k  # weights and running statistics
+        elif k in dict(model.named_parameters()):
+            assert not torch.equal(before[k], after[k]), k
+
+
+# -- batching and determinism -----------------------------------------------------------------------
+def test_eval_batch_of_two_equals_two_single_calls():
+    m = _tiny(match_threshold=0.0)
+    i0, i1, _ = _pair(64, 96, seed=7, batch=2)
+    with torch.inference_mode():
+        both = m({"image0": i0, "image1": i1})
+        singles = [m({"image0": i0[b:b + 1], "image1": i1[b:b + 1]}) for b in range(2)]
+    assert both["batch_indexes"].numel() == sum(s["i_ids"].numel() for s in singles) > 0
+    for b, s in enumerate(singles):
+        sel = both["batch_indexes"] == b
+        assert torch.equal(both["i_ids"][sel], s["i_ids"]) and torch.equal(both["j_ids"][sel], s["j_ids"])
+        for k in ("keypoints0", "keypoints1", "confidence"):
+            torch.testing.assert_close(both[k][sel], s[k], rtol=1e-4, atol=1e-4)
+
+
+def test_fixed_seed_gives_identical_models_and_outputs():
+    a, b, c = _tiny(seed=0), _tiny(seed=0), _tiny(seed=1)
+    sa, sb, sc = a.state_dict(), b.state_dict(), c.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert any(not torch.equal(sa[k], sc[k]) for k in sa)
+    i0, i1, H = _pair(64, 64, seed=3)
+    with torch.inference_mode():
+        oa, ob = a({"image0": i0, "image1": i1}), b({"image0": i0, "image1": i1})
+        oa2 = a({"image0": i0, "image1": i1})
+    for k in ("keypoints0", "keypoints1", "confidence", "i_ids", "j_ids"):
+        assert torch.equal(oa[k], ob[k]) and torch.equal(oa[k], oa2[k]), k
+    # training forward (random fine-stage sampling) is reproducible under the same seed too
+    data = {"image0": i0, "image1": i1, "H_0to1": H}
+    data.update(coarse_supervision(data))
+    res = []
+    for _ in range(2):
+        m = _tiny(seed=0).train()
+        torch.manual_seed(123)
+        out = m(data)
+        res.append((out["i_ids"], out["j_ids"], fmrt_loss(out, data, m.config, m.fmb.radius_px)["loss"].detach()))
+    assert all(torch.equal(x, y) for x, y in zip(res[0], res[1]))
+
+
+# -- 1600 px, slow ------------------------------------------------------------------------------------
+def _slow_requested(config) -> bool:
+    """Slow tests run only when asked for: ``-m slow`` or FMRT_SLOW=1 (a plain ``pytest`` skips them)."""
+    expr = config.getoption("markexpr") or ""
+    return os.environ.get("FMRT_SLOW") == "1" or ("slow" in expr and "not slow" not in expr)
+
+
+_FULL_1600 = textwrap.dedent(r"""
+    import json, sys, time, numpy as np, cv2, torch
+    torch.set_num_threads(int(sys.argv[2]))
+    from fmrt_sfm import FMRT, get_config, match_images
+    def hwm_mb():
+        return int(next(l for l in open("/proc/self/status") if l.startswith("VmHWM")).split()[1]) / 1024
+    rng = np.random.default_rng(0)
+    big = (cv2.resize(rng.random((400, 450)).astype(np.float32), (1800, 1400), interpolation=cv2.INTER_CUBIC)
+           .clip(0, 1) * 255).astype(np.uint8)
+    a, b = big[:1200, :1600], big[100:1300, 150:1750]
+    torch.manual_seed(0)
+    m = FMRT(get_config(sys.argv[1], match_threshold=0.0)).eval()  # random weights: MNN matches only
+    before = hwm_mb()
+    t = time.time()
+    out = match_images(m, a, b, resize=1600)
+    print(json.dumps({"matches": int(len(out["confidence"])), "growth_mb": hwm_mb() - before,
+                      "seconds": time.time() - t, "kp_max": out["keypoints1"].max(0).tolist()}))
+""")
+
+
+@pytest.mark.slow
+def test_full_model_at_1600px_runs_in_bounded_memory(request):
+    """cpu preset (random weights) on a 1600×1200 pair at resize=1600: runs, matches inside the image,
+    and peak memory stays far below a dense 30 000² score matrix pipeline (≥ 3 × 3.4 GiB)."""
+    if not _slow_requested(request.config):
+        pytest.skip("slow (several minutes): run with -m slow or FMRT_SLOW=1")
+    env = dict(os.environ, OMP_NUM_THREADS="1", MALLOC_MMAP_THRESHOLD_="65536")
+    res = subprocess.run([sys.executable, "-c", _FULL_1600, "cpu", "1"], capture_output=True, text=True, env=env,
+                         timeout=3600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    r = json.loads(res.stdout.strip().splitlines()[-1])
+    assert r["matches"] > 0 and r["growth_mb"] < 3500, r
+    assert r["kp_max"][0] <= 1599.5 and r["kp_max"][1] <= 1199.5, r
+
+
+# -- the benchmark command (fmrt-sfm benchmark model) -------------------------------------------------
+def test_benchmark_model_command_runs(tmp_path, capsys):
+    """Smoke run of the real command: tiny preset, one small size, JSON with timings and memory."""
+    from fmrt_sfm.cli import main
+
+    out = tmp_path / "bench.json"
+    rc = main(["benchmark", "model", "--models", "tiny", "--sizes", "64x48", "--repeats", "1",
+               "--fine-matches", "7", "--threads", "1", "--json", str(out)])
+    assert rc == 0
+    table = capsys.readouterr().out
+    assert "tiny" in table and "64x48" in table
+    r = json.loads(out.read_text())["results"][0]
+    assert r["model"] == "tiny" and r["size"] == [64, 48] and r["params"] == n_params(FMRT(get_config("tiny")))
+    assert r["forced"]["matches"] == 7  # exactly K matches went through the fine stage
+    assert r["forced"]["median_s"] > 0 and r["peak_mb"] > 0 and r["work_mb"] >= 0
+    assert set(r["forced"]["stages_s"]) == {"backbone", "coarse_tf", "matching", "fine"}
+    assert main(["benchmark", "model", "--sizes", "65x48"]) == 2  # sides must be multiples of 8
