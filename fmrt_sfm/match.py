@@ -53,7 +53,7 @@ from . import logger
 from .errors import UserError
 from .image import ImageReadError
 from .io import h5 as h5io
-from .matchers.base import BaseMatcher, canonical_json, to_plain
+from .matchers.base import BaseMatcher, canonical_json
 from .matchers.registry import get_conf, load_matcher
 from .pairs import Pair, check_pairs, list_images, pairs_from_spec, unique_pairs, write_pairs_file
 from .quantize import aggregate_pairs

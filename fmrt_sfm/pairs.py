@@ -144,7 +144,7 @@ def write_pairs_file(path: PathLike, pairs: Iterable[Pair]) -> Path:
     return path
 
 
-def pairs_from_covisibility(model: Union[PathLike, "object"], num_matched: int = 20, min_shared: int = 1
+def pairs_from_covisibility(model: Union[PathLike, "pycolmap.Reconstruction"], num_matched: int = 20, min_shared: int = 1
                             ) -> List[Pair]:
     """For each registered image of a COLMAP model, the ``num_matched`` images that observe most of
     the same 3D points (at least ``min_shared``), hloc's ``pairs_from_covisibility``."""

@@ -21,7 +21,7 @@ from __future__ import annotations
 import copy
 import importlib
 from importlib import metadata
-from typing import Any, Dict, Mapping, Optional, Type, Union
+from typing import Any, Dict, Mapping, Type, Union
 
 from ..errors import UserError
 from .base import BaseMatcher, ConfError, to_plain
@@ -158,7 +158,7 @@ def get_conf(name_or_conf: Union[str, Mapping[str, Any]]) -> Dict[str, Any]:
     return base
 
 
-def load_matcher(conf: Union[str, Mapping[str, Any]], device: Union[str, "object", None] = None) -> BaseMatcher:
+def load_matcher(conf: Union[str, Mapping[str, Any]], device: Union[str, "torch.device", None] = None) -> BaseMatcher:
     """Build the matcher a conf (or conf name) describes, in eval mode, on ``device`` (default CPU)."""
     conf = get_conf(conf)
     cls = get_matcher_class(conf["model"]["name"])
