@@ -60,7 +60,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         return int(args.func(args) or 0)
     except UserError as e:
         print(f"fmrt-sfm {args.command}: error: {e}", file=sys.stderr)
-        return 2
+        return int(getattr(e, "exit_code", 2))
     except KeyboardInterrupt:
         print(f"fmrt-sfm {args.command}: interrupted; finished work is kept, re-run to resume", file=sys.stderr)
         return 130

@@ -11,7 +11,7 @@ REPO = Path(__file__).resolve().parents[1]
 TEST_DATA = REPO / "tests" / "data"
 SHARED_DATA = Path(os.environ.get("FMRT_SHARED_DATA", REPO.parent / "shared" / "data"))
 
-torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+torch.set_num_threads(1)  # oversubscribed OpenMP threads on a shared 2-core box are ~30x slower
 
 
 @pytest.fixture(scope="session")

@@ -1,0 +1,50 @@
+"""``fmrt-sfm reconstruct``: photos → COLMAP model (see fmrt_sfm.sfm.reconstruct)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "reconstruct", help="build a COLMAP model from a folder of photos",
+        description="Pairs → matching (hloc-layout features.h5/matches.h5) → COLMAP database → pycolmap "
+                    "verification → incremental (or global) mapping → OUT/model (binary, text, PLY) and "
+                    "OUT/summary.json. Re-running on the same --out reuses finished stages.")
+    p.add_argument("--images", type=Path, required=True, help="folder of photos (searched recursively)")
+    p.add_argument("--out", type=Path, help="output folder (default: <images>/../fmrt-sfm-<matcher>)")
+    p.add_argument("--matcher", default="fmrt", help="fmrt (default) | fmrt-fast | sift | disk+lightglue | a plugin")
+    p.add_argument("--pairs", default="auto",
+                   help="auto (exhaustive up to 40 images, else retrieval:20) | exhaustive | sequential:K[:P] | "
+                        "retrieval:K | file:PATH | covisibility:MODEL[:K]")
+    p.add_argument("--mapper", choices=["incremental", "global"], default="incremental")
+    p.add_argument("--camera-mode", choices=["auto", "single", "per_image", "per_folder"], default="auto",
+                   help="how images share cameras (auto: by EXIF and size)")
+    p.add_argument("--camera-model", help="COLMAP camera model for EXIF-inferred cameras (e.g. SIMPLE_RADIAL, PINHOLE)")
+    p.add_argument("--intrinsics", type=Path, help="file with 'name MODEL W H params...' lines (fixed in BA)")
+    p.add_argument("--reference", type=Path, help="COLMAP model with known poses: triangulate into them")
+    p.add_argument("--weights", type=Path, help="FMRT weight file (default: the shipped fmrt_cpu.pt)")
+    p.add_argument("--resize", type=int, help="longer side given to the matcher (default: the conf's)")
+    p.add_argument("--min-inliers", type=int, default=15, help="verified matches a pair needs (default 15)")
+    p.add_argument("--plots", type=int, default=0, metavar="N", help="write match plots of N pairs to OUT/plots")
+    p.add_argument("--device", help="torch device for the matcher (default: cpu)")
+    p.add_argument("--overwrite", action="store_true", help="delete previous outputs in --out and start over")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import json
+
+    from ..sfm.reconstruct import ReconstructOptions, format_summary, reconstruct
+
+    out = args.out or args.images.resolve().parent / f"fmrt-sfm-{args.matcher.replace('+', '-')}"
+    opts = ReconstructOptions(matcher=args.matcher, pairs=args.pairs, mapper=args.mapper,
+                              camera_mode=args.camera_mode, camera_model=args.camera_model,
+                              intrinsics=str(args.intrinsics) if args.intrinsics else None,
+                              reference=str(args.reference) if args.reference else None,
+                              weights=str(args.weights) if args.weights else None, resize=args.resize,
+                              min_num_inliers=args.min_inliers, plots=args.plots, device=args.device,
+                              verbose=args.verbose)
+    summary = reconstruct(args.images, out, opts, overwrite=args.overwrite)
+    print(format_summary(summary))
+    print(f"summary: {Path(out) / 'summary.json'}")
+    return 0

@@ -1,0 +1,1 @@
+"""SfM stage functions on top of pycolmap."""

@@ -1,0 +1,271 @@
+"""Thin, typed pycolmap stage functions: database, verification, mapping, triangulation, summary.
+
+Keypoints come in hloc's pixel-centre convention (top-left pixel centre = (0, 0)) and are shifted
+by +0.5 into COLMAP's (top-left pixel centre = (0.5, 0.5)) exactly once, in
+:func:`import_features`. All COLMAP work is done by pycolmap; nothing here re-implements it.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import tempfile
+from pathlib import Path
+from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
+
+import numpy as np
+import pycolmap
+
+from .. import logger
+from ..errors import UserError
+
+CAMERA_MODES = {"auto": pycolmap.CameraMode.AUTO, "single": pycolmap.CameraMode.SINGLE,
+                "per_image": pycolmap.CameraMode.PER_IMAGE, "per_folder": pycolmap.CameraMode.PER_FOLDER}
+
+
+@contextlib.contextmanager
+def colmap_log(path: Optional[Path], verbose: bool = False):
+    """Send COLMAP's C++ logging (stdout/stderr at fd level) to ``path`` unless verbose."""
+    if verbose or path is None:
+        yield
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = os.dup(1), os.dup(2)
+    with open(path, "ab") as f:
+        os.dup2(f.fileno(), 1)
+        os.dup2(f.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            os.close(saved[0])
+            os.close(saved[1])
+
+
+def read_intrinsics_file(path: Path) -> Dict[str, pycolmap.Camera]:
+    """``name MODEL W H params...`` per line (hloc's query list format; '#' comments)."""
+    cams = {}
+    if not Path(path).is_file():
+        raise UserError(f"{path}: intrinsics file not found")
+    for ln, line in enumerate(Path(path).read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) < 5:
+            raise UserError(f"{path}:{ln}: expected 'name MODEL WIDTH HEIGHT params...', got {line!r}")
+        name, model, w, h, *params = parts
+        try:
+            cam = pycolmap.Camera(model=model, width=int(w), height=int(h), params=[float(p) for p in params])
+        except Exception as e:  # noqa: BLE001 - pycolmap raises various types for bad models
+            raise UserError(f"{path}:{ln}: invalid camera {model} {params}: {e}") from e
+        if not cam.verify_params():
+            raise UserError(f"{path}:{ln}: wrong number of parameters for camera model {model}")
+        cams[name] = cam
+    return cams
+
+
+def create_database(db_path: Path, image_dir: Path, image_names: Sequence[str], camera_mode: str = "auto",
+                    intrinsics: Optional[Dict[str, pycolmap.Camera]] = None,
+                    camera_model: Optional[str] = None) -> Dict[str, int]:
+    """New COLMAP database with one entry per image (cameras from EXIF via pycolmap, or given).
+
+    ``camera_mode``: auto (group by EXIF/size), single, per_image, per_folder. ``intrinsics``:
+    name → pycolmap.Camera overriding the EXIF guess (kept fixed in mapping only if the caller says
+    so). Returns name → image_id.
+    """
+    if camera_mode not in CAMERA_MODES:
+        raise UserError(f"--camera-mode must be one of {sorted(CAMERA_MODES)}, got {camera_mode!r}")
+    if db_path.exists():
+        db_path.unlink()
+    pycolmap.Database.open(db_path).close()  # import_images needs an existing database
+    opts = pycolmap.ImageReaderOptions()
+    if camera_model:
+        opts.camera_model = camera_model
+    with colmap_log(db_path.parent / "colmap.log"):
+        pycolmap.import_images(db_path, image_dir, CAMERA_MODES[camera_mode], list(image_names), opts)
+    ids = {}
+    with pycolmap.Database.open(db_path) as db:
+        for im in db.read_all_images():
+            ids[im.name] = im.image_id
+        missing = set(image_names) - set(ids)
+        if missing:
+            raise UserError(f"{image_dir}: COLMAP could not import {sorted(missing)[:5]} (unreadable images?)")
+        if intrinsics:
+            for im in db.read_all_images():
+                if im.name in intrinsics:
+                    cam = db.read_camera(im.camera_id)
+                    given = intrinsics[im.name]
+                    cam.model = given.model
+                    cam.width, cam.height = given.width, given.height
+                    cam.params = given.params
+                    cam.has_prior_focal_length = True
+                    db.update_camera(cam)
+    return ids
+
+
+def import_features(db_path: Path, image_ids: Dict[str, int], get_keypoints: Callable[[str], np.ndarray]) -> None:
+    """Write keypoints (hloc convention → COLMAP: +0.5) for every image."""
+    with pycolmap.Database.open(db_path) as db:
+        for name, iid in image_ids.items():
+            kp = np.asarray(get_keypoints(name), np.float32).reshape(-1, 2) + 0.5
+            db.write_keypoints(iid, kp)
+
+
+def import_matches(db_path: Path, image_ids: Dict[str, int], pairs: Iterable[Tuple[str, str]],
+                   get_matches: Callable[[str, str], np.ndarray]) -> int:
+    """Write raw matches (M×2 keypoint indices) of each pair once; returns the number of pairs written."""
+    done = set()
+    n = 0
+    with pycolmap.Database.open(db_path) as db:
+        for a, b in pairs:
+            ia, ib = image_ids[a], image_ids[b]
+            key = (min(ia, ib), max(ia, ib))
+            if key in done or ia == ib:
+                continue
+            done.add(key)
+            m = np.asarray(get_matches(a, b), np.uint32).reshape(-1, 2)
+            db.write_matches(ia, ib, m)
+            n += 1
+    return n
+
+
+def verify(db_path: Path, pairs: Sequence[Tuple[str, str]], min_num_inliers: int = 15,
+           max_error: float = 4.0) -> int:
+    """pycolmap geometric verification of the given pairs; returns the number of verified pairs."""
+    opts = pycolmap.TwoViewGeometryOptions()
+    opts.min_num_inliers = min_num_inliers
+    opts.ransac.max_error = max_error
+    with tempfile.NamedTemporaryFile("w", suffix=".txt", delete=False, dir=db_path.parent) as f:
+        f.write("\n".join(f"{a} {b}" for a, b in pairs) + "\n")
+        pairs_txt = f.name
+    try:
+        with colmap_log(db_path.parent / "colmap.log"):
+            pycolmap.verify_matches(db_path, pairs_txt, options=opts)
+    finally:
+        os.unlink(pairs_txt)
+    with pycolmap.Database.open(db_path) as db:
+        return int(db.num_verified_image_pairs())
+
+
+def map_scene(db_path: Path, image_dir: Path, out_dir: Path, mapper: str = "incremental",
+              refine_intrinsics: bool = True, fixed_cameras: bool = False, num_threads: int = -1,
+              seed: int = 0) -> Dict[int, pycolmap.Reconstruction]:
+    """Run pycolmap's incremental (default) or global (GLOMAP) mapper; returns all models."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with colmap_log(out_dir.parent / "colmap.log"):
+        if mapper == "incremental":
+            opts = pycolmap.IncrementalPipelineOptions()
+            opts.num_threads = num_threads
+            opts.random_seed = seed
+            opts.ba_refine_focal_length = refine_intrinsics and not fixed_cameras
+            opts.ba_refine_extra_params = refine_intrinsics and not fixed_cameras
+            opts.ba_refine_principal_point = False
+            models = pycolmap.incremental_mapping(db_path, image_dir, out_dir, options=opts)
+        elif mapper == "global":
+            opts = pycolmap.GlobalPipelineOptions()
+            if hasattr(opts, "num_threads"):
+                opts.num_threads = num_threads
+            if hasattr(opts, "random_seed"):
+                opts.random_seed = seed
+            models = pycolmap.global_mapping(db_path, image_dir, out_dir, options=opts)
+        else:
+            raise UserError(f"--mapper must be 'incremental' or 'global', got {mapper!r}")
+    return dict(models)
+
+
+def triangulate(reference: pycolmap.Reconstruction, db_path: Path, image_dir: Path, out_dir: Path
+                ) -> pycolmap.Reconstruction:
+    """Triangulate the database's verified matches into the reference's fixed camera poses."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    opts = pycolmap.IncrementalPipelineOptions()
+    with colmap_log(out_dir.parent / "colmap.log"):
+        return pycolmap.triangulate_points(reference, db_path, image_dir, out_dir, clear_points=True,
+                                           options=opts, refine_intrinsics=False)
+
+
+def largest(models: Dict[int, pycolmap.Reconstruction]) -> Optional[pycolmap.Reconstruction]:
+    if not models:
+        return None
+    return max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+
+
+def summarize(rec: Optional[pycolmap.Reconstruction], n_images: int) -> Dict[str, float]:
+    if rec is None:
+        return {"images_given": n_images, "images_registered": 0, "points3D": 0, "mean_track_length": 0.0,
+                "mean_reprojection_error": float("nan"), "mean_observations_per_image": 0.0}
+    return {
+        "images_given": n_images,
+        "images_registered": int(rec.num_reg_images()),
+        "points3D": int(rec.num_points3D()),
+        "mean_track_length": float(rec.compute_mean_track_length()),
+        "mean_reprojection_error": float(rec.compute_mean_reprojection_error()),
+        "mean_observations_per_image": float(rec.compute_mean_observations_per_reg_image()),
+    }
+
+
+def write_model(rec: pycolmap.Reconstruction, out_dir: Path) -> Dict[str, Path]:
+    """Binary model in out_dir, text model in out_dir/text, PLY point cloud next to it."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rec.write_binary(str(out_dir))
+    txt = out_dir / "text"
+    txt.mkdir(exist_ok=True)
+    rec.write_text(str(txt))
+    ply = out_dir / "points3D.ply"
+    rec.export_PLY(str(ply))
+    return {"binary": out_dir, "text": txt, "ply": ply}
+
+
+def camera_centres(rec: pycolmap.Reconstruction) -> Dict[str, np.ndarray]:
+    return {im.name: np.asarray(im.projection_center()) for im in rec.images.values() if im.has_pose}
+
+
+def align_to_reference_centres(rec: pycolmap.Reconstruction, ref_centres: Dict[str, np.ndarray],
+                               max_error: Optional[float] = None) -> Tuple[Optional[pycolmap.Sim3d], Dict[str, float]]:
+    """Similarity-align ``rec``'s camera centres to reference centres with pycolmap's LO-RANSAC
+    Sim3 estimator; returns (tgt_from_src, per-image centre error after alignment, in reference units).
+
+    ``max_error`` is the inlier threshold in reference units (default: 10 % of the median distance
+    of the reference centres to their mean).
+    """
+    ours = camera_centres(rec)
+    names = [n for n in ours if n in ref_centres]
+    if len(names) < 3:
+        return None, {}
+    src = np.stack([ours[n] for n in names]).astype(np.float64)
+    tgt = np.stack([ref_centres[n] for n in names]).astype(np.float64)
+    ro = pycolmap.RANSACOptions()
+    ro.max_error = max_error if max_error is not None else _robust_scale(tgt)
+    sim = pycolmap.estimate_sim3d_robust(src, tgt, ro)
+    if isinstance(sim, dict):
+        sim = sim.get("tgt_from_src")
+    if sim is None:
+        sim = pycolmap.estimate_sim3d(src, tgt)
+    if sim is None:
+        return None, {}
+    M = np.asarray(sim.matrix())
+    aligned = src @ M[:, :3].T + M[:, 3]
+    err = {n: float(np.linalg.norm(aligned[i] - tgt[i])) for i, n in enumerate(names)}
+    return sim, err
+
+
+def _robust_scale(tgt: np.ndarray) -> float:
+    d = np.linalg.norm(tgt - tgt.mean(0), axis=1)
+    return float(max(np.median(d) * 0.1, 1e-6))
+
+
+def image_names_in(image_dir: Path, exts=(".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".bmp", ".tif", ".tiff")
+                   ) -> List[str]:
+    image_dir = Path(image_dir)
+    if not image_dir.is_dir():
+        raise UserError(f"{image_dir}: image folder not found")
+    names = sorted(p.relative_to(image_dir).as_posix() for p in image_dir.rglob("*")
+                   if p.is_file() and p.suffix.lower() in exts)
+    if not names:
+        raise UserError(f"{image_dir}: no images found (looked for {', '.join(exts)})")
+    return names

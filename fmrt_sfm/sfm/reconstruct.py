@@ -1,0 +1,296 @@
+"""``fmrt-sfm reconstruct``: a folder of photos → a COLMAP model built from matcher output.
+
+Stages (each recorded in ``OUT/reconstruct_state.json`` and reused by a re-run with the same
+inputs; ``overwrite=True`` starts over):
+
+1. pairs      exhaustive (small sets), sequential:K, retrieval:K, file:PATH, covisibility:MODEL
+2. matching   fmrt_sfm.match → ``OUT/matches/{features,matches}.h5`` (hloc layout, resumes per pair)
+3. database   ``OUT/database.db`` via pycolmap: cameras (EXIF, one shared, per image, or a file),
+              keypoints (+0.5 into COLMAP's convention), raw matches; pycolmap geometric verification
+4. mapping    pycolmap incremental (default) or global (GLOMAP) mapping → ``OUT/sparse/<k>``;
+              or, with a reference model, triangulation into its fixed poses
+5. output     the largest model in ``OUT/model`` (binary), ``OUT/model/text`` and
+              ``OUT/model/points3D.ply``; ``OUT/summary.json``; match plots in ``OUT/plots``.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import pycolmap
+
+from .. import __version__, logger
+from ..errors import UserError
+from . import colmap as C
+
+STATE_FILE = "reconstruct_state.json"
+
+
+class StageFailed(UserError):
+    """A pipeline stage ran but could not produce its result (no overlap, no model, ...)."""
+
+    exit_code = 3
+
+
+@dataclass
+class ReconstructOptions:
+    matcher: str = "fmrt"  # matcher conf name (fmrt_sfm.matchers.registry) or plugin name
+    pairs: str = "auto"  # auto | exhaustive | sequential:K[:P] | retrieval:K | file:PATH | covisibility:MODEL[:K]
+    mapper: str = "incremental"  # incremental | global
+    camera_mode: str = "auto"  # auto | single | per_image | per_folder
+    camera_model: Optional[str] = None  # COLMAP model for EXIF-inferred cameras (default SIMPLE_RADIAL)
+    intrinsics: Optional[str] = None  # file: "name MODEL W H params..." per line
+    reference: Optional[str] = None  # COLMAP model with known poses: triangulate instead of mapping
+    weights: Optional[str] = None  # FMRT weight file (fmrt matcher)
+    resize: Optional[int] = None  # longer side at the matcher (None: the conf's)
+    min_num_inliers: int = 15
+    plots: int = 0  # match plots of this many pairs
+    device: Optional[str] = None
+    auto_exhaustive_max: int = 40  # "auto" pairs: exhaustive up to this many images, else retrieval:20
+    verbose: bool = False
+
+
+def _sha(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _file_sig(p: Path) -> List[Any]:
+    st = p.stat()
+    return [p.name, st.st_size, int(st.st_mtime_ns)]
+
+
+def _matcher_conf(opts: ReconstructOptions) -> Dict[str, Any]:
+    from ..matchers.registry import get_conf
+
+    conf = get_conf(opts.matcher)
+    if opts.weights:
+        if "weights" not in conf["model"]:
+            raise UserError(f"--weights applies to weight-file matchers (fmrt); {opts.matcher!r} has none")
+        conf["model"]["weights"] = str(Path(opts.weights).resolve())
+    if opts.resize:
+        conf.setdefault("preprocessing", {})["resize_max"] = int(opts.resize)
+    return conf
+
+
+def resolve_pairs(spec: str, image_dir: Path, names: Sequence[str], auto_max: int) -> Tuple[str, List[Tuple[str, str]]]:
+    from ..pairs import pairs_from_spec
+
+    if spec == "auto":
+        spec = "exhaustive" if len(names) <= auto_max else "retrieval:20"
+        logger.info("pairs: %s (%d images)", spec, len(names))
+    return spec, pairs_from_spec(spec, image_dir, names)
+
+
+def create_database_from_reference(ref: pycolmap.Reconstruction, db_path: Path) -> Dict[str, int]:
+    """A database whose cameras, rigs, frames and images carry the reference model's ids (so that
+    pycolmap.triangulate_points can use the model's poses). Returns name → image_id."""
+    if db_path.exists():
+        db_path.unlink()
+    with pycolmap.Database.open(db_path) as db:
+        for cam in ref.cameras.values():
+            db.write_camera(cam, use_camera_id=True)
+        for rig in ref.rigs.values():
+            db.write_rig(rig, use_rig_id=True)
+        for fr in ref.frames.values():
+            db.write_frame(fr, use_frame_id=True)
+        for iid, im in ref.images.items():
+            new = pycolmap.Image(name=im.name, camera_id=im.camera_id, image_id=iid)
+            new.frame_id = im.frame_id
+            db.write_image(new, use_image_id=True)
+    return {im.name: iid for iid, im in ref.images.items()}
+
+
+def _plot_pairs(image_dir: Path, features: Path, matches: Path, db_path: Path, ids: Dict[str, int],
+                pairs: Sequence[Tuple[str, str]], n: int, out: Path) -> List[Path]:
+    """Side-by-side match plots (green: verified inliers, red: rejected) for ``n`` spread-out pairs."""
+    import cv2
+
+    from ..eval.report import match_panel
+    from ..image import read_image
+    from ..io import h5 as h5io
+
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    with pycolmap.Database.open(db_path) as db:
+        pick = [pairs[i] for i in np.linspace(0, len(pairs) - 1, min(n, len(pairs))).round().astype(int)]
+        for a, b in pick:
+            m, _ = h5io.read_matches(matches, a, b)
+            k0 = h5io.read_keypoints(features, a)[m[:, 0]]
+            k1 = h5io.read_keypoints(features, b)[m[:, 1]]
+            idx0 = m[:, 0]
+            inl = np.zeros(len(idx0), bool)
+            if db.exists_two_view_geometry(ids[a], ids[b]):
+                # pycolmap returns the inliers oriented as asked (first column: image a's keypoints)
+                im = np.asarray(db.read_two_view_geometry(ids[a], ids[b]).inlier_matches).reshape(-1, 2)
+                inl = np.isin(idx0, im[:, 0])
+            item = {"image0": read_image(image_dir / a), "image1": read_image(image_dir / b), "keypoints0": k0,
+                    "keypoints1": k1, "correct": inl, "name0": a, "name1": b}
+            panel = match_panel(item, "matches", correct_rule="green: verified by pycolmap")
+            p = out / f"{Path(a).stem}--{Path(b).stem}.png"
+            cv2.imwrite(str(p), panel)
+            written.append(p)
+    return written
+
+
+def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[ReconstructOptions] = None,
+                overwrite: bool = False, progress: bool = True) -> Dict[str, Any]:
+    """Run the whole pipeline; returns the summary dict (also written to OUT/summary.json).
+
+    Raises :class:`fmrt_sfm.errors.UserError` for bad input and :class:`StageFailed` (naming the
+    stage and the reason) when the scene does not reconstruct.
+    """
+    from ..match import run_match_stage
+
+    opts = opts or ReconstructOptions()
+    image_dir, out = Path(image_dir), Path(out_dir)
+    names = C.image_names_in(image_dir)
+    if len(names) < 2:
+        raise UserError(f"{image_dir}: found {len(names)} image; a reconstruction needs at least 2")
+    conf = _matcher_conf(opts)
+    options_fp = {k: v for k, v in asdict(opts).items() if k not in ("plots", "verbose", "device")}
+    options_fp.update(images=names, version=__version__, image_dir=str(image_dir.resolve()))
+    state_path = out / STATE_FILE
+    state: Dict[str, Any] = {}
+    if out.exists() and any(out.iterdir()):
+        if overwrite:
+            logger.info("--overwrite: removing previous outputs in %s", out)
+            shutil.rmtree(out)
+        elif state_path.is_file():
+            state = json.loads(state_path.read_text())
+            if state.get("options") != options_fp:
+                raise UserError(f"{out}: holds a reconstruction made with other inputs or options; "
+                                f"use another --out or pass --overwrite")
+        else:
+            raise UserError(f"{out}: folder exists and is not a fmrt-sfm reconstruction; "
+                            f"use another --out or pass --overwrite")
+    out.mkdir(parents=True, exist_ok=True)
+    state["options"] = options_fp
+    state.setdefault("stages", {})
+    times: Dict[str, float] = {}
+
+    def save_state():
+        tmp = state_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(state, indent=1, default=str) + "\n")
+        os.replace(tmp, state_path)
+
+    save_state()
+    log_path = out / "colmap.log"
+
+    # 1-2. pairs and matching (the match stage resumes per pair on its own)
+    t = time.time()
+    ref = None
+    if opts.reference:
+        ref_dir = Path(opts.reference)
+        if not ref_dir.is_dir():
+            raise UserError(f"{ref_dir}: reference model folder not found")
+        try:
+            ref = pycolmap.Reconstruction(str(ref_dir))
+        except Exception as e:  # noqa: BLE001 - pycolmap raises ValueError/RuntimeError variants
+            raise UserError(f"{ref_dir}: not a COLMAP model ({e})") from e
+        missing = sorted({im.name for im in ref.images.values()} - set(names))
+        if missing:
+            raise UserError(f"{ref_dir}: reference images {missing[:3]} are not in {image_dir}; "
+                            f"the model's image names must be paths relative to --images")
+        names = sorted(im.name for im in ref.images.values())
+    pair_spec, pairs = resolve_pairs(opts.pairs, image_dir, names, opts.auto_exhaustive_max)
+    times["pairs"] = time.time() - t
+    t = time.time()
+    mres = run_match_stage(image_dir, pairs, conf, out / "matches", device=opts.device, progress=progress)
+    times["matching"] = time.time() - t
+    feats, matches = mres.features_path, mres.matches_path
+
+    # 3. database + verification
+    t = time.time()
+    intr = C.read_intrinsics_file(Path(opts.intrinsics)) if opts.intrinsics else None
+    db_fp = _sha([options_fp, _file_sig(feats), _file_sig(matches)])
+    db_path = out / "database.db"
+    if state["stages"].get("database", {}).get("fp") == db_fp and db_path.is_file():
+        ids = state["stages"]["database"]["ids"]
+        n_verified = state["stages"]["database"]["verified_pairs"]
+        logger.info("database: reusing %s (%d verified pairs)", db_path, n_verified)
+    else:
+        from ..io import h5 as h5io
+
+        if ref is not None:
+            ids = create_database_from_reference(ref, db_path)
+        else:
+            ids = C.create_database(db_path, image_dir, names, opts.camera_mode, intr, opts.camera_model)
+        C.import_features(db_path, ids, lambda n: h5io.read_keypoints(feats, n))
+
+        C.import_matches(db_path, ids, pairs, lambda a, b: h5io.read_matches(matches, a, b)[0])
+        n_verified = C.verify(db_path, pairs, min_num_inliers=opts.min_num_inliers)
+        state["stages"]["database"] = {"fp": db_fp, "ids": ids, "verified_pairs": n_verified}
+        state["stages"].pop("mapping", None)
+        save_state()
+    times["database+verification"] = time.time() - t
+    if n_verified == 0:
+        raise StageFailed(f"geometric verification: none of the {len(pairs)} pairs has ≥ {opts.min_num_inliers} "
+                          f"verified matches — the images do not overlap, or matching failed "
+                          f"(look at --plots; COLMAP log: {log_path})")
+
+    # 4. mapping / triangulation
+    t = time.time()
+    map_fp = _sha([db_fp, opts.mapper, opts.reference])
+    model_dir = out / "model"
+    if state["stages"].get("mapping", {}).get("fp") == map_fp and (model_dir / "images.bin").is_file():
+        rec = pycolmap.Reconstruction(str(model_dir))
+        logger.info("mapping: reusing %s", model_dir)
+    else:
+        sparse = out / "sparse"
+        if sparse.exists():
+            shutil.rmtree(sparse)
+        if ref is not None:
+            rec = C.triangulate(pycolmap.Reconstruction(ref), db_path, image_dir, sparse / "0")
+            models = {0: rec}
+        else:
+            fixed = intr is not None
+            models = C.map_scene(db_path, image_dir, sparse, opts.mapper, fixed_cameras=fixed)
+        rec = C.largest(models)
+        if rec is None or rec.num_reg_images() < 2:
+            raise StageFailed(f"mapping ({opts.mapper}): COLMAP built no model from {n_verified} verified pairs — "
+                              f"no pair has enough baseline/inliers to initialise (see {log_path})")
+        if model_dir.exists():
+            shutil.rmtree(model_dir)
+        C.write_model(rec, model_dir)
+        state["stages"]["mapping"] = {"fp": map_fp, "num_models": len(models)}
+        save_state()
+    times["mapping"] = time.time() - t
+
+    # 5. summary + plots
+    summary = C.summarize(rec, len(names))
+    summary.update({
+        "matcher": opts.matcher, "matcher_conf": conf, "pairs": pair_spec, "num_pairs": len(pairs),
+        "verified_pairs": n_verified, "mapper": "triangulation" if ref is not None else opts.mapper,
+        "seconds": {k: round(v, 2) for k, v in times.items()}, "model": str(model_dir),
+        "unregistered": sorted(set(names) - {im.name for im in rec.images.values() if im.has_pose}),
+        "fmrt_sfm": __version__, "pycolmap": pycolmap.__version__,
+    })
+    if opts.plots:
+        summary["plots"] = [str(p) for p in _plot_pairs(image_dir, feats, matches, db_path, ids, pairs, opts.plots,
+                                                         out / "plots")]
+    tmp = out / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    os.replace(tmp, out / "summary.json")
+    return summary
+
+
+def format_summary(s: Dict[str, Any]) -> str:
+    rows = [
+        ("matcher", s["matcher"]), ("pairs", f"{s['pairs']} ({s['num_pairs']} pairs, {s['verified_pairs']} verified)"),
+        ("mapper", s["mapper"]), ("images registered / given", f"{s['images_registered']} / {s['images_given']}"),
+        ("3D points", s["points3D"]), ("mean track length", f"{s['mean_track_length']:.2f}"),
+        ("mean reprojection error", f"{s['mean_reprojection_error']:.3f} px"),
+    ]
+    rows += [(f"time: {k}", f"{v:.1f} s") for k, v in s["seconds"].items()]
+    rows.append(("model", s["model"]))
+    if s.get("unregistered"):
+        rows.append(("not registered", ", ".join(s["unregistered"][:8]) + (" …" if len(s["unregistered"]) > 8 else "")))
+    w = max(len(r[0]) for r in rows)
+    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
