@@ -1,0 +1,186 @@
+"""`fmrt-sfm reconstruct` end to end: known-answer scenes, real photos with reference poses,
+known-pose triangulation, stage reuse, and the failure messages."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+
+from fmrt_sfm.errors import UserError
+from fmrt_sfm.sfm.colmap import align_to_reference_centres, camera_centres
+from fmrt_sfm.sfm.reconstruct import ReconstructOptions, StageFailed, reconstruct
+from fmrt_sfm.weights import DEFAULT_WEIGHTS
+
+PHOTOS = Path(__file__).parent / "data" / "photos"
+
+
+def _extent(centres):
+    c = np.stack(list(centres.values()))
+    return float(np.linalg.norm(c - c.mean(0), axis=1).max())
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    """A rendered room: 10 views at 640×480 with exact cameras (COLMAP model in sparse/0)."""
+    from fmrt_sfm.synthetic.generate import generate_colmap
+
+    out = tmp_path_factory.mktemp("room") / "scene"
+    generate_colmap(out, seed=1, scene="room", n_views=10, size=(640, 480), photos=str(PHOTOS), n_points=2000)
+    return out
+
+
+def test_sift_reconstruction_of_a_rendered_room_matches_the_true_cameras(room, tmp_path):
+    out = tmp_path / "rec"
+    s = reconstruct(room / "images", out, ReconstructOptions(matcher="sift", pairs="exhaustive"), progress=False)
+    assert s["images_registered"] == s["images_given"] == 10
+    assert s["points3D"] > 500 and s["mean_reprojection_error"] < 1.0
+    for f in ("model/cameras.bin", "model/images.bin", "model/points3D.bin", "model/text/images.txt",
+              "model/points3D.ply", "summary.json", "database.db", "matches/features.h5", "matches/matches.h5"):
+        assert (out / f).is_file(), f
+    gt = camera_centres(pycolmap.Reconstruction(str(room / "sparse" / "0")))
+    _, err = align_to_reference_centres(pycolmap.Reconstruction(str(out / "model")), gt)
+    assert len(err) == 10
+    assert max(err.values()) < 0.03 * _extent(gt)  # within 3 % of the scene's camera spread
+    assert json.loads((out / "summary.json").read_text())["images_registered"] == 10
+
+
+def test_rerun_reuses_finished_stages_and_other_options_need_overwrite(room, tmp_path, caplog):
+    out = tmp_path / "rec"
+    opts = ReconstructOptions(matcher="sift", pairs="sequential:3")
+    reconstruct(room / "images", out, opts, progress=False)
+    caplog.clear()
+    with caplog.at_level("INFO", logger="fmrt_sfm"):
+        reconstruct(room / "images", out, opts, progress=False)
+    text = caplog.text
+    assert "nothing to do" in text and "database: reusing" in text and "mapping: reusing" in text
+    with pytest.raises(UserError, match="other inputs or options"):
+        reconstruct(room / "images", out, ReconstructOptions(matcher="sift", pairs="exhaustive"), progress=False)
+    s = reconstruct(room / "images", out, ReconstructOptions(matcher="sift", pairs="exhaustive"), overwrite=True,
+                    progress=False)
+    assert s["pairs"] == "exhaustive"
+
+
+def test_known_pose_triangulation_keeps_the_cameras_and_fits_them(room, tmp_path):
+    ref_dir = room / "sparse" / "0"
+    out = tmp_path / "tri"
+    s = reconstruct(room / "images", out, ReconstructOptions(matcher="sift", pairs="exhaustive",
+                                                            reference=str(ref_dir)), progress=False)
+    assert s["mapper"] == "triangulation" and s["images_registered"] == 10
+    ref = pycolmap.Reconstruction(str(ref_dir))
+    rec = pycolmap.Reconstruction(str(out / "model"))
+    assert rec.num_points3D() > 500
+    for iid, im in ref.images.items():  # poses are the given ones, untouched
+        np.testing.assert_allclose(rec.images[iid].cam_from_world().matrix(), im.cam_from_world().matrix(), atol=1e-9)
+    # every new point reprojects onto its observations in the given cameras and lies in front of them
+    errs = []
+    for p in rec.points3D.values():
+        for el in p.track.elements:
+            im = rec.images[el.image_id]
+            X = im.cam_from_world() * p.xyz
+            assert X[2] > 0
+            uv = rec.cameras[im.camera_id].img_from_cam(X)
+            errs.append(np.linalg.norm(uv - im.points2D[el.point2D_idx].xy))
+    assert np.median(errs) < 0.7 and np.percentile(errs, 99) < 4.0
+
+
+def test_reference_naming_images_that_are_missing_is_a_clear_error(room, tmp_path):
+    imgs = tmp_path / "imgs"
+    shutil.copytree(room / "images", imgs)
+    (imgs / "0003.jpg").unlink()
+    with pytest.raises(UserError, match="not in"):
+        reconstruct(imgs, tmp_path / "o", ReconstructOptions(matcher="sift", reference=str(room / "sparse" / "0")),
+                    progress=False)
+
+
+def test_unrelated_photos_fail_at_verification_with_a_message(tmp_path):
+    imgs = tmp_path / "imgs"
+    imgs.mkdir()
+    shutil.copy(PHOTOS / "berlin__01.jpg", imgs / "a.jpg")
+    shutil.copy(PHOTOS / "kitti__000100.jpg", imgs / "b.jpg")
+    # SIFT may find a handful of chance "inliers" between two street scenes: then verification
+    # passes and mapping is the stage that fails; either way the message names the stage
+    with pytest.raises(StageFailed, match=r"^(geometric verification|mapping \(incremental\)): "):
+        reconstruct(imgs, tmp_path / "o", ReconstructOptions(matcher="sift"), progress=False)
+    r = subprocess.run([sys.executable, "-m", "fmrt_sfm", "reconstruct", "--images", str(imgs), "--matcher", "sift",
+                        "--out", str(tmp_path / "o2")], capture_output=True, text=True)
+    assert r.returncode == 3
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("fmrt-sfm reconstruct: error: ") and "Traceback" not in r.stderr
+
+
+def test_bad_inputs_give_one_line_errors(tmp_path):
+    one = tmp_path / "one"
+    one.mkdir()
+    shutil.copy(PHOTOS / "berlin__01.jpg", one / "a.jpg")
+    with pytest.raises(UserError, match="at least 2"):
+        reconstruct(one, tmp_path / "o", ReconstructOptions(matcher="sift"), progress=False)
+    with pytest.raises(UserError, match="not found"):
+        reconstruct(tmp_path / "nope", tmp_path / "o", ReconstructOptions(matcher="sift"), progress=False)
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "precious.txt").write_text("user data")
+    two = tmp_path / "two"
+    shutil.copytree(one, two)
+    shutil.copy(PHOTOS / "kitti__000100.jpg", two / "b.jpg")
+    with pytest.raises(UserError, match="not a fmrt-sfm reconstruction"):
+        reconstruct(two, busy, ReconstructOptions(matcher="sift"), progress=False)
+    assert (busy / "precious.txt").read_text() == "user data"
+
+
+# -- real photographs with reference poses (../shared/data/eval/multiview/sceaux) -------------
+def _sceaux(shared_data: Path, tmp: Path, side: int, names=None):
+    from fmrt_sfm.datasets.multiview import MultiViewDataset  # reference poses (openMVG frame)
+
+    src = shared_data / "eval" / "multiview" / "sceaux"
+
+    imgs = tmp / "sceaux"
+    imgs.mkdir(parents=True, exist_ok=True)
+    files = sorted(src.glob("100_71*.JPG"))
+    if names is not None:
+        files = [f for f in files if f.name in names]
+    for f in files:
+        im = cv2.imread(str(f))
+        s = side / max(im.shape[:2])
+        cv2.imwrite(str(imgs / f.name), cv2.resize(im, None, fx=s, fy=s, interpolation=cv2.INTER_AREA),
+                    [cv2.IMWRITE_JPEG_QUALITY, 92])
+    return imgs, MultiViewDataset(src).cameras()
+
+
+def _reference_centres(cams, names):
+    """Camera centres c = −Rᵀt of the reference cam_from_world poses."""
+    out = {}
+    for n in names:
+        T = cams[n]["cam_from_world"]
+        out[n] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+@pytest.mark.shared
+def test_sift_reconstructs_sceaux_close_to_the_reference_poses(shared_data, tmp_path):
+    imgs, poses = _sceaux(shared_data, tmp_path, 1000)
+    s = reconstruct(imgs, tmp_path / "rec", ReconstructOptions(matcher="sift", pairs="exhaustive",
+                                                              camera_mode="single"), progress=False)
+    assert s["images_registered"] == s["images_given"] == 11
+    ref = _reference_centres(poses, [p.name for p in imgs.iterdir()])
+    _, err = align_to_reference_centres(pycolmap.Reconstruction(str(tmp_path / "rec" / "model")), ref)
+    assert len(err) == 11 and max(err.values()) < 0.02 * _extent(ref)
+
+
+@pytest.mark.shared
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="shipped FMRT weights not present")
+def test_fmrt_reconstructs_sceaux_close_to_the_reference_poses(shared_data, tmp_path):
+    names = [f"100_71{i:02d}.JPG" for i in (0, 1, 2, 3, 4, 5)]
+    imgs, poses = _sceaux(shared_data, tmp_path, 640, names)
+    s = reconstruct(imgs, tmp_path / "rec", ReconstructOptions(matcher="fmrt", pairs="exhaustive", resize=640,
+                                                              camera_mode="single"), progress=False)
+    assert s["images_registered"] == s["images_given"] == 6
+    ref = _reference_centres(poses, names)
+    _, err = align_to_reference_centres(pycolmap.Reconstruction(str(tmp_path / "rec" / "model")), ref)
+    assert len(err) == 6 and max(err.values()) < 0.03 * _extent(ref)
