@@ -28,7 +28,8 @@ def _conv1d_stack(cin: int, hidden: Sequence[int], cout: int) -> nn.Sequential:
         layers += [nn.Conv1d(c, h, 1), nn.ReLU(inplace=True)]
         c = h
     last = nn.Conv1d(c, cout, 1)
-    nn.init.constant_(last.bias, 0.0)
+    nn.init.zeros_(last.weight)  # the encoding starts at 0 and is learnt (docs/design.md)
+    nn.init.zeros_(last.bias)
     layers.append(last)
     return nn.Sequential(*layers)
 

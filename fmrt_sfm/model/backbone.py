@@ -173,8 +173,14 @@ class XFeatFPN(nn.Module):
         super().__init__()
         self.trunk = XFeatTrunk()
         self.freeze = freeze
-        self.coarse_proj = nn.Sequential(nn.Conv2d(64, d_coarse, 1), nn.ReLU(inplace=True),
-                                         nn.Conv2d(d_coarse, d_coarse, 1))
+        # linear 1×1 projection to C̄, initialised to embed XFeat's 64-d descriptors (norm ≈ 15) scaled
+        # by 1.5, so that with τ = 0.1 the untrained model already returns XFeat's mutual-NN matches
+        self.coarse_proj = nn.Conv2d(64, d_coarse, 1)
+        with torch.no_grad():
+            self.coarse_proj.weight.zero_()
+            k = min(64, d_coarse)
+            self.coarse_proj.weight[:k, :k, 0, 0] = 1.5 * torch.eye(k)
+            self.coarse_proj.bias.zero_()
         stem = 16
         self.stem = nn.Sequential(conv3x3(1, stem, 2), nn.BatchNorm2d(stem), nn.ReLU(inplace=True))
         self.lat4 = conv1x1(24, d_fine)

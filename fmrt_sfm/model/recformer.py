@@ -227,6 +227,10 @@ class RecFormerStack(nn.Module):
         for p in self.parameters():
             if p.dim() > 1:
                 nn.init.xavier_uniform_(p)
+        # zero-initialised residual branches: every RecFormer starts as the identity (M_F = U), so an
+        # untrained stack passes its input features through unchanged (docs/design.md, "Initialisation")
+        for layer in list(self.self_layers) + list(self.cross_layers):
+            nn.init.zeros_(layer.lpffn.mlp[-1].weight)
 
     def forward(self, fa, fb, hw_a, hw_b, mask_a=None, mask_b=None):
         same = hw_a == hw_b and fa.shape == fb.shape
