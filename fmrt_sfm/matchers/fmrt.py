@@ -86,7 +86,13 @@ class FMRTMatcher(BaseMatcher):
         return self.prepare(read_image(path, grayscale=True))
 
     def prepare(self, image) -> Preprocessed:
-        return preprocess(image, self.conf["preprocessing"]["resize_max"] or None)
+        """Gray, longer side down to ``resize_max`` (never up, as hloc's resize_max), pad to /8."""
+        r = self.conf["preprocessing"]["resize_max"] or None
+        h, w = (image.shape[:2] if hasattr(image, "shape") and getattr(image, "ndim", 0) in (2, 3)
+                and not hasattr(image, "dim") else (None, None))
+        if r is not None and h is not None and max(h, w) <= r:
+            r = None
+        return preprocess(image, r)
 
     @torch.inference_mode()
     def extract(self, image_data: Preprocessed) -> Dict[str, Any]:

@@ -153,30 +153,70 @@ def verify(db_path: Path, pairs: Sequence[Tuple[str, str]], min_num_inliers: int
         return int(db.num_verified_image_pairs())
 
 
+# Incremental-mapping attempts, tried in order while the best model registers fewer than
+# `retry_below` of the images: COLMAP's defaults, then initial-pair constraints relaxed for forward
+# motion along a street/corridor (COLMAP rejects initial pairs with forward motion > 0.95 and
+# triangulation angle < 16°, which on such captures leaves only wide pairs with few matches).
+MAPPING_ATTEMPTS = (
+    {"name": "colmap-defaults"},
+    {"name": "forward-motion", "init_max_forward_motion": 1.0, "init_min_tri_angle": 8.0},
+    {"name": "forward-motion-narrow", "init_max_forward_motion": 1.0, "init_min_tri_angle": 4.0},
+)
+
+
 def map_scene(db_path: Path, image_dir: Path, out_dir: Path, mapper: str = "incremental",
               refine_intrinsics: bool = True, fixed_cameras: bool = False, num_threads: int = -1,
-              seed: int = 0) -> Dict[int, pycolmap.Reconstruction]:
-    """Run pycolmap's incremental (default) or global (GLOMAP) mapper; returns all models."""
+              seed: int = 0, retry_below: float = 0.8, attempts_log: Optional[List[Dict]] = None
+              ) -> Dict[int, pycolmap.Reconstruction]:
+    """Run pycolmap's incremental (default) or global (GLOMAP) mapper; returns all models.
+
+    Incremental mapping retries with relaxed initialisation (``MAPPING_ATTEMPTS``) while the
+    largest model holds fewer than ``retry_below`` of the database's images; the attempt with the
+    most registered images wins. ``attempts_log`` (if given) receives one dict per attempt.
+    """
     out_dir.mkdir(parents=True, exist_ok=True)
-    with colmap_log(out_dir.parent / "colmap.log"):
-        if mapper == "incremental":
-            opts = pycolmap.IncrementalPipelineOptions()
+    with pycolmap.Database.open(db_path) as db:
+        n_images = int(db.num_images())
+    if mapper == "global":
+        opts = pycolmap.GlobalPipelineOptions()
+        if hasattr(opts, "num_threads"):
             opts.num_threads = num_threads
+        if hasattr(opts, "random_seed"):
             opts.random_seed = seed
-            opts.ba_refine_focal_length = refine_intrinsics and not fixed_cameras
-            opts.ba_refine_extra_params = refine_intrinsics and not fixed_cameras
-            opts.ba_refine_principal_point = False
-            models = pycolmap.incremental_mapping(db_path, image_dir, out_dir, options=opts)
-        elif mapper == "global":
-            opts = pycolmap.GlobalPipelineOptions()
-            if hasattr(opts, "num_threads"):
-                opts.num_threads = num_threads
-            if hasattr(opts, "random_seed"):
-                opts.random_seed = seed
-            models = pycolmap.global_mapping(db_path, image_dir, out_dir, options=opts)
-        else:
-            raise UserError(f"--mapper must be 'incremental' or 'global', got {mapper!r}")
-    return dict(models)
+        with colmap_log(out_dir.parent / "colmap.log"):
+            models = dict(pycolmap.global_mapping(db_path, image_dir, out_dir, options=opts))
+        if attempts_log is not None:
+            best = largest(models)
+            attempts_log.append({"name": "glomap", "registered": best.num_reg_images() if best else 0})
+        return models
+    if mapper != "incremental":
+        raise UserError(f"--mapper must be 'incremental' or 'global', got {mapper!r}")
+    best_models: Dict[int, pycolmap.Reconstruction] = {}
+    best_n = -1
+    for i, att in enumerate(MAPPING_ATTEMPTS):
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.num_threads = num_threads
+        opts.random_seed = seed
+        opts.ba_refine_focal_length = refine_intrinsics and not fixed_cameras
+        opts.ba_refine_extra_params = refine_intrinsics and not fixed_cameras
+        opts.ba_refine_principal_point = False
+        for k, v in att.items():
+            if k != "name":
+                setattr(opts.mapper, k, v)
+        sub = out_dir / f"attempt{i}"
+        sub.mkdir(parents=True, exist_ok=True)
+        with colmap_log(out_dir.parent / "colmap.log"):
+            models = dict(pycolmap.incremental_mapping(db_path, image_dir, sub, options=opts))
+        rec = largest(models)
+        n = rec.num_reg_images() if rec else 0
+        logger.info("mapping attempt %d (%s): %d / %d images registered", i, att["name"], n, n_images)
+        if attempts_log is not None:
+            attempts_log.append({"name": att["name"], "registered": n})
+        if n > best_n:
+            best_n, best_models = n, models
+        if best_n >= retry_below * n_images:
+            break
+    return best_models
 
 
 def triangulate(reference: pycolmap.Reconstruction, db_path: Path, image_dir: Path, out_dir: Path

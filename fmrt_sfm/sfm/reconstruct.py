@@ -250,8 +250,10 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
             rec = C.triangulate(pycolmap.Reconstruction(ref), db_path, image_dir, sparse / "0")
             models = {0: rec}
         else:
-            fixed = intr is not None
-            models = C.map_scene(db_path, image_dir, sparse, opts.mapper, fixed_cameras=fixed)
+            attempts: List[Dict[str, Any]] = []
+            models = C.map_scene(db_path, image_dir, sparse, opts.mapper, fixed_cameras=intr is not None,
+                                 attempts_log=attempts)
+            state["mapping_attempts"] = attempts
         rec = C.largest(models)
         if rec is None or rec.num_reg_images() < 2:
             raise StageFailed(f"mapping ({opts.mapper}): COLMAP built no model from {n_verified} verified pairs — "
@@ -268,6 +270,7 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
     summary.update({
         "matcher": opts.matcher, "matcher_conf": conf, "pairs": pair_spec, "num_pairs": len(pairs),
         "verified_pairs": n_verified, "mapper": "triangulation" if ref is not None else opts.mapper,
+        "mapping_attempts": state.get("mapping_attempts", []),
         "seconds": {k: round(v, 2) for k, v in times.items()}, "model": str(model_dir),
         "unregistered": sorted(set(names) - {im.name for im in rec.images.values() if im.has_pose}),
         "fmrt_sfm": __version__, "pycolmap": pycolmap.__version__,

@@ -1,0 +1,28 @@
+"""``fmrt-sfm demo``: reconstruct the bundled demo scene with FMRT and print the summary."""
+from __future__ import annotations
+
+from pathlib import Path
+
+DEMO_DIR = Path(__file__).resolve().parents[1] / "demo" / "lund"
+DEMO_PAIRS = "sequential:4"
+
+
+def add_parser(sub):
+    p = sub.add_parser("demo", help="reconstruct the bundled demo scene (Lund street, OpenSfM sample data)",
+                       description="Runs `fmrt-sfm reconstruct` on fmrt_sfm/demo/lund/images with the shipped "
+                                   f"FMRT weights ({DEMO_PAIRS} pairs) and prints the summary table.")
+    p.add_argument("--out", type=Path, default=Path("fmrt-sfm-demo"), help="output folder (default ./fmrt-sfm-demo)")
+    p.add_argument("--matcher", default="fmrt", help="matcher to use (default fmrt)")
+    p.add_argument("--overwrite", action="store_true", help="start over instead of reusing a previous demo run")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..sfm.reconstruct import ReconstructOptions, format_summary, reconstruct
+
+    opts = ReconstructOptions(matcher=args.matcher, pairs=DEMO_PAIRS, camera_mode="single", plots=2)
+    s = reconstruct(DEMO_DIR / "images", args.out, opts, overwrite=args.overwrite)
+    print(format_summary(s))
+    print(f"COLMAP model: {args.out / 'model'} (open it in the COLMAP GUI: File > Import model), "
+          f"point cloud: {args.out / 'model' / 'points3D.ply'}")
+    return 0
