@@ -107,6 +107,17 @@ def _tiny(seed=0, **over) -> FMRT:
     return FMRT(get_config("tiny", **over)).eval()
 
 
+def _unzero(model: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
+    """Give the zero-initialised layers (residual branch outputs, AWPE's last Conv1d; docs/design.md
+    "Initialisation") random weights, i.e. the weights a model has once training has moved them."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            if p.dim() > 1 and not p.any():
+                p.copy_(torch.empty_like(p).uniform_(-1, 1, generator=g) * (6.0 / sum(p.shape[:2])) ** 0.5)
+    return model
+
+
 # -- parameter counts -------------------------------------------------------------------------------
 def test_backbone_is_loftr_resnetfpn_8_2():
     ours = ResNetFPN_8_2()  # paper widths 128 / 196 / 256
@@ -288,7 +299,7 @@ def test_padding_tokens_cannot_leak_into_valid_tokens():
     """RecFormer stack: changing the features of padded cells changes no valid cell's output."""
     torch.manual_seed(0)
     cfg = get_config("tiny")
-    stack = RecFormerStack(32, cfg.coarse, 2).eval()
+    stack = _unzero(RecFormerStack(32, cfg.coarse, 2)).eval()  # trained-like: not the identity
     g = torch.Generator().manual_seed(1)
     fa, fb = torch.randn(2, 7 * 9, 32, generator=g), torch.randn(2, 6 * 10, 32, generator=g)
     ma = torch.zeros(2, 7, 9, dtype=torch.bool)
@@ -314,6 +325,11 @@ def test_awpe_is_fx_plus_fy():
     torch.manual_seed(0)
     d, h, w = 16, 5, 7
     pe = AWPE(d, (8, 12)).eval()
+    with torch.no_grad():
+        assert not pe.encoding(h, w).any()  # starts at 0 (docs/design.md, "Initialisation")
+        for stack in (pe.enc_x, pe.enc_y):  # trained-like weights for the property below
+            stack[-1].weight.normal_(0, 0.5)
+            stack[-1].bias.normal_(0, 0.5)
     feat = torch.randn(2, d, h, w)
     with torch.no_grad():
         out = pe(feat)
@@ -339,7 +355,7 @@ def test_awpe_is_fx_plus_fy():
                                        "position encoding of every valid cell; LoFTR's is padding-invariant")
 def test_awpe_encoding_of_valid_cells_is_padding_invariant():
     torch.manual_seed(0)
-    pe = AWPE(16, (8, 12)).eval()
+    pe = _unzero(AWPE(16, (8, 12))).eval()
     with torch.no_grad():
         e = pe.encoding(6, 8)
         e_padded = pe.encoding(6, 16)[:, :, :8]
@@ -413,28 +429,53 @@ def _train_step(model, seed=0):
     return losses
 
 
-def test_one_training_step_moves_every_parameter():
+def _adam_steps(model, steps):
+    """``steps`` training steps with Adam (AdamW as in training, without weight decay, so that only
+    gradients can move a weight; per-parameter step sizes move even tiny-gradient weights)."""
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3)
+    for s in range(steps):
+        opt.zero_grad(set_to_none=True)
+        _train_step(model, seed=s)
+        opt.step()
+
+
+def test_one_training_step_reaches_and_moves_every_parameter():
     torch.manual_seed(0)
-    model = FMRT(get_config("tiny"))
+    model = _unzero(FMRT(get_config("tiny")))
     before = {k: v.detach().clone() for k, v in model.state_dict().items()}
     _train_step(model)
     no_grad = [n for n, p in model.named_parameters() if p.grad is None or not (p.grad != 0).any()]
     assert not no_grad, f"no gradient reaches {no_grad}"
-    # Adam as in training (AdamW), without weight decay, so that only gradients can move a weight
     torch.optim.Adam(model.parameters(), lr=1e-3).step()
     after = model.state_dict()
     unmoved = [n for n, _ in model.named_parameters() if torch.equal(before[n], after[n])]
     assert not unmoved
-    # every block is reached (by name)
+    # every block is among them (by name)
     for block in ("backbone.", "pos_encoding.enc_x", "pos_encoding.enc_y", "coarse_transformer.self_layers",
                   "coarse_transformer.cross_layers", "fmb.recformer", "fmb.down_proj", "fmb.merge_feat",
-                  ".gpal.fpl", ".pwl.score", ".lpffn.dw1", ".lpffn.dw2"):
+                  ".gpal.fpl", ".gpal.q", ".gpal.k", ".gpal.v", ".pwl.score", ".lpffn.dw1", ".lpffn.dw2", ".lpffn.mlp"):
         assert any(block in n for n, _ in model.named_parameters()), block
+
+
+def test_training_from_the_shipped_initialisation_moves_every_parameter():
+    """Zero-initialised residual branches and AWPE output: the untrained stacks are the identity.
+    Step 1 then reaches only those zero layers (and everything on the identity path); from step 2 on,
+    gradients reach every parameter. Nothing stays stuck at its initial value."""
+    torch.manual_seed(0)
+    model = FMRT(get_config("tiny"))
+    zero_init = {n for n, p in model.named_parameters() if p.dim() > 1 and not p.any()}
+    assert any(".lpffn.mlp.2." in n for n in zero_init) and any("pos_encoding.enc_x" in n for n in zero_init)
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    _adam_steps(model, 1)
+    assert all(not torch.equal(before[n], p) for n, p in model.named_parameters() if n in zero_init)
+    _adam_steps(model, 1)  # a fresh optimiser: only the new gradients count
+    unmoved = [n for n, p in model.named_parameters() if torch.equal(before[n], p)]
+    assert not unmoved, unmoved
 
 
 def test_cpu_preset_training_step_frozen_trunk():
     torch.manual_seed(0)
-    model = FMRT(get_config("cpu"))
+    model = _unzero(FMRT(get_config("cpu")))
     trunk = model.backbone.trunk
     before = {k: v.detach().clone() for k, v in model.state_dict().items()}
     _train_step(model)
@@ -446,8 +487,8 @@ def test_cpu_preset_training_step_frozen_trunk():
             assert not p.requires_grad and p.grad is None, n
         else:
             assert p.grad is not None and (p.grad != 0).any(), f"no gradient reaches {n}"
-    # Adam (per-parameter step size): at initialisation the attention query/key gradients of this
-    # preset are ~1e-9, 4 orders below the value/FFN ones; plain SGD would not move them in fp32
+    # Adam (per-parameter step size): the attention query/key gradients of this preset are ~1e-9 at
+    # random initialisation, 4 orders below the value/FFN ones; plain SGD would not move them in fp32
     torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3).step()
     after = model.state_dict()
     for k in before:
