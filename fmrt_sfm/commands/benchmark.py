@@ -36,7 +36,7 @@ torch.inference_mode. Each (model, size) runs in a fresh subprocess: one warm-up
 models see the same pixels at the same resolution (sides must be multiples of 8).
 
 Why two timings. With random weights the number of coarse matches that reach the fine stage is
-arbitrary and differs between models (often a few dozen), and the fine stage costs time per match.
+arbitrary and differs between models (often none at ρ = 0.2), and the fine stage costs time per match.
 So besides the plain forward ("natural": the model's own threshold, match count reported), the
 coarse matches are replaced, right after the real coarse matching ran, by --fine-matches K fixed
 random cell pairs (same K for every model) and the forward is timed again ("@K"). The @K time is
