@@ -69,13 +69,15 @@ class FMRTConfig:
     awpe_hidden: Tuple[int, ...] = (32, 64, 128)  # Conv1d widths of each AWPE axis branch before C̄
     coarse: TransformerConfig = field(default_factory=TransformerConfig)
     fine: TransformerConfig = field(default_factory=TransformerConfig)
-    l1: int = 4  # coarse RecFormer repetitions, each = (self A, self B, cross A←B, cross B←A) (eq. 4)
-    l2: int = 2  # fine RecFormer repetitions inside the w×w windows, same four-step order
+    l1: int = 4  # coarse repetitions of eq. 4's update (self A, self B, cross A←B, cross B←A): the paper's L1
+    # fine repetitions of the same (self, cross) update inside the w×w windows. The paper's L2 = 2
+    # counts RecFormer layers (one self, one cross: LoFTR's fine transformer), i.e. l2 = 1 (docs/design.md)
+    l2: int = 1
     # Coarse Matches Block
     match_threshold: float = 0.2  # ρ
     temperature: float = 0.1  # dual-softmax temperature (LoFTR)
     border_rm: int = 2  # coarse cells at the (valid-region) border that never match (LoFTR)
-    chunk_size: int = 4096  # rows of the score matrix computed at once at inference (memory cap)
+    chunk_size: int = 1024  # rows of the score matrix computed at once at inference (memory cap)
     # Fine Matches Block
     use_fmb: bool = True  # ablation "w/o FMB"
     window: int = 5  # w
@@ -165,16 +167,15 @@ def _from_dict(cls, d: Dict[str, Any], where: str):
 
 # -- presets ---------------------------------------------------------------------------------
 def paper() -> FMRTConfig:
-    """Every number from the paper: ResNet-FPN (256 @1/8, 128 @1/2), L1 = 4, L2 = 2, w = 5, ρ = 0.2."""
+    """Every number from the paper: ResNet-FPN (256 @1/8, 128 @1/2), L1 = 4, L2 = 2 (l2 = 1), w = 5, ρ = 0.2."""
     return FMRTConfig(name="paper")
 
 
 def cpu() -> FMRTConfig:
     """Same blocks, sized for CPU training and inference here.
 
-    Pretrained XFeat trunk (frozen) with a trainable FPN neck, C̄ = 128, C̃ = 64, 4 heads, L1 = 4
-    as the paper, L2 = 1 (the fine windows cost ~40 % of a CPU training step at L2 = 2), and
-    fewer fine-stage training samples per batch (docs/training.md has the measurements).
+    Pretrained XFeat trunk (frozen) with a trainable FPN neck, C̄ = 128, C̃ = 64, 4 heads, L1 = 4 and
+    L2 = 2 as the paper, and fewer fine-stage training samples per batch (docs/training.md).
     """
     return FMRTConfig(
         name="cpu",
@@ -184,7 +185,6 @@ def cpu() -> FMRTConfig:
         awpe_hidden=(32, 64),
         coarse=TransformerConfig(nhead=4),
         fine=TransformerConfig(nhead=4),
-        l2=1,
         train_coarse_percent=0.1,
         train_pad_num_gt_min=32,
     )

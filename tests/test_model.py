@@ -29,7 +29,7 @@ from fmrt_sfm.training.losses import fmrt_loss
 from fmrt_sfm.training.supervision import coarse_supervision
 
 LOFTR_PARAMS = 11_561_456  # kornia.feature.LoFTR(pretrained=None), the 11.56 M of LoFTR's paper
-PAPER_PARAMS = 14_943_216  # regression guard: the paper preset as the code builds it (derivation below)
+PAPER_PARAMS = 14_422_768  # regression guard: the paper preset as the code builds it (derivation below)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -152,9 +152,10 @@ def test_paper_preset_parameter_count():
     assert n_params(m.backbone) == 5_915_888
     assert n_params(m.pos_encoding) == 2 * _conv1d_stack_params(1, (32, 64, 128), 256) == 87_040
     assert n_params(m.coarse_transformer) == 8 * _recformer_params(256, cfg.coarse) == 7_833_600
-    assert n_params(m.fmb) == 1_106_688
+    assert n_params(m.fmb) == 586_240
     assert len(m.coarse_transformer.self_layers) == len(m.coarse_transformer.cross_layers) == 4  # L1
-    assert len(m.fmb.recformer.self_layers) == 2  # L2
+    # L2 = 2 RecFormer layers (one self, one cross: LoFTR's fine transformer), i.e. one repetition
+    assert len(m.fmb.recformer.self_layers) == len(m.fmb.recformer.cross_layers) == cfg.l2 == 1
     assert (cfg.d_coarse, cfg.d_fine, cfg.window, cfg.match_threshold, cfg.beta, cfg.gamma) == (256, 128, 5, 0.2, 0.2, 8.0)
 
 
@@ -193,11 +194,11 @@ def test_ablation_deltas_known_values():
     base = n("full")
     assert base - n("no_awpe") == 87_040
     assert n("pe_sinusoidal") == n("no_awpe")  # a table, no parameters
-    # PWL scores: 2·(C/2·C/2 + C/2) per RecFormer; 8 coarse (C = 256) + 4 fine (C = 128)
-    assert base - n("no_pwl") == 8 * 2 * (128 * 128 + 128) + 4 * 2 * (64 * 64 + 64)
+    # PWL scores: 2·(C/2·C/2 + C/2) per RecFormer; 8 coarse (C = 256) + 2 fine (C = 128)
+    assert base - n("no_pwl") == 8 * 2 * (128 * 128 + 128) + 2 * 2 * (64 * 64 + 64)
     # 5×5 → 7×7 in FPL (C ch) and both LPFFN stages (2C, 4C): 24 weights per channel
-    assert n("dw_3_7") - base == 24 * 7 * (8 * 256 + 4 * 128)
-    assert n("dw_5_7") - n("dw_3_7") == 16 * 7 * (8 * 256 + 4 * 128)  # then 3×3 → 5×5: 16 more
+    assert n("dw_3_7") - base == 24 * 7 * (8 * 256 + 2 * 128)
+    assert n("dw_5_7") - n("dw_3_7") == 16 * 7 * (8 * 256 + 2 * 128)  # then 3×3 → 5×5: 16 more
     assert base - n("no_fmb") == n_params(FMB(full))
 
 
@@ -282,8 +283,6 @@ def test_padding_cells_never_match_end_to_end():
     assert not pad(masked["i_ids"]).any() and not pad(masked["j_ids"]).any()
 
 
-@pytest.mark.xfail(strict=True, reason="BUG fmrt.py _extract_pair: with equal image shapes and only one "
-                                       "mask given, both masks are dropped (mask = None unless both exist)")
 def test_one_mask_alone_is_honoured():
     m = _tiny(match_threshold=0.0, border_rm=0)
     i0, i1, _ = _pair(64, 96, seed=5)
@@ -350,16 +349,17 @@ def test_awpe_is_fx_plus_fy():
     torch.testing.assert_close(e1[:, 0] - e1[:, 0, :1], e2[:, 0] - e2[:, 0, :1], rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.xfail(strict=True, reason="REVIEW awpe.py: coordinates are normalised by the padded map size, "
-                                       "so zero-padding an image (batching, 840x840 square eval) changes the "
-                                       "position encoding of every valid cell; LoFTR's is padding-invariant")
 def test_awpe_encoding_of_valid_cells_is_padding_invariant():
     torch.manual_seed(0)
     pe = _unzero(AWPE(16, (8, 12))).eval()
+    mask = torch.zeros(1, 6, 16, dtype=torch.bool)
+    mask[:, :, :8] = True  # 8 real columns, 8 padded
     with torch.no_grad():
         e = pe.encoding(6, 8)
-        e_padded = pe.encoding(6, 16)[:, :, :8]
+        e_padded = pe.encoding(6, 16, mask=mask)[0, :, :, :8]
+        e_unmasked = pe.encoding(6, 16)[:, :, :8]
     torch.testing.assert_close(e, e_padded, rtol=1e-4, atol=1e-4)
+    assert not torch.allclose(e, e_unmasked, atol=1e-3)  # without the mask it would differ: the test can fail
 
 
 # -- FMB ----------------------------------------------------------------------------------------------

@@ -15,10 +15,20 @@ import torch
 from torch import nn
 
 
-def _axis_coords(n: int, device, dtype) -> torch.Tensor:
-    """Indices 0..n-1 normalised to [-1, 1] (a single cell maps to 0)."""
+def _axis_coords(n: int, device, dtype, n_valid=None) -> torch.Tensor:
+    """Indices 0..n-1 normalised so that 0 ↦ -1 and n_valid-1 ↦ 1 (default n_valid = n).
+
+    ``n_valid`` may be a tensor of B valid lengths: the result is then B×n."""
     idx = torch.arange(n, device=device, dtype=dtype)
-    return idx * (2.0 / (n - 1)) - 1.0 if n > 1 else idx
+    if n_valid is None:
+        return idx * (2.0 / (n - 1)) - 1.0 if n > 1 else idx
+    nv = torch.as_tensor(n_valid, device=device, dtype=dtype).reshape(-1, 1)
+    return idx[None] * (2.0 / (nv - 1).clamp(min=1.0)) - 1.0 * (nv > 1)
+
+
+def valid_extent(mask):
+    """(h_valid B, w_valid B) of B×h×w validity masks whose padding is bottom/right."""
+    return mask[:, :, 0].sum(1), mask[:, 0, :].sum(1)
 
 
 def _conv1d_stack(cin: int, hidden: Sequence[int], cout: int) -> nn.Sequential:
@@ -42,14 +52,20 @@ class AWPE(nn.Module):
         self.enc_x = _conv1d_stack(1, hidden, d_model)
         self.enc_y = _conv1d_stack(1, hidden, d_model)
 
-    def encoding(self, h: int, w: int, device=None, dtype=torch.float32) -> torch.Tensor:
-        """The C̄×h×w positional map."""
-        fx = self.enc_x(_axis_coords(w, device, dtype)[None, None])[0]  # C×w
-        fy = self.enc_y(_axis_coords(h, device, dtype)[None, None])[0]  # C×h
-        return fx[:, None, :] + fy[:, :, None]
+    def encoding(self, h: int, w: int, device=None, dtype=torch.float32, mask=None) -> torch.Tensor:
+        """The positional map: C̄×h×w, or B×C̄×h×w when a B×h×w validity mask is given."""
+        if mask is None:
+            fx = self.enc_x(_axis_coords(w, device, dtype)[None, None])[0]  # C×w
+            fy = self.enc_y(_axis_coords(h, device, dtype)[None, None])[0]  # C×h
+            return fx[:, None, :] + fy[:, :, None]
+        hv, wv = valid_extent(mask)
+        fx = self.enc_x(_axis_coords(w, device, dtype, wv)[:, None])  # B×C×w
+        fy = self.enc_y(_axis_coords(h, device, dtype, hv)[:, None])  # B×C×h
+        return fx[:, :, None, :] + fy[:, :, :, None]
 
-    def forward(self, feat: torch.Tensor) -> torch.Tensor:
-        return feat + self.encoding(feat.shape[-2], feat.shape[-1], feat.device, feat.dtype)[None]
+    def forward(self, feat: torch.Tensor, mask=None) -> torch.Tensor:
+        pe = self.encoding(feat.shape[-2], feat.shape[-1], feat.device, feat.dtype, mask)
+        return feat + (pe if mask is not None else pe[None])  # eq. 1
 
 
 class SinusoidalPE(nn.Module):
@@ -74,7 +90,8 @@ class SinusoidalPE(nn.Module):
         pe[3::4] = torch.cos(y[None] * div)
         return pe.to(dtype)
 
-    def forward(self, feat: torch.Tensor) -> torch.Tensor:
+    def forward(self, feat: torch.Tensor, mask=None) -> torch.Tensor:
+        # absolute cell indices: padding at the bottom/right does not change real cells' encoding
         return feat + self.encoding(feat.shape[-2], feat.shape[-1], feat.device, feat.dtype)[None]
 
 
@@ -85,14 +102,29 @@ class MLPPE(nn.Module):
         super().__init__()
         self.enc = _conv1d_stack(2, hidden, d_model)
 
-    def encoding(self, h: int, w: int, device=None, dtype=torch.float32) -> torch.Tensor:
-        ys = _axis_coords(h, device, dtype)[:, None].expand(h, w)
-        xs = _axis_coords(w, device, dtype)[None, :].expand(h, w)
-        xy = torch.stack([xs, ys], 0).reshape(1, 2, h * w)
-        return self.enc(xy)[0].reshape(-1, h, w)
+    def encoding(self, h: int, w: int, device=None, dtype=torch.float32, mask=None) -> torch.Tensor:
+        """C̄×h×w, or B×C̄×h×w with a B×h×w validity mask (coordinates over the valid extent)."""
+        if mask is None:
+            ys = _axis_coords(h, device, dtype)[None, :, None].expand(1, h, w)
+            xs = _axis_coords(w, device, dtype)[None, None, :].expand(1, h, w)
+        else:
+            hv, wv = valid_extent(mask)
+            ys = _axis_coords(h, device, dtype, hv)[:, :, None].expand(-1, h, w)
+            xs = _axis_coords(w, device, dtype, wv)[:, None, :].expand(-1, h, w)
+        xy = torch.stack([xs, ys], 1).reshape(xs.shape[0], 2, h * w)
+        pe = self.enc(xy).reshape(xs.shape[0], -1, h, w)
+        return pe if mask is not None else pe[0]
 
-    def forward(self, feat: torch.Tensor) -> torch.Tensor:
-        return feat + self.encoding(feat.shape[-2], feat.shape[-1], feat.device, feat.dtype)[None]
+    def forward(self, feat: torch.Tensor, mask=None) -> torch.Tensor:
+        pe = self.encoding(feat.shape[-2], feat.shape[-1], feat.device, feat.dtype, mask)
+        return feat + (pe if mask is not None else pe[None])
+
+
+class NoPE(nn.Module):
+    """Ablation 'w/o AWPE': no positional encoding."""
+
+    def forward(self, feat: torch.Tensor, mask=None) -> torch.Tensor:
+        return feat
 
 
 def build_pos_encoding(kind: str, d_model: int, hidden: Sequence[int]) -> nn.Module:
@@ -103,5 +135,5 @@ def build_pos_encoding(kind: str, d_model: int, hidden: Sequence[int]) -> nn.Mod
     if kind == "mlp":
         return MLPPE(d_model, hidden)
     if kind == "none":
-        return nn.Identity()
+        return NoPE()
     raise ValueError(f"unknown positional encoding {kind!r}")

@@ -15,6 +15,7 @@ from typing import Dict, Optional
 import torch
 
 NEG = -1e4  # finite "minus infinity" for logits: safe in fp16, still exp() → 0
+BIG = -1e9  # additive penalty for excluded rows/columns in the fp32 chunked matcher
 
 
 def score_matrix(fa: torch.Tensor, fb: torch.Tensor, temperature: float) -> torch.Tensor:
@@ -82,43 +83,50 @@ def _mutual(row_max, row_arg, col_arg, threshold):
 @torch.no_grad()
 def chunked_coarse_matches(fa: torch.Tensor, fb: torch.Tensor, mask_a: torch.Tensor, mask_b: torch.Tensor,
                            sel_a: torch.Tensor, sel_b: torch.Tensor, temperature: float, threshold: float,
-                           chunk: int = 4096) -> Dict[str, torch.Tensor]:
+                           chunk: int = 1024) -> Dict[str, torch.Tensor]:
     """Same result as ``mutual_nn_matches(dual_softmax(score_matrix(...)))`` in O(chunk·S) memory.
 
     fa: B×L×C, fb: B×S×C; mask_*: validity (padding) B×L / B×S; sel_*: cells allowed to match.
+
+    Pass 1 computes the row and column log-sum-exp of S. Pass 2 needs only the arg-maxima of
+    log G = 2S − lse_row − lse_col (monotone in G), so the per-row/column terms and the
+    masks are folded into the matrix product as two extra columns and exp() is taken of the
+    maxima only.
     """
-    bsz, l, _ = fa.shape
+    bsz, l, c = fa.shape
     s = fb.shape[1]
     dev = fa.device
-    fa = fa.float()
+    fa = fa.float() * (1.0 / (c * temperature))
     fb = fb.float()
+    ones_a = torch.ones(bsz, l, 1, device=dev)
+    ones_b = torch.ones(bsz, s, 1, device=dev)
+    pen_a = torch.where(mask_a, 0.0, BIG)[..., None].float()
+    pen_b = torch.where(mask_b, 0.0, BIG)[..., None].float()
+    a1 = torch.cat([fa, pen_a, ones_a], -1)
+    b1 = torch.cat([fb, ones_b, pen_b], -1).transpose(1, 2)
     row_lse = torch.empty(bsz, l, device=dev)
     col_lse = torch.full((bsz, s), float("-inf"), device=dev)
-    # pass 1: row log-sum-exp (exact per chunk) and column log-sum-exp (accumulated)
+    # pass 1: S with padded rows/columns pushed to -BIG; row lse exact per chunk, column lse accumulated
     for a0 in range(0, l, chunk):
-        sim = score_matrix(fa[:, a0:a0 + chunk], fb, temperature)
-        valid = mask_a[:, a0:a0 + chunk, None] & mask_b[:, None, :]
-        sim = sim.masked_fill(~valid, NEG)
+        sim = torch.bmm(a1[:, a0:a0 + chunk], b1)
         row_lse[:, a0:a0 + chunk] = torch.logsumexp(sim, 2)
         col_lse = torch.logaddexp(col_lse, torch.logsumexp(sim, 1))
-    # pass 2: G = exp(2S - row_lse - col_lse), running maxima
+    # pass 2: log G with non-selectable rows/columns (padding, border) at -BIG, running arg-maxima
+    t_a = torch.where(sel_a & mask_a, -row_lse, BIG)[..., None]
+    t_b = torch.where(sel_b & mask_b, -col_lse, BIG)[..., None]
+    a2 = torch.cat([2 * fa, t_a, ones_a], -1)
+    b2 = torch.cat([fb, ones_b, t_b], -1).transpose(1, 2)
     row_max = torch.empty(bsz, l, device=dev)
     row_arg = torch.empty(bsz, l, dtype=torch.long, device=dev)
-    col_max = torch.full((bsz, s), -1.0, device=dev)
+    col_max = torch.full((bsz, s), float("-inf"), device=dev)
     col_arg = torch.zeros(bsz, s, dtype=torch.long, device=dev)
     for a0 in range(0, l, chunk):
-        sim = score_matrix(fa[:, a0:a0 + chunk], fb, temperature)
-        valid = mask_a[:, a0:a0 + chunk, None] & mask_b[:, None, :]
-        # A padded row/column has lse ≈ NEG, so its exponent is ≈ +1e4: exp() overflows to inf and
-        # inf·0 would be NaN, which wins every max(). Mask in the log domain instead.
-        keep = valid & sel_a[:, a0:a0 + chunk, None] & sel_b[:, None, :]
-        log_g = 2 * sim - row_lse[:, a0:a0 + chunk, None] - col_lse[:, None, :]
-        g = torch.exp(log_g.masked_fill_(~keep, float("-inf")))
-        rm, ra = g.max(2)
+        log_g = torch.bmm(a2[:, a0:a0 + chunk], b2)
+        rm, ra = log_g.max(2)
         row_max[:, a0:a0 + chunk] = rm
         row_arg[:, a0:a0 + chunk] = ra
-        cm, ca = g.max(1)
+        cm, ca = log_g.max(1)
         better = cm > col_max
         col_max = torch.where(better, cm, col_max)
         col_arg = torch.where(better, ca + a0, col_arg)
-    return _mutual(row_max, row_arg, col_arg, threshold)
+    return _mutual(row_max.exp(), row_arg, col_arg, threshold)

@@ -61,9 +61,21 @@ class FMB(nn.Module):
         self.register_buffer("grid", torch.stack([gx, gy], -1).reshape(-1, 2), persistent=False)  # win²×2
         self.radius_px = float(r * FINE_STRIDE)  # expectation in [-1, 1] ↦ ±radius_px
 
-    def forward(self, feat_f0, feat_f1, feat_c0, feat_c1, b_ids, i_ids, j_ids, w_c0: int, w_c1: int
-                ) -> Dict[str, torch.Tensor]:
-        """Returns ``expec_f`` (K×2 in [-1, 1]), ``offset`` (K×2, network px), ``std`` (K)."""
+    def forward(self, feat_f0, feat_f1, feat_c0, feat_c1, b_ids, i_ids, j_ids, w_c0: int, w_c1: int,
+                chunk: int = 512) -> Dict[str, torch.Tensor]:
+        """Returns ``expec_f`` (K×2 in [-1, 1]), ``offset`` (K×2, network px), ``std`` (K).
+
+        Without gradients the K windows are processed ``chunk`` at a time (the 8C̄-channel LPFFN
+        intermediates of thousands of windows would otherwise take GBs); results are identical.
+        """
+        k = b_ids.numel()
+        if k > chunk and not torch.is_grad_enabled():
+            parts = [self._windows(feat_f0, feat_f1, feat_c0, feat_c1, b_ids[i:i + chunk], i_ids[i:i + chunk],
+                                   j_ids[i:i + chunk], w_c0, w_c1) for i in range(0, k, chunk)]
+            return {key: torch.cat([p[key] for p in parts]) for key in parts[0]}
+        return self._windows(feat_f0, feat_f1, feat_c0, feat_c1, b_ids, i_ids, j_ids, w_c0, w_c1)
+
+    def _windows(self, feat_f0, feat_f1, feat_c0, feat_c1, b_ids, i_ids, j_ids, w_c0: int, w_c1: int):
         k = b_ids.numel()
         c = feat_f0.shape[1]
         ww = self.win * self.win

@@ -45,16 +45,20 @@ class FMRT(nn.Module):
         if h % 8 or w % 8:
             raise ValueError(f"image size {w}×{h} is not a multiple of 8; pad it (fmrt_sfm.image.preprocess)")
         feat_c, feat_f = self.backbone(image)
-        feat_c = self.pos_encoding(feat_c)  # eq. 1: F^p = F + F^pos
         if mask is None:
             mask = torch.ones(b, h // 8, w // 8, dtype=torch.bool, device=image.device)
+        feat_c = self.pos_encoding(feat_c, mask.bool())  # eq. 1: F^p = F + F^pos
         return {"feat_c": feat_c, "feat_f": feat_f, "mask_c": mask.bool()}
 
     def _extract_pair(self, data):
         img0, img1 = data["image0"], data["image1"]
         m0, m1 = data.get("mask0"), data.get("mask1")
         if img0.shape == img1.shape:  # one backbone pass for both (as LoFTR)
-            mask = None if m0 is None or m1 is None else torch.cat([m0, m1])
+            if (m0 is None) != (m1 is None):  # one mask given: the other image is all valid
+                full = torch.ones_like(m0 if m0 is not None else m1, dtype=torch.bool)
+                m0 = full if m0 is None else m0
+                m1 = full if m1 is None else m1
+            mask = None if m0 is None else torch.cat([m0, m1])
             x = self.extract(torch.cat([img0, img1]), mask)
             b = img0.shape[0]
             return ({k: v[:b] for k, v in x.items()}, {k: v[b:] for k, v in x.items()})
