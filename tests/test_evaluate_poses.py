@@ -11,7 +11,7 @@ import pycolmap
 import pytest
 
 from fmrt_sfm.errors import UserError
-from fmrt_sfm.localize.poses import (Pose, evaluate_files, evaluate_poses, format_accuracy_table, parse_thresholds,
+from fmrt_sfm.localize.poses import (Pose, apply_similarity, evaluate_files, evaluate_poses, format_accuracy_table, parse_thresholds,
                                      pose_errors, qvec_to_rotmat, read_poses, rotmat_to_qvec, write_poses)
 
 
@@ -184,3 +184,15 @@ def test_cli_prints_the_table_and_reports_errors_in_one_line(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stderr.strip().splitlines()[-1].startswith("fmrt-sfm evaluate-poses: error: ")
     assert "bad.txt:1: non-numeric pose field" in r.stderr
+
+
+def test_similarity_alignment_maps_centres_and_keeps_relative_rotation():
+    R_s, s, t_s = Rz(30), 2.0, np.array([1.0, -1, 0.5])
+    M = np.hstack([s * R_s, t_s[:, None]])
+    p = pose_from_centre(Rx(20), [0.5, 0.2, -1])
+    q = apply_similarity(p, M)
+    np.testing.assert_allclose(q.centre, s * R_s @ p.centre + t_s, atol=1e-12)
+    np.testing.assert_allclose(q.R, Rx(20) @ R_s.T, atol=1e-12)
+    # a world point seen by p is seen by q at the same bearing, at s times the depth
+    X = np.array([0.3, 0.1, 2.0])
+    np.testing.assert_allclose(q.R @ (s * R_s @ X + t_s) + q.t, s * (p.R @ X + p.t), atol=1e-12)

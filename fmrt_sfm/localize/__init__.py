@@ -14,12 +14,13 @@ Poses files and accuracy at the InLoc thresholds: :mod:`.poses`. Python API::
     print(format_accuracy_table(evaluate_files(res.poses_path, "datasets/inloc/query/gt_poses.txt")))
 """
 from .inloc import interpolate_xyz, localize_inloc
-from .poses import (DEFAULT_THRESHOLDS, AccuracyReport, Pose, evaluate_files, evaluate_poses, format_accuracy_table,
-                    pose_errors, read_poses, write_poses)
+from .poses import (DEFAULT_THRESHOLDS, AccuracyReport, Pose, apply_similarity, evaluate_files, evaluate_poses,
+                    format_accuracy_table, pose_errors, read_poses, write_poses)
 from .rgbd import write_rgbd_database
 from .run import LocalizeOptions, LocalizeResult
 from .sfm_model import localize_sfm_model, reference_model_from_poses
 
 __all__ = ["LocalizeOptions", "LocalizeResult", "localize_sfm_model", "localize_inloc", "reference_model_from_poses",
-           "interpolate_xyz", "write_rgbd_database", "Pose", "read_poses", "write_poses", "pose_errors", "evaluate_poses", "evaluate_files",
-           "format_accuracy_table", "AccuracyReport", "DEFAULT_THRESHOLDS"]
+           "interpolate_xyz", "write_rgbd_database", "Pose", "apply_similarity", "read_poses", "write_poses",
+           "pose_errors", "evaluate_poses", "evaluate_files", "format_accuracy_table", "AccuracyReport",
+           "DEFAULT_THRESHOLDS"]

@@ -101,6 +101,21 @@ def as_pose(p: Union[Pose, np.ndarray]) -> Pose:
     return p if isinstance(p, Pose) else Pose.from_matrix(np.asarray(p))
 
 
+def apply_similarity(pose: Union[Pose, np.ndarray], tgt_from_src: np.ndarray) -> Pose:
+    """A cam_from_world pose in the source frame re-expressed in the target frame of a similarity
+    X_tgt = s·R_s·X_src + t_s (``tgt_from_src`` = 3×4 [s·R_s | t_s], e.g. pycolmap's
+    ``Sim3d.matrix()``): R' = R·R_sᵀ, c' = s·R_s·c + t_s, so distances come out in target units."""
+    p = as_pose(pose)
+    M = np.asarray(tgt_from_src, np.float64)[:3]
+    s = float(np.cbrt(np.linalg.det(M[:, :3])))
+    if not s > 0:
+        raise ValueError("tgt_from_src must be a similarity with positive scale")
+    Rs = M[:, :3] / s
+    R = p.R @ Rs.T
+    c = M[:, :3] @ p.centre + M[:, 3]
+    return Pose(R, -R @ c)
+
+
 # -- files -------------------------------------------------------------------------------------
 def read_poses(path: PathLike, with_labels: bool = False
                ) -> Union[Dict[str, Pose], Tuple[Dict[str, Pose], Dict[str, str]]]:
