@@ -175,8 +175,14 @@ def train(cfg: TrainConfig) -> Path:
     ckpt = out / "last.pt"
     if ckpt.is_file():
         st = torch.load(ckpt, map_location="cpu", weights_only=True)
-        if st["model_config"] != mcfg.to_dict():
+        from ..config import FMRTConfig
+
+        old_cfg = FMRTConfig.from_dict(st["model_config"])
+        if old_cfg.architecture_dict() != mcfg.architecture_dict():
             raise RuntimeError(f"{ckpt}: checkpoint was trained with another model config; use a new --out")
+        if old_cfg != mcfg and rank == 0:  # same architecture: inference/loss settings may change
+            changed = [k for k, v in mcfg.to_dict().items() if st["model_config"].get(k) != v]
+            logger.warning("resuming with changed non-architecture settings: %s", changed)
         model.load_state_dict(st["model"])
         opt.load_state_dict(st["optim"])
         step = int(st["step"])
