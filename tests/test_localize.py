@@ -81,7 +81,7 @@ def test_sift_localizes_the_rendered_duc1_duc2_queries(sift_run, inloc):
     assert sum(log["summary"][s] for s in STATUSES) == 10
     for name, e in log["queries"].items():
         assert e["retrieved"] and all(r.startswith("database/cutouts/DUC") for r in e["retrieved"])
-        assert e["ransac_thresh_px"] == pytest.approx(48 * 640 / 4032)  # 48 px at 4032 px width
+        assert e["ransac_thresh_px"] == pytest.approx(48 * 640 / 4032)  # 48 px at a 4032 px longer side
         assert e["camera"]["model"] == "SIMPLE_PINHOLE" and e["camera"]["params"][0] == pytest.approx(640 * 28 / 36)
         for c, pc in e["per_cutout"].items():
             assert pc["skipped"] == (pc["matches"] < 20)

@@ -9,6 +9,8 @@
 """
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -81,6 +83,13 @@ def test_sceaux_views_left_out_of_the_model_localize_at_their_reference_poses(sh
         assert res2.log["queries"][q]["clusters"] and res2.log["queries"][q]["best_cluster"] == 0
         dp, dr = pose_errors(res2.poses[q], res.poses[q])
         assert dp < 0.002 * extent / np.cbrt(np.linalg.det(M[:, :3])) and dr < 0.1
+    # the same run from the command line resumes it (nothing re-matched)
+    r = subprocess.run([sys.executable, "-m", "fmrt_sfm", "localize", "--queries", str(qd), "--reference",
+                        str(tmp_path / "rec"), "--images", str(db), "--matcher", "sift", "--camera", camera,
+                        "--covisibility-clustering", "--out", str(tmp_path / "loc"), "--no-progress"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "nothing to do" in r.stderr and "localized 2 / 2 queries" in r.stdout
 
 
 @pytest.mark.shared

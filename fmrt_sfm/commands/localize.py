@@ -43,8 +43,8 @@ def add_parser(sub):
     p.add_argument("--camera", metavar="'MODEL W H params...'", help="one camera for every query")
     p.add_argument("--intrinsics", type=Path, help="file of 'name MODEL W H params...' lines")
     p.add_argument("--ransac-thresh", type=float, metavar="PX",
-                   help="PnP inlier threshold in query pixels (default 12; InLoc: 48 px at 4032 px width, "
-                        "scaled to the query width)")
+                   help="PnP inlier threshold in query pixels (default 12; InLoc: 48 px at a 4032 px longer "
+                        "side, scaled to the query's)")
     p.add_argument("--min-inliers", type=int, default=12, help="PnP inliers a pose needs (default 12)")
     p.add_argument("--covisibility-clustering", action="store_true",
                    help="SfM model: try each covisibility cluster of the retrieved images, keep the best")
@@ -53,7 +53,8 @@ def add_parser(sub):
     p.add_argument("--min-cutout-matches", type=int, default=20,
                    help="InLoc: skip cutouts with fewer matches (default 20, as hloc)")
     p.add_argument("--gt", type=Path, help="ground-truth poses file: print the accuracy table at the end")
-    p.add_argument("--thresholds", nargs="+", metavar="M,DEG", help="accuracy thresholds (default 0.25,10 0.5,10 1.0,10)")
+    p.add_argument("--thresholds", nargs="+", metavar="M,DEG",
+                   help="accuracy thresholds (default 0.25,10 0.5,10 1.0,10)")
     p.add_argument("--split", default="auto", help="accuracy rows: auto (GT label column) | none | dir | FILE")
     p.add_argument("--device", help="torch device for the matcher (default: cpu)")
     p.add_argument("--overwrite", action="store_true", help="replace another localization's outputs in --out")

@@ -14,8 +14,8 @@ For each query:
    skipped (hloc's ``skip_matches``).
 4. **Pose.** The 2D–3D correspondences of all kept cutouts of a floor are pooled and given to
    :func:`pycolmap.estimate_and_refine_absolute_pose` with InLoc's query camera (SIMPLE_PINHOLE,
-   f = W·28/36) and a threshold of 48 px at InLoc's full query width (4032 px), scaled to the
-   query's width. The floors (DUC1, DUC2) have separate world frames, so a query whose cutouts
+   f = W·28/36) and a threshold of 48 px at InLoc's full query size (4032 px longer side), scaled
+   to the query's longer side. The floors (DUC1, DUC2) have separate world frames, so a query whose cutouts
    span both is solved per floor and the pose with most inliers is kept (with one floor this is
    hloc's pooled PnP). The pose is cam_from_world in that floor's frame.
 
@@ -39,7 +39,7 @@ from . import run as R
 from .pnp import absolute_pose, camera_from_dict, camera_to_dict
 
 DEFAULT_NUM_RETRIEVED = 40
-RANSAC_THRESH_FULL_RES = 48.0  # px at the full InLoc query width (D.QUERY_FULL_WIDTH = 4032)
+RANSAC_THRESH_FULL_RES = 48.0  # px at the full InLoc query size (longer side D.QUERY_FULL_WIDTH = 4032)
 
 
 class MissingScanError(UserError):
@@ -140,7 +140,8 @@ def localize_inloc(root: R.PathLike, out: R.PathLike, opts: Optional[R.LocalizeO
         raise UserError(f"{root}: InLoc dataset folder not found")
     all_cutouts = {c.name: c for c in D.list_cutouts(root)}
     if not all_cutouts:
-        raise UserError(f"{root / D.CUTOUT_DIR}: no cutouts (<floor>/<scan>/<building>_cutout_<scan>_<yaw>_<pitch>.jpg)")
+        raise UserError(f"{root / D.CUTOUT_DIR}: no cutouts "
+                        f"(<floor>/<scan>/<building>_cutout_<scan>_<yaw>_<pitch>.jpg)")
     if queries is None:
         D.list_queries(root)  # clear error when the folder is missing or empty
         queries = root / D.QUERY_DIR
@@ -172,7 +173,8 @@ def localize_inloc(root: R.PathLike, out: R.PathLike, opts: Optional[R.LocalizeO
     else:
         k = opts.num_retrieved or DEFAULT_NUM_RETRIEVED
         if len(db) > 2000:
-            logger.warning("computing retrieval over %d cutouts (slow); pass --pairs with a NetVLAD pairs file", len(db))
+            logger.warning("computing retrieval over %d cutouts (slow); pass --pairs with a NetVLAD pairs file",
+                           len(db))
         retrieved = R.computed_retrieval(space, ok_queries, db, min(k, len(db)), None, progress) if ok_queries else {}
         retrieval = f"retrieval:{k} (VLAD of RootSIFT)"
     used = sorted({d for ds in retrieved.values() for d in ds})
@@ -188,8 +190,9 @@ def localize_inloc(root: R.PathLike, out: R.PathLike, opts: Optional[R.LocalizeO
         if q in unreadable:
             return {"status": R.ERROR, "message": unreadable[q]}
         cam, src = cams[q]
-        W = sizes[q][0]
-        thresh = opts.ransac_thresh if opts.ransac_thresh is not None else RANSAC_THRESH_FULL_RES * W / D.QUERY_FULL_WIDTH
+        side = max(sizes[q])  # InLoc queries are 4032×3024: scale by the longer side
+        thresh = (opts.ransac_thresh if opts.ransac_thresh is not None
+                  else RANSAC_THRESH_FULL_RES * side / D.QUERY_FULL_WIDTH)
         e: Dict[str, Any] = {"camera": R.camera_log(cam, src), "retrieved": list(retrieved.get(q, [])),
                              "ransac_thresh_px": thresh}
         if not e["retrieved"]:

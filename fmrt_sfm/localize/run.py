@@ -65,7 +65,7 @@ class LocalizeOptions:
     num_retrieved: Optional[int] = None  # database images per query for computed retrieval [10 / 40]
     camera: Optional[str] = None  # "MODEL W H params..." for every query
     intrinsics: Optional[str] = None  # file of "name MODEL W H params..." lines
-    ransac_thresh: Optional[float] = None  # PnP inlier threshold, query pixels [12 / 48 px at 4032 px width]
+    ransac_thresh: Optional[float] = None  # PnP inlier threshold, query px [12 / 48 px per 4032 px longer side]
     min_inliers: int = 12  # a pose needs at least this many PnP inliers
     covisibility_clustering: bool = False  # SfM model: try each covisibility cluster, keep the best
     lift_radius: float = 2.0  # SfM model: px from a match to the model keypoint it is lifted through
@@ -205,7 +205,8 @@ def query_cameras(qs: QuerySet, sizes: Mapping[str, Tuple[int, int]], opts: Loca
     return out
 
 
-def readable_sizes(root: Path, names: Sequence[str], progress: bool) -> Tuple[Dict[str, Tuple[int, int]], Dict[str, str]]:
+def readable_sizes(root: Path, names: Sequence[str], progress: bool
+                   ) -> Tuple[Dict[str, Tuple[int, int]], Dict[str, str]]:
     """(W, H) of every query that decodes, and {name: message} for those that do not."""
     from ..image import ImageReadError, read_image
 
