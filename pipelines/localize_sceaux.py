@@ -1,0 +1,130 @@
+"""Sceaux castle leave-out localization (SfM-model mode) on real photographs with reference poses.
+
+Method: the 11 views of ../shared/data/eval/multiview/sceaux are downscaled to a 640 px longer
+side. A COLMAP model is built with ``fmrt-sfm reconstruct`` (exhaustive pairs, one shared camera)
+from 9 views; the 2 left-out views (100_7103, 100_7107) are localized against it with
+``fmrt-sfm localize --reference`` (retrieval k = 10, i.e. all 9 views; PnP 12 px; the query camera
+is the model's refined camera: same device). The model is similarity-aligned to the openMVG
+reference frame by its 9 camera centres (pycolmap LO-RANSAC Sim3), the query poses are mapped with
+the same similarity, and the errors are reported in reference units (the scene's camera spread is
+~4.9 units) and degrees. The mapped views themselves differ from the reference by ~1° (it was
+computed on undistorted images with another principal point): that is the rotation floor.
+
+    python -m pipelines.localize_sceaux [--matchers sift fmrt] [--out outputs/localize_sceaux]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any, Dict, Optional
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO.parent / "shared" / "data" / "eval" / "multiview" / "sceaux"
+LEFT_OUT = ("100_7103.JPG", "100_7107.JPG")
+
+
+def prepare(data: Path, out: Path, side: int = 640):
+    db, qd = out / "images" / "db", out / "images" / "queries"
+    if not (db.is_dir() and qd.is_dir()):
+        db.mkdir(parents=True, exist_ok=True)
+        qd.mkdir(parents=True, exist_ok=True)
+        for f in sorted(data.glob("100_71*.JPG")):
+            im = cv2.imread(str(f))
+            s = side / max(im.shape[:2])
+            cv2.imwrite(str((qd if f.name in LEFT_OUT else db) / f.name),
+                        cv2.resize(im, None, fx=s, fy=s, interpolation=cv2.INTER_AREA), [cv2.IMWRITE_JPEG_QUALITY, 92])
+    return db, qd
+
+
+def run(matcher: str, out: Path, data: Path = DATA, resize: Optional[int] = None, weights: Optional[str] = None
+        ) -> Dict[str, Any]:
+    import pycolmap
+
+    from fmrt_sfm.datasets.multiview import MultiViewDataset
+    from fmrt_sfm.errors import UserError
+    from fmrt_sfm.localize import LocalizeOptions, apply_similarity, localize_sfm_model, pose_errors
+    from fmrt_sfm.sfm.colmap import align_to_reference_centres
+    from fmrt_sfm.sfm.reconstruct import ReconstructOptions, reconstruct
+
+    tag = matcher.replace("+", "-")
+    db, qd = prepare(data, out)
+    result: Dict[str, Any] = {"matcher": matcher, "queries": list(LEFT_OUT)}
+    try:
+        s = reconstruct(db, out / f"model-{tag}", ReconstructOptions(matcher=matcher, pairs="exhaustive",
+                                                                     camera_mode="single", resize=resize,
+                                                                     weights=weights))
+    except UserError as e:
+        return {**result, "error": f"reconstruction failed: {e}"}
+    result["model"] = {"registered": s["images_registered"], "of": s["images_given"], "points3D": s["points3D"]}
+    rec = pycolmap.Reconstruction(str(out / f"model-{tag}" / "model"))
+    cam = next(iter(rec.cameras.values()))
+    camera = f"{cam.model.name} {cam.width} {cam.height} " + " ".join(repr(float(p)) for p in cam.params)
+    res = localize_sfm_model(qd, out / f"model-{tag}", db, out / f"localize-{tag}",
+                             LocalizeOptions(matcher=matcher, camera=camera, resize=resize, weights=weights),
+                             overwrite=True)
+    ref = MultiViewDataset(data).cameras()
+    centres = {n: -c["cam_from_world"][:3, :3].T @ c["cam_from_world"][:3, 3] for n, c in ref.items()}
+    sim, _ = align_to_reference_centres(rec, {n: centres[n] for n in centres if n not in LEFT_OUT})
+    if sim is None:
+        return {**result, "error": "model could not be aligned to the reference (< 3 common views)"}
+    M = np.asarray(sim.matrix())
+    c = np.stack(list(centres.values()))
+    extent = float(np.linalg.norm(c - c.mean(0), axis=1).max())
+    db_rot = []
+    for im in rec.images.values():
+        T = np.eye(4)
+        T[:3] = np.asarray(im.cam_from_world().matrix())
+        db_rot.append(pose_errors(apply_similarity(T, M), ref[im.name]["cam_from_world"])[1])
+    per = {}
+    for q in LEFT_OUT:
+        e = res.log["queries"][q]
+        if q in res.poses:
+            dp, dr = pose_errors(apply_similarity(res.poses[q], M), ref[q]["cam_from_world"])
+            per[q] = {"status": e["status"], "inliers": e["inliers"], "position_error": dp,
+                      "position_error_pct_extent": 100 * dp / extent, "rotation_error": dr}
+        else:
+            per[q] = {"status": e["status"], "message": e.get("message")}
+    result.update(per_query=per, extent=extent, mapped_views_median_rotation_error=float(np.median(db_rot)))
+    return result
+
+
+def format_result(r: Dict[str, Any]) -> str:
+    lines = [f"Sceaux leave-out, {r['matcher']}"]
+    if "error" in r:
+        return lines[0] + f": {r['error']}"
+    m = r["model"]
+    lines.append(f"  model: {m['registered']}/{m['of']} views, {m['points3D']} points; reference camera spread "
+                 f"{r['extent']:.2f} units; mapped views vs reference: median "
+                 f"{r['mapped_views_median_rotation_error']:.2f}°")
+    for q, v in r["per_query"].items():
+        if "position_error" in v:
+            lines.append(f"  {q}: {v['status']}, {v['inliers']} inliers, position {v['position_error']:.4f} "
+                         f"({v['position_error_pct_extent']:.2f} % of the spread), rotation {v['rotation_error']:.2f}°")
+        else:
+            lines.append(f"  {q}: {v['status']} ({v.get('message')})")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--matchers", nargs="+", default=["sift"])
+    p.add_argument("--data", type=Path, default=DATA)
+    p.add_argument("--out", type=Path, default=REPO / "outputs" / "localize_sceaux")
+    p.add_argument("--fmrt-resize", type=int, default=640, help="longer side for fmrt (default 640)")
+    p.add_argument("--weights", help="FMRT weight file (default: the shipped one)")
+    a = p.parse_args(argv)
+    results = []
+    for m in a.matchers:
+        fm = m.startswith("fmrt")
+        r = run(m, a.out, a.data, resize=a.fmrt_resize if fm else None, weights=a.weights if fm else None)
+        results.append(r)
+        print(format_result(r))
+    (a.out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
