@@ -96,7 +96,8 @@ def summary_table(results: Dict[str, Dict[str, Any]]) -> str:
     w = [max(len(h), *(len(x[i]) for x in rows)) for i, h in enumerate(heads)]
     lines = ["  ".join(h.ljust(w[i]) for i, h in enumerate(heads)), "  ".join("-" * x for x in w)]
     lines += ["  ".join(c.ljust(w[i]) for i, c in enumerate(r)) for r in rows]
-    lines.append("InLoc / 7-Scenes: % of queries within (0.25 m, 10°) / (0.5 m, 10°) / (1.0 m, 10°); Sceaux: position "
+    lines.append("InLoc / 7-Scenes: % of queries within (0.25 m, 10°) / (0.5 m, 10°) / (1.0 m, 10°); "
+                 "Sceaux: position "
                  "error in % of the camera spread / rotation error (floor ≈ 1.1°: the reference's own offset)")
     return "\n".join(lines)
 

@@ -103,7 +103,8 @@ def format_result(r: Dict[str, Any]) -> str:
     for q, v in r["per_query"].items():
         if "position_error" in v:
             lines.append(f"  {q}: {v['status']}, {v['inliers']} inliers, position {v['position_error']:.4f} "
-                         f"({v['position_error_pct_extent']:.2f} % of the spread), rotation {v['rotation_error']:.2f}°")
+                         f"({v['position_error_pct_extent']:.2f} % of the spread), "
+                         f"rotation {v['rotation_error']:.2f}°")
         else:
             lines.append(f"  {q}: {v['status']} ({v.get('message')})")
     return "\n".join(lines)

@@ -11,8 +11,9 @@ import pycolmap
 import pytest
 
 from fmrt_sfm.errors import UserError
-from fmrt_sfm.localize.poses import (Pose, apply_similarity, evaluate_files, evaluate_poses, format_accuracy_table, parse_thresholds,
-                                     pose_errors, qvec_to_rotmat, read_poses, rotmat_to_qvec, write_poses)
+from fmrt_sfm.localize.poses import (Pose, apply_similarity, evaluate_files, evaluate_poses, format_accuracy_table,
+                                     parse_thresholds, pose_errors, qvec_to_rotmat, read_poses, rotmat_to_qvec,
+                                     write_poses)
 
 
 def Rz(deg):
@@ -94,7 +95,8 @@ def test_accuracy_table_by_split_with_misses_as_infinite_errors():
     assert al["accuracy"] == pytest.approx([20.0, 40.0, 40.0])
     assert d1["median_position_error"] == pytest.approx(0.25) and d1["median_rotation_error"] == pytest.approx(2.5)
     # DUC2 positions: √52, ∞ (miss), 0 → median √52; rotations 180, ∞, 12 → 180
-    assert d2["median_position_error"] == pytest.approx(math.sqrt(52)) and d2["median_rotation_error"] == pytest.approx(180)
+    assert d2["median_position_error"] == pytest.approx(math.sqrt(52))
+    assert d2["median_rotation_error"] == pytest.approx(180)
     assert al["median_position_error"] == pytest.approx(0.3) and al["median_rotation_error"] == pytest.approx(12.0)
     assert rep.per_query["d.jpg"]["localized"] is False and math.isinf(rep.per_query["d.jpg"]["position_error"])
     assert rep.unmatched_predictions == ["e.jpg"]

@@ -60,7 +60,8 @@ def _check_run(res, root, min_share):
     print(table)
     assert list(rep.splits) == ["DUC1", "DUC2", "all"]
     assert rep.splits["DUC1"]["queries"] == rep.splits["DUC2"]["queries"] == 5
-    good = [n for n in matchable if rep.per_query[n]["position_error"] <= 0.25 and rep.per_query[n]["rotation_error"] <= 10]
+    pq = rep.per_query
+    good = [n for n in matchable if pq[n]["position_error"] <= 0.25 and pq[n]["rotation_error"] <= 10]
     assert len(good) >= min_share * len(matchable), table
     for n in good:  # queries inside the bound are really localized, not just inside it
         assert rep.per_query[n]["position_error"] < 0.1 and rep.per_query[n]["rotation_error"] < 2
@@ -118,7 +119,8 @@ def test_cli_resumes_the_same_run_and_prints_the_duc_table(sift_run, inloc):
     assert r.returncode == 0, r.stderr
     assert "resuming a localization with the same inputs" in r.stderr and "nothing to do" in r.stderr
     assert f"localized {sift_run.summary['ok']} / 10 queries" in r.stdout
-    rows = {ln.split()[0]: ln.split() for ln in r.stdout.splitlines() if ln.split()[:1] in (["DUC1"], ["DUC2"], ["all"])}
+    rows = {ln.split()[0]: ln.split() for ln in r.stdout.splitlines()
+            if ln.split()[:1] in (["DUC1"], ["DUC2"], ["all"])}
     assert set(rows) == {"DUC1", "DUC2", "all"} and rows["all"][1] == "10"
     assert "(0.25m, 10°)" in r.stdout and "(0.5m, 10°)" in r.stdout and "(1m, 10°)" in r.stdout
     acc = json.loads((sift_run.out / "accuracy.json").read_text())
@@ -191,7 +193,7 @@ def test_missing_scans_and_mismatched_names_are_clear_errors(inloc, tmp_path):
         localize_inloc(root, tmp_path / "o2", LocalizeOptions(matcher="sift", pairs=str(root / PAIRS)), progress=False)
     shutil.copy(inloc / align.relative_to(root), align)
     (tmp_path / "p.txt").write_text(pairs[0].split()[0] + " database/cutouts/DUC1/999/DUC_cutout_999_0_0.jpg\n")
-    with pytest.raises(UserError, match=r"1 database name\(s\) are not in the reference, e.g. 'database/cutouts/DUC1/999"):
+    with pytest.raises(UserError, match=r"1 database name\(s\) are not in the reference, e.g. 'database/cutouts/"):
         localize_inloc(root, tmp_path / "o3", LocalizeOptions(matcher="sift", pairs=str(tmp_path / "p.txt")),
                        progress=False)
     (tmp_path / "p.txt").write_text("query/iphone7/IMG_9999.JPG " + cut + "\n")
@@ -291,3 +293,33 @@ def test_reference_model_from_poses_keeps_the_given_cameras(tmp_path):
     assert back.num_cameras() == 1 and back.num_reg_images() == 2 and rec.num_points3D() == 0
     by = {im.name: im for im in back.images.values()}
     np.testing.assert_allclose(by["s/b.jpg"].cam_from_world().matrix(), T[:3], atol=1e-12)
+
+
+def test_query_cameras_come_from_the_list_then_the_intrinsics_file_then_the_command_line(tmp_path):
+    from fmrt_sfm.localize.pnp import camera_from_dict
+    from fmrt_sfm.localize.run import query_cameras, read_queries
+
+    for n in ("a.jpg", "b.jpg", "c.jpg", "d.jpg"):
+        shutil.copy(PHOTOS / "berlin__01.jpg", tmp_path / n)  # 320×240
+    (tmp_path / "list.txt").write_text("# hloc query list\na.jpg SIMPLE_PINHOLE 320 240 300 160 120\n"
+                                       "b.jpg\nc.jpg\nd.jpg\n")
+    (tmp_path / "intr.txt").write_text("b.jpg PINHOLE 320 240 310 311 160 120\n")
+    qs = read_queries(tmp_path / "list.txt", tmp_path)
+    assert qs.names == ["a.jpg", "b.jpg", "c.jpg", "d.jpg"] and set(qs.cameras) == {"a.jpg"}
+    sizes = {n: (320, 240) for n in qs.names if n != "d.jpg"}  # d.jpg: unreadable, gets no camera
+    opts = LocalizeOptions(intrinsics=str(tmp_path / "intr.txt"), camera="SIMPLE_RADIAL 320 240 400 160 120 0.01")
+    cams = query_cameras(qs, sizes, opts, lambda q, s: camera_from_dict({"model": "SIMPLE_PINHOLE", "width": s[0],
+                                                                          "height": s[1], "params": [1, 2, 3]}))
+    assert set(cams) == {"a.jpg", "b.jpg", "c.jpg"}
+    assert cams["a.jpg"][0].params[0] == 300 and cams["a.jpg"][1].startswith("query list")
+    assert list(cams["b.jpg"][0].params) == [310, 311, 160, 120] and cams["b.jpg"][1].startswith("intrinsics file")
+    assert cams["c.jpg"][0].model.name == "SIMPLE_RADIAL" and cams["c.jpg"][1] == "--camera"
+    opts = LocalizeOptions()
+    assert query_cameras(qs, {"c.jpg": (320, 240)}, opts, lambda q, s: camera_from_dict(
+        {"model": "SIMPLE_PINHOLE", "width": 320, "height": 240, "params": [9, 160, 120]}))["c.jpg"][1] == "default"
+    with pytest.raises(UserError, match=r"--camera: camera of c.jpg is 640x480 but the image is 320x240"):
+        query_cameras(qs, {"c.jpg": (320, 240)}, LocalizeOptions(camera="SIMPLE_PINHOLE 640 480 500 320 240"),
+                      lambda q, s: None)
+    (tmp_path / "bad.txt").write_text("a.jpg SIMPLE_PINHOLE 320 240 300\n")
+    with pytest.raises(UserError, match=r"bad.txt:1: 'SIMPLE_PINHOLE 320 240 300': wrong number of parameters"):
+        read_queries(tmp_path / "bad.txt", tmp_path)
