@@ -184,7 +184,7 @@ def test_missing_scans_and_mismatched_names_are_clear_errors(inloc, tmp_path):
     (root / (cut + ".mat")).unlink()
     with pytest.raises(MissingScanError, match=r"\.jpg\.mat: XYZcut file missing \(1 of \d+ retrieved cutouts"):
         localize_inloc(root, tmp_path / "o1", LocalizeOptions(matcher="sift", pairs=str(root / PAIRS)), progress=False)
-    assert not (tmp_path / "o1" / "matches").exists()  # nothing matched before the check
+    assert not (tmp_path / "o1").exists()  # checked before anything is written
     shutil.copy(inloc / (cut + ".mat"), root / (cut + ".mat"))
     scan = cut.split("/")[3]
     align = root / "database" / "alignments" / cut.split("/")[2] / "transformations" / f"DUC_trans_{scan}.txt"

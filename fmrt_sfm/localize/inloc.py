@@ -158,19 +158,23 @@ def localize_inloc(root: R.PathLike, out: R.PathLike, opts: Optional[R.LocalizeO
         "options": {k: v for k, v in vars(opts).items() if k != "device"}, "matcher_conf": conf,
         "pairs_file": R.file_signature(pairs_path) if pairs_path else None,
     }
-    overwrite = R.prepare_output(out, fingerprint, overwrite)
-    logger.info("localizing %d queries from %s against %s (%d cutouts) with %s", len(qs.names), qs.source, root,
-                len(all_cutouts), opts.matcher)
-
+    # every check that reads only the inputs runs before anything is written
     sizes, unreadable = R.readable_sizes(qs.root, qs.names, progress)
     cams = R.query_cameras(qs, sizes, opts, lambda q, s: camera_from_dict(D.query_camera(*s)))
     ok_queries = [q for q in qs.names if q in sizes]
     space = R.ImageSpace(root, qs.root, out)
     db = sorted(all_cutouts)
+    retrieved = None
     if pairs_path is not None:
         retrieved = R.retrieval_from_file(pairs_path, ok_queries, space, db, _cutout_alias)
+        check_scans(root, [all_cutouts[d] for d in sorted({d for ds in retrieved.values() for d in ds})])
+    overwrite = R.prepare_output(out, fingerprint, overwrite)
+    logger.info("localizing %d queries from %s against %s (%d cutouts) with %s", len(qs.names), qs.source, root,
+                len(all_cutouts), opts.matcher)
+    if retrieved is not None:
         retrieval = f"file:{pairs_path}"
     else:
+        space.link()
         k = opts.num_retrieved or DEFAULT_NUM_RETRIEVED
         if len(db) > 2000:
             logger.warning("computing retrieval over %d cutouts (slow); pass --pairs with a NetVLAD pairs file",

@@ -226,29 +226,37 @@ class ImageSpace:
 
     If the query folder is the database folder or inside it, that folder is the root (query names
     get the relative folder as prefix). Otherwise ``OUT/images`` holds two symlinks, ``db`` and
-    ``query``, and names get those prefixes.
+    ``query`` (made by :meth:`link`, once the output folder may be written), and names get those
+    prefixes.
     """
 
     def __init__(self, db_root: Path, query_root: Path, out: Path):
-        db_root, query_root = Path(db_root).resolve(), Path(query_root).resolve()
+        self.db_dir, self.query_dir = Path(db_root).resolve(), Path(query_root).resolve()
         self.db_prefix = self.query_prefix = ""
-        if query_root == db_root:
-            self.root = db_root
-        elif db_root in query_root.parents:
-            self.root = db_root
-            self.query_prefix = query_root.relative_to(db_root).as_posix() + "/"
+        self.linked = False
+        if self.query_dir == self.db_dir:
+            self.root = self.db_dir
+        elif self.db_dir in self.query_dir.parents:
+            self.root = self.db_dir
+            self.query_prefix = self.query_dir.relative_to(self.db_dir).as_posix() + "/"
         else:
-            self.root = out / LINK_DIR
-            self.root.mkdir(parents=True, exist_ok=True)
-            for link, target in (("db", db_root), ("query", query_root)):
-                p = self.root / link
-                if p.is_symlink() and Path(os.readlink(p)) != target:
-                    p.unlink()
-                if not p.is_symlink():
-                    if p.exists():
-                        raise UserError(f"{p}: exists and is not a symlink; remove it or use another --out")
-                    p.symlink_to(target, target_is_directory=True)
+            self.root = Path(out) / LINK_DIR
+            self.linked = True
             self.db_prefix, self.query_prefix = "db/", "query/"
+
+    def link(self) -> None:
+        """Create (or repair) the two symlinks when the image root is ``OUT/images``."""
+        if not self.linked:
+            return
+        self.root.mkdir(parents=True, exist_ok=True)
+        for link, target in (("db", self.db_dir), ("query", self.query_dir)):
+            p = self.root / link
+            if p.is_symlink() and Path(os.readlink(p)) != target:
+                p.unlink()
+            if not p.is_symlink():
+                if p.exists():
+                    raise UserError(f"{p}: exists and is not a symlink; remove it or use another --out")
+                p.symlink_to(target, target_is_directory=True)
 
     def db(self, name: str) -> str:
         return self.db_prefix + name
@@ -336,9 +344,13 @@ def prepare_output(out: Path, fingerprint: Dict[str, Any], overwrite: bool) -> b
                 state = json.loads(state_path.read_text())
             except (OSError, json.JSONDecodeError):
                 state = None
+        stale = (state is not None and state.get("format") == LOG_FORMAT and state.get("status") == "running"
+                 and not any((out / f).exists() for f in (MATCH_DIR, LOG_FILE, POSES_FILE)))
         if state is not None and state.get("format") == LOG_FORMAT and state.get("sha") == sha(fingerprint):
             logger.info("%s: resuming a localization with the same inputs", out)
-        elif overwrite:
+        elif overwrite or stale:
+            if stale and not overwrite:
+                logger.info("%s: replacing an unfinished localization that had matched nothing", out)
             logger.info("--overwrite: replacing previous localization outputs in %s", out)
             for p in ours:
                 if p.exists():
@@ -364,6 +376,7 @@ def run_matching(space: ImageSpace, retrieved: Mapping[str, Sequence[str]], opts
     from ..match import OutputExistsError, run_match_stage
     from ..pairs import write_pairs_file
 
+    space.link()
     pairs = [(space.query(q), space.db(d)) for q, ds in retrieved.items() for d in ds]
     write_pairs_file(out / PAIRS_FILE, pairs)
     conf = matcher_conf(opts)

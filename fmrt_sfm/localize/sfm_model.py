@@ -174,10 +174,10 @@ def reference_model_from_poses(out_dir: Path, images: Mapping[str, Tuple[pycolma
 def _same_file_exclusions(space: R.ImageSpace, queries: Sequence[str], db: Sequence[str]) -> Dict[str, str]:
     by_path = {}
     for d in db:
-        by_path[(space.root / space.db(d)).resolve()] = d
+        by_path[(space.db_dir / d).resolve()] = d
     out = {}
     for q in queries:
-        d = by_path.get((space.root / space.query(q)).resolve())
+        d = by_path.get((space.query_dir / q).resolve())
         if d is not None:
             out[q] = d
     if out:
@@ -223,18 +223,19 @@ def localize_sfm_model(queries: R.PathLike, reference: R.PathLike, images: R.Pat
         "options": {kk: v for kk, v in vars(opts).items() if kk != "device"}, "matcher_conf": conf,
         "pairs_file": R.file_signature(Path(opts.pairs)) if opts.pairs else None,
     }
-    overwrite = R.prepare_output(out, fingerprint, overwrite)
-    logger.info("localizing %d queries from %s against %s (%d images, %d points) with %s", len(qs.names), qs.source,
-                model_dir, len(db), rec.num_points3D(), opts.matcher)
-
+    # every check that reads only the inputs runs before anything is written
     sizes, unreadable = R.readable_sizes(qs.root, qs.names, progress)
     cams = R.query_cameras(qs, sizes, opts, lambda q, s: camera_from_exif(qs.root / q))
     ok_queries = [q for q in qs.names if q in sizes]
     space = R.ImageSpace(images, qs.root, out)
-    if opts.pairs:
-        retrieved = R.retrieval_from_file(opts.pairs, ok_queries, space, db)
+    retrieved = R.retrieval_from_file(opts.pairs, ok_queries, space, db) if opts.pairs else None
+    overwrite = R.prepare_output(out, fingerprint, overwrite)
+    logger.info("localizing %d queries from %s against %s (%d images, %d points) with %s", len(qs.names), qs.source,
+                model_dir, len(db), rec.num_points3D(), opts.matcher)
+    if retrieved is not None:
         retrieval = f"file:{opts.pairs}"
     else:
+        space.link()
         excl = _same_file_exclusions(space, ok_queries, db)
         retrieved = R.computed_retrieval(space, ok_queries, db, min(k, len(db)), excl, progress) if ok_queries else {}
         retrieval = f"retrieval:{k} (VLAD of RootSIFT)"
