@@ -195,6 +195,7 @@ def test_cli_pose_scannet_sift_two_pairs(shared_data, tmp_path, capsys):
         assert r["time_s"] > 0 and r["peak_rss_mb"] > 0
     summ = data["matchers"]["sift"]["summary"]
     assert summ["auc@5"] == pytest.approx(M.pose_auc([r["pose_err"] for r in recs])["auc@5"])
+    assert summ["footprint_mb"] >= 0 and summ["rss_before_load_mb"] > 0
     assert data["matchers"]["sift"]["fingerprint"]["conf"]["preprocessing"]["resize_max"] == 640
     png = cv2.imread(str(out / "pose-scannet.png"))
     assert png is not None and png.shape[0] > 300 and png.shape[1] > 500

@@ -39,10 +39,12 @@ def _f(x: Any, fmt: str) -> str:
 
 def table_rows(task: str, results: Sequence[MatcherResult]) -> List[List[str]]:
     """Header + one row per matcher (AUC and precision in %, accuracies and MMA as fractions,
-    matching the paper's tables)."""
+    matching the paper's tables). ``s/pair`` is the median matcher time per pair; ``mem MB`` the
+    matcher's footprint (peak RSS during its pairs minus the RSS before it was built); ``+MB/pair``
+    the largest extra RSS one pair needed on top of the loaded matcher."""
     if task == "pose":
         head = ["matcher", "AUC@5", "AUC@10", "AUC@20", "P@5e-4", "P@1e-4", "matches", "fail",
-                "s/pair", "peak MB", "+MB/pair", "load s"]
+                "s/pair", "mem MB", "+MB/pair", "load s"]
         rows = [head]
         for r in results:
             s = r.summary
@@ -50,11 +52,11 @@ def table_rows(task: str, results: Sequence[MatcherResult]) -> List[List[str]]:
                          _f(100 * s.get("auc@20", 0), ".2f"), _f(100 * s.get("epi_prec@5e-04", 0), ".1f"),
                          _f(100 * s.get("epi_prec@1e-04", 0), ".1f"), _f(s.get("mean_matches"), ".0f"),
                          f"{s.get('failures', 0)}/{s['num_pairs']}", _f(s.get("time_median_s"), ".3f"),
-                         _f(s.get("peak_rss_mb"), ".0f"), _f(s.get("peak_delta_mb"), ".0f"),
+                         _f(s.get("footprint_mb"), ".0f"), _f(s.get("peak_delta_mb"), ".0f"),
                          _f(r.load_s, ".2f")])
         return rows
     head = ["matcher", "overall 1/3/5px", "illum. 1/3/5px", "viewp. 1/3/5px", "MMA@1/3/5", "matches",
-            "fail", "s/pair", "peak MB", "+MB/pair", "load s"]
+            "fail", "s/pair", "mem MB", "+MB/pair", "load s"]
     rows = [head]
     for r in results:
         s = r.summary
@@ -70,7 +72,7 @@ def table_rows(task: str, results: Sequence[MatcherResult]) -> List[List[str]]:
         mma_s = "/".join(f"{mma[t - 1]:.2f}" for t in (1, 3, 5)) if mma else "-"
         rows.append([r.name, acc("overall"), acc("illumination"), acc("viewpoint"), mma_s,
                      _f(ov.get("mean_matches"), ".0f"), f"{ov.get('failures', 0)}/{s['num_pairs']}",
-                     _f(s.get("time_median_s"), ".3f"), _f(s.get("peak_rss_mb"), ".0f"),
+                     _f(s.get("time_median_s"), ".3f"), _f(s.get("footprint_mb"), ".0f"),
                      _f(s.get("peak_delta_mb"), ".0f"), _f(r.load_s, ".2f")])
     return rows
 

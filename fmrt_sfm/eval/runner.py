@@ -19,10 +19,15 @@ What is measured per pair, around the matcher call only (dataset I/O and metrics
 * ``peak_rss_mb`` — the process's peak resident set size *during the call* (Linux: the peak
   counter VmHWM is reset through ``/proc/self/clear_refs`` before the call and read after);
   ``peak_delta_mb`` = that peak minus the RSS just before the call, i.e. the extra memory the
-  call needed beyond the loaded model and data. Where the reset is not permitted, a 2 ms VmRSS
+  call needed beyond the loaded model and data. Before every timed call (outside the timing) the
+  garbage collector runs and glibc's ``malloc_trim`` returns freed heap to the OS, so memory left
+  resident by an earlier pair or matcher is not reused unseen. Where the reset is not permitted, a 2 ms VmRSS
   sampling thread gives the same quantities (may miss very short spikes). This is CPU RAM of the
   whole process (torch CPU tensors, OpenCV buffers, Python objects); on CUDA the peak of
   ``torch.cuda.max_memory_allocated`` is recorded as ``peak_cuda_mb`` as well.
+* ``footprint_mb`` per matcher — the highest per-pair peak RSS minus the RSS just before the
+  matcher was built: weights, buffers and the working memory of its most demanding pair (resumed
+  records keep the peaks of the run that measured them).
 * ``load_s`` per matcher — building the matcher (weights read, model construction), once.
 * the first pair is matched once untimed as warm-up (lazy initialisation, allocator growth)
   unless ``warmup=0``; its time is reported as ``first_call_s``.
@@ -69,6 +74,27 @@ def _can_reset_hwm() -> bool:
         return _status_kb("VmHWM") is not None
     except OSError:
         return False
+
+
+_LIBC = None
+
+
+def release_memory() -> None:
+    """Collect garbage and hand freed heap pages back to the OS (glibc ``malloc_trim``), so that
+    memory freed by an earlier pair or matcher, still resident, is not silently reused by the next
+    one — which would hide its allocations from an RSS-based peak."""
+    global _LIBC
+    gc.collect()
+    if _LIBC is None:
+        try:
+            import ctypes
+
+            _LIBC = ctypes.CDLL("libc.so.6")
+            _LIBC.malloc_trim.argtypes = [ctypes.c_size_t]
+        except (OSError, AttributeError):
+            _LIBC = False
+    if _LIBC:
+        _LIBC.malloc_trim(0)
 
 
 class PeakMemory:
@@ -329,6 +355,8 @@ def evaluate(matchers: Mapping[str, Callable[[], Matcher]], dataset: Callable[[]
     for name, factory in matchers.items():
         prev = list((done or {}).get(name, []))
         seen = {(r["name0"], r["name1"]) for r in prev}
+        release_memory()
+        rss_before_load = (_status_kb("VmRSS") or 0) / 1024.0
         t0 = time.perf_counter()
         matcher = factory()
         load_s = time.perf_counter() - t0
@@ -356,6 +384,7 @@ def evaluate(matchers: Mapping[str, Callable[[], Matcher]], dataset: Callable[[]
                 tw = time.perf_counter()
                 matcher(im0, im1)
                 first_call = time.perf_counter() - tw
+            release_memory()
             if config.cuda:
                 import torch
 
@@ -394,9 +423,13 @@ def evaluate(matchers: Mapping[str, Callable[[], Matcher]], dataset: Callable[[]
         bar.close()
         summary = summarize(config.task, records)
         summary["load_s"] = load_s
+        summary["rss_before_load_mb"] = rss_before_load
+        if "peak_rss_mb" in summary and rss_before_load > 0:
+            # the matcher's whole footprint: weights, buffers and the working memory of its worst pair
+            summary["footprint_mb"] = max(0.0, summary["peak_rss_mb"] - rss_before_load)
         if first_call is not None:
             summary["first_call_s"] = first_call
         results.append(MatcherResult(name, load_s, first_call, records, summary, kept))
-        del matcher
-        gc.collect()
+        matcher = out = sample = None  # drop the model (and the last outputs) before the next matcher
+        release_memory()
     return results
