@@ -71,8 +71,9 @@ def load_reference(path: Path) -> Tuple[pycolmap.Reconstruction, Path]:
     if rec.num_reg_images() == 0:
         raise ReferenceError(f"{d}: the model has no registered images")
     if rec.num_points3D() == 0:
-        raise ReferenceError(f"{d}: the model has no 3D points; triangulate it first (fmrt-sfm reconstruct "
-                             f"--reference {d})")
+        raise ReferenceError(f"{d}: the model has no 3D points; a model of known poses must be triangulated first "
+                             f"(fmrt-sfm reconstruct --reference MODEL), and if it was, its images share no "
+                             f"verified matches (see that run's colmap.log)")
     return rec, d
 
 
