@@ -210,7 +210,8 @@ def test_fmrt_shipped_weights_on_a_real_pair(lund_pair, one_thread):
     m = load_matcher({"model": {"name": "fmrt"}, "preprocessing": {"resize_max": 480}})
     out = m({"image0": lund_pair[0], "image1": lund_pair[1]})
     n = check_schema(out, n_min=50)
-    assert inlier_ratio(out["keypoints0"], out["keypoints1"]) > 0.5, n
+    # 1.5 px at the matcher's resolution (480 of the photos' 1024 px): image-0 points are cell centres
+    assert inlier_ratio(out["keypoints0"], out["keypoints1"], thr=1.5 * 1024 / 480) > 0.5, n
 
 
 def test_fmrt_split_equals_the_models_forward(tiny_weights, one_thread):

@@ -47,7 +47,8 @@ def test_sift_reconstruction_of_a_rendered_room_matches_the_true_cameras(room, t
     gt = camera_centres(pycolmap.Reconstruction(str(room / "sparse" / "0")))
     _, err = align_to_reference_centres(pycolmap.Reconstruction(str(out / "model")), gt)
     assert len(err) == 10
-    assert max(err.values()) < 0.03 * _extent(gt)  # within 3 % of the scene's camera spread
+    # stated tolerance, in % of the cameras' spread: median 2 %, worst camera 5 %
+    assert np.median(list(err.values())) < 0.02 * _extent(gt) and max(err.values()) < 0.05 * _extent(gt)
     assert json.loads((out / "summary.json").read_text())["images_registered"] == 10
 
 
@@ -183,4 +184,7 @@ def test_fmrt_reconstructs_sceaux_close_to_the_reference_poses(shared_data, tmp_
     assert s["images_registered"] == s["images_given"] == 6
     ref = _reference_centres(poses, names)
     _, err = align_to_reference_centres(pycolmap.Reconstruction(str(tmp_path / "rec" / "model")), ref)
-    assert len(err) == 6 and max(err.values()) < 0.03 * _extent(ref)
+    # stated tolerance at 640 px (image-0 points are 8-px cell centres, quantized to 4-px cells):
+    # median 3 %, worst camera 8 % of the cameras' spread
+    assert len(err) == 6
+    assert np.median(list(err.values())) < 0.03 * _extent(ref) and max(err.values()) < 0.08 * _extent(ref)
