@@ -92,7 +92,7 @@ def summary_table(results: Dict[str, Dict[str, Any]]) -> str:
         s7 = r["7scenes"]
         a = s7["sfm_model"].get("accuracy") if "error" not in s7["sfm_model"] else None
         rows.append([m, _acc(r["inloc"]["accuracy"], "DUC1"), _acc(r["inloc"]["accuracy"], "DUC2"), scs,
-                     _acc(a, "all"), _acc(s7["rgbd"]["accuracy"], "all")])
+                     _acc(a, "all") if a else "no model", _acc(s7["rgbd"]["accuracy"], "all")])
     w = [max(len(h), *(len(x[i]) for x in rows)) for i, h in enumerate(heads)]
     lines = ["  ".join(h.ljust(w[i]) for i, h in enumerate(heads)), "  ".join("-" * x for x in w)]
     lines += ["  ".join(c.ljust(w[i]) for i, c in enumerate(r)) for r in rows]
