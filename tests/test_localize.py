@@ -269,7 +269,7 @@ def test_sfm_reference_errors(tmp_path):
         localize_sfm_model(imgs, imgs, imgs, tmp_path / "o", opts, progress=False)
     cam = pycolmap.Camera(model="SIMPLE_PINHOLE", width=100, height=100, params=[100, 50, 50])
     reference_model_from_poses(tmp_path / "empty", {"a.jpg": (cam, np.eye(4))})
-    with pytest.raises(ReferenceError, match="has no 3D points; triangulate it first"):
+    with pytest.raises(ReferenceError, match="has no 3D points; a model of known poses must be triangulated first"):
         localize_sfm_model(imgs, tmp_path / "empty", imgs, tmp_path / "o", opts, progress=False)
     rec = _toy_model(tmp_path)
     (tmp_path / "toy").mkdir()
