@@ -14,6 +14,7 @@ from __future__ import annotations
 import importlib
 import json
 import os
+import sys
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,10 +30,12 @@ DEFAULT_MAX_DECODE = 50  # per entry: how many heavy files (images, depth, .mat)
 
 
 def spec_dir() -> Path:
-    """Folder holding the <format>.json specs ($FMRT_DATASETS_SPEC or the repo's datasets_spec/)."""
+    """Folder holding the <format>.json specs: $FMRT_DATASETS_SPEC, the source tree's datasets_spec/
+    (editable installs), or <prefix>/share/fmrt-sfm/datasets_spec (where a wheel install puts it)."""
     env = os.environ.get("FMRT_DATASETS_SPEC")
     cands = [Path(env)] if env else []
-    cands += [Path(__file__).resolve().parents[2] / "datasets_spec", Path(__file__).resolve().parent / "spec_data"]
+    cands += [Path(__file__).resolve().parents[2] / "datasets_spec",
+              Path(sys.prefix) / "share" / "fmrt-sfm" / "datasets_spec"]
     for c in cands:
         if (c / "README.md").is_file():
             return c

@@ -7,7 +7,7 @@ overlapping pairs of two real scenes in ../shared/data.
 * scenes/lund (29 views, no poses): ≥ 50 SIFT matches consistent with one fundamental matrix
   (MAGSAC, 1.5 px).
 
-Run: ``python tests/retrieval_recall.py`` (≈ 2 min on 2 cores). Prints JSON per scene: pair recall
+Run: ``python -m pipelines.retrieval_recall`` (≈ 2 min on 2 cores). Prints JSON per scene: pair recall
 (truly overlapping pairs found), per-query precision@K, the recall bound K·N allows, and the
 same numbers for ``sequential:K`` for comparison.
 """
