@@ -14,6 +14,13 @@ SHARED_DATA = Path(os.environ.get("FMRT_SHARED_DATA", REPO.parent / "shared" / "
 torch.set_num_threads(1)  # oversubscribed OpenMP threads on a shared 2-core box are ~30x slower
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Every test module starts with one torch thread, whatever the previous module set."""
+    torch.set_num_threads(1)
+    yield
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """Root of the real evaluation/training photos (../shared/data next to the repo)."""

@@ -18,16 +18,6 @@ from fmrt_sfm.model.cmb import (border_mask, chunked_coarse_matches, dual_softma
                                 mutual_nn_matches, score_matrix)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # The suite shares 2 cores with background training runs; two OpenMP threads then wait on each
-    # other at every op (measured: 200x slower for the tiny model). One thread is plenty here.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _planted(b, l, s, c, n_true, scale=3.0, seed=0):
     """Random features where ``n_true`` cells of A have a noisy copy in B (confident matches)."""
     g = torch.Generator().manual_seed(seed)

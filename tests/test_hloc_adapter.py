@@ -69,15 +69,6 @@ def dynamic_load(root, model):
 '''
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """2 shared CPU cores: one torch thread avoids oversubscription (restored afterwards)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture()
 def hloc_pkg(tmp_path, monkeypatch):
     root = tmp_path / "hloc_contract"

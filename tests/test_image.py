@@ -11,14 +11,6 @@ from fmrt_sfm import FMRT, get_config, match_images
 from fmrt_sfm.image import ImageReadError, preprocess, read_image, resized_size, to_gray_float
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _color_texture(h, w, seed=0, cell=6):
     """Smooth random colour texture (uint8 RGB), real-image-like statistics at small sizes."""
     rng = np.random.default_rng(seed)

@@ -29,15 +29,6 @@ REPO = Path(__file__).resolve().parents[1]
 LUND = REPO / "tests" / "data" / "lund_320"  # 8 real frames, 320×240
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """2 shared CPU cores: one torch thread avoids oversubscription (restored afterwards)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def tiny_weights(tmp_path_factory):
     """A random tiny FMRT whose stored threshold is 0, so that it returns (mutual-NN) matches."""

@@ -19,15 +19,6 @@ from fmrt_sfm.model.fmb import CELL_OFFSET, COARSE_STRIDE
 from fmrt_sfm.weights import DEFAULT_WEIGHTS
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """The CI machine has 2 cores shared with other jobs: one torch thread avoids oversubscription."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def tiny_weights(tmp_path_factory):
     torch.manual_seed(0)

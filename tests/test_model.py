@@ -32,16 +32,6 @@ LOFTR_PARAMS = 11_561_456  # kornia.feature.LoFTR(pretrained=None), the 11.56 M 
 PAPER_PARAMS = 14_422_768  # regression guard: the paper preset as the code builds it (derivation below)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # 2 cores shared with background training: two OpenMP threads then stall each other at every
-    # op (measured 200x slower on the tiny model); one thread is fast and deterministic.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def n_params(m: torch.nn.Module) -> int:
     return sum(p.numel() for p in m.parameters())
 

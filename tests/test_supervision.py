@@ -14,14 +14,6 @@ import torch
 from fmrt_sfm.training.supervision import coarse_supervision, fine_targets, warp_depth
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _pairs(spv):
     return set(zip(spv["spv_b_ids"].tolist(), spv["spv_i_ids"].tolist(), spv["spv_j_ids"].tolist()))
 

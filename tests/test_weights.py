@@ -11,14 +11,6 @@ from fmrt_sfm import FMRT, get_config, load_model, save_weights
 from fmrt_sfm.weights import DEFAULT_WEIGHTS, FORMAT, WeightsError, read_weights
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _pair(seed=0, h=64, w=96):
     g = torch.Generator().manual_seed(seed)
     big = torch.nn.functional.interpolate(torch.rand(1, 1, 30, 40, generator=g), size=(120, 160), mode="bilinear")
