@@ -123,16 +123,9 @@ def file_signature(p: Path) -> List[Any]:
 
 
 def matcher_conf(opts: LocalizeOptions) -> Dict[str, Any]:
-    from ..matchers.registry import get_conf
+    from ..matchers.registry import conf_for
 
-    conf = get_conf(opts.matcher)
-    if opts.weights:
-        if "weights" not in conf["model"]:
-            raise UserError(f"--weights applies to weight-file matchers (fmrt); {opts.matcher!r} has none")
-        conf["model"]["weights"] = str(Path(opts.weights).resolve())
-    if opts.resize:
-        conf.setdefault("preprocessing", {})["resize_max"] = int(opts.resize)
-    return conf
+    return conf_for(opts.matcher, opts.weights, opts.resize)
 
 
 # -- queries -----------------------------------------------------------------------------------

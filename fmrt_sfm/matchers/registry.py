@@ -21,7 +21,8 @@ from __future__ import annotations
 import copy
 import importlib
 from importlib import metadata
-from typing import Any, Dict, Mapping, Type, Union
+from pathlib import Path
+from typing import Any, Dict, Mapping, Optional, Type, Union
 
 from ..errors import UserError
 from .base import BaseMatcher, ConfError, to_plain
@@ -156,6 +157,21 @@ def get_conf(name_or_conf: Union[str, Mapping[str, Any]]) -> Dict[str, Any]:
     for k, v in conf.items():
         base[k] = {**base[k], **v} if isinstance(base[k], dict) and isinstance(v, Mapping) else v
     return base
+
+
+def conf_for(name: str, weights: Union[str, Path, None] = None, resize: Optional[int] = None) -> Dict[str, Any]:
+    """The named conf with a user's ``--weights`` file and ``--resize`` longer side applied.
+
+    ``weights`` is only valid for weight-file matchers (fmrt); ``resize`` falsy keeps the conf's.
+    """
+    conf = get_conf(name)
+    if weights:
+        if "weights" not in conf["model"]:
+            raise UserError(f"--weights applies to weight-file matchers (fmrt); {name!r} has none")
+        conf["model"]["weights"] = str(Path(weights).resolve())
+    if resize:
+        conf.setdefault("preprocessing", {})["resize_max"] = int(resize)
+    return conf
 
 
 def load_matcher(conf: Union[str, Mapping[str, Any]], device: Union[str, "torch.device", None] = None) -> BaseMatcher:

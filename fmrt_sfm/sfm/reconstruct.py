@@ -67,16 +67,9 @@ def _file_sig(p: Path) -> List[Any]:
 
 
 def _matcher_conf(opts: ReconstructOptions) -> Dict[str, Any]:
-    from ..matchers.registry import get_conf
+    from ..matchers.registry import conf_for
 
-    conf = get_conf(opts.matcher)
-    if opts.weights:
-        if "weights" not in conf["model"]:
-            raise UserError(f"--weights applies to weight-file matchers (fmrt); {opts.matcher!r} has none")
-        conf["model"]["weights"] = str(Path(opts.weights).resolve())
-    if opts.resize:
-        conf.setdefault("preprocessing", {})["resize_max"] = int(opts.resize)
-    return conf
+    return conf_for(opts.matcher, opts.weights, opts.resize)
 
 
 def resolve_pairs(spec: str, image_dir: Path, names: Sequence[str], auto_max: int) -> Tuple[str, List[Tuple[str, str]]]:
