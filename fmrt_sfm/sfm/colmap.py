@@ -156,11 +156,18 @@ def verify(db_path: Path, pairs: Sequence[Tuple[str, str]], min_num_inliers: int
 # Incremental-mapping attempts, tried in order while the best model registers fewer than
 # `retry_below` of the images: COLMAP's defaults, then initial-pair constraints relaxed for forward
 # motion along a street/corridor (COLMAP rejects initial pairs with forward motion > 0.95 and
-# triangulation angle < 16°, which on such captures leaves only wide pairs with few matches).
+# triangulation angle < 16°, which on such captures leaves only wide pairs with few matches);
+# last, the same with the radial distortion held at its prior: on forward motion with ~1 px
+# keypoint noise (detector-free matches after quantization), refining it in every bundle
+# adjustment lets the model drift until later images fail to register (demo scene, fmrt: 8/12
+# images registered with it refined, 12/12 held). `refine_extra_params` is a pipeline option;
+# the other keys are mapper options.
 MAPPING_ATTEMPTS = (
     {"name": "colmap-defaults"},
     {"name": "forward-motion", "init_max_forward_motion": 1.0, "init_min_tri_angle": 8.0},
     {"name": "forward-motion-narrow", "init_max_forward_motion": 1.0, "init_min_tri_angle": 4.0},
+    {"name": "forward-motion-fixed-distortion", "init_max_forward_motion": 1.0, "init_min_tri_angle": 8.0,
+     "refine_extra_params": False},
 )
 
 
@@ -198,10 +205,10 @@ def map_scene(db_path: Path, image_dir: Path, out_dir: Path, mapper: str = "incr
         opts.num_threads = num_threads
         opts.random_seed = seed
         opts.ba_refine_focal_length = refine_intrinsics and not fixed_cameras
-        opts.ba_refine_extra_params = refine_intrinsics and not fixed_cameras
+        opts.ba_refine_extra_params = refine_intrinsics and not fixed_cameras and att.get("refine_extra_params", True)
         opts.ba_refine_principal_point = False
         for k, v in att.items():
-            if k != "name":
+            if k not in ("name", "refine_extra_params"):
                 setattr(opts.mapper, k, v)
         sub = out_dir / f"attempt{i}"
         sub.mkdir(parents=True, exist_ok=True)

@@ -230,7 +230,7 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
 
     # 4. mapping / triangulation
     t = time.time()
-    map_fp = _sha([db_fp, opts.mapper, opts.reference])
+    map_fp = _sha([db_fp, opts.mapper, opts.reference, C.MAPPING_ATTEMPTS])
     model_dir = out / "model"
     if state["stages"].get("mapping", {}).get("fp") == map_fp and (model_dir / "images.bin").is_file():
         rec = pycolmap.Reconstruction(str(model_dir))
