@@ -107,9 +107,32 @@ def test_fmrt_localizes_the_rendered_duc1_duc2_queries(inloc, tmp_path):
         if len(top[q]) < 3:
             top[q].append(c)
     (tmp_path / "top3.txt").write_text("".join(f"{q} {c}\n" for q, cs in top.items() for c in cs))
-    res = localize_inloc(inloc, tmp_path / "fmrt", LocalizeOptions(matcher="fmrt", resize=480,
+    # Dense matches of an unrelated image still reach 12 chance PnP inliers at InLoc's wide
+    # threshold (step-2500 weights: 14 of 124 on the unmatchable query; wrong poses had 7-11 %,
+    # right ones ≥ 22 %), so this run asks for an inlier share as well (--min-inlier-ratio).
+    res = localize_inloc(inloc, tmp_path / "fmrt", LocalizeOptions(matcher="fmrt", resize=480, min_inlier_ratio=0.15,
                                                                    pairs=str(tmp_path / "top3.txt")), progress=False)
     _check_run(res, inloc, FMRT_MIN_SHARE)
+
+
+def test_pnp_inlier_ratio_rejects_chance_consensus():
+    """An exact pose from 30 true 2D-3D matches among 270 random ones: accepted by the inlier
+    count, rejected by a 15 % inlier share, accepted again when the share is met."""
+    import pycolmap
+
+    from fmrt_sfm.localize.pnp import absolute_pose
+
+    rng = np.random.default_rng(0)
+    cam = pycolmap.Camera(model="SIMPLE_PINHOLE", width=640, height=480, params=[500.0, 320.0, 240.0])
+    X = rng.uniform([-2, -1.5, 4], [2, 1.5, 8], (300, 3))
+    x = X[:, :2] / X[:, 2:] * 500 + [320, 240] - 0.5  # hloc convention (pixel centres at integers)
+    x[30:] = rng.uniform([0, 0], [640, 480], (270, 2))
+    ok = absolute_pose(x, X, cam, 4.0, min_inliers=12)
+    assert ok.success and ok.num_inliers >= 30
+    assert np.allclose(ok.cam_from_world[:3, 3], 0, atol=1e-3)
+    r = absolute_pose(x, X, cam, 4.0, min_inliers=12, min_inlier_ratio=0.15)
+    assert not r.success and "inliers of 300" in r.reason
+    assert absolute_pose(x[:150], X[:150], cam, 4.0, min_inliers=12, min_inlier_ratio=0.15).success
 
 
 def test_cli_resumes_the_same_run_and_prints_the_duc_table(sift_run, inloc):

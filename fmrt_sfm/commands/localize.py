@@ -46,6 +46,9 @@ def add_parser(sub):
                    help="PnP inlier threshold in query pixels (default 12; InLoc: 48 px at a 4032 px longer "
                         "side, scaled to the query's)")
     p.add_argument("--min-inliers", type=int, default=12, help="PnP inliers a pose needs (default 12)")
+    p.add_argument("--min-inlier-ratio", type=float, default=0.0, metavar="R",
+                   help="share of a query's 2D-3D matches that must be PnP inliers (default 0: off, as hloc); "
+                        "0.15 rejects chance poses of detector-free matchers on unrelated images")
     p.add_argument("--covisibility-clustering", action="store_true",
                    help="SfM model: try each covisibility cluster of the retrieved images, keep the best")
     p.add_argument("--lift-radius", type=float, default=2.0, metavar="PX",
@@ -77,7 +80,8 @@ def run(args) -> int:
         matcher=args.matcher, weights=str(args.weights) if args.weights else None, resize=args.resize,
         device=args.device, pairs=args.pairs, num_retrieved=args.num_retrieved, camera=args.camera,
         intrinsics=str(args.intrinsics) if args.intrinsics else None, ransac_thresh=args.ransac_thresh,
-        min_inliers=args.min_inliers, covisibility_clustering=args.covisibility_clustering,
+        min_inliers=args.min_inliers, min_inlier_ratio=args.min_inlier_ratio,
+        covisibility_clustering=args.covisibility_clustering,
         lift_radius=args.lift_radius, min_cutout_matches=args.min_cutout_matches)
     progress = not args.no_progress
     if args.gt is not None and not args.gt.is_file():

@@ -234,7 +234,8 @@ def localize_inloc(root: R.PathLike, out: R.PathLike, opts: Optional[R.LocalizeO
             if len(p2) < max(4, opts.min_inliers):
                 attempts[floor] = {"num_2d3d": int(len(p2)), "inliers": 0}
                 continue
-            r = absolute_pose(p2, p3, cam, thresh, opts.min_inliers, opts.seed)
+            r = absolute_pose(p2, p3, cam, thresh, opts.min_inliers, opts.seed,
+                              min_inlier_ratio=opts.min_inlier_ratio)
             attempts[floor] = {"num_2d3d": int(len(p2)), "inliers": r.num_inliers, "success": r.success,
                                "reason": r.reason}
             if best is None or r.num_inliers > best[1].num_inliers:

@@ -74,12 +74,14 @@ def check_camera_size(cam: pycolmap.Camera, size, name: str, source: str) -> Non
 
 
 def absolute_pose(points2D: np.ndarray, points3D: np.ndarray, camera: pycolmap.Camera, max_error: float,
-                  min_inliers: int = 12, seed: int = 0, refine: bool = True) -> PnPResult:
+                  min_inliers: int = 12, seed: int = 0, refine: bool = True,
+                  min_inlier_ratio: float = 0.0) -> PnPResult:
     """LO-RANSAC P3P + non-linear refinement (pycolmap.estimate_and_refine_absolute_pose).
 
     ``points2D`` in hloc's pixel convention (N×2), ``points3D`` N×3 in the world frame;
     ``max_error`` is the RANSAC inlier threshold in pixels. Fails (``success=False`` with a
-    reason) on < 4 correspondences, no model, or fewer than ``min_inliers`` inliers.
+    reason) on < 4 correspondences, no model, fewer than ``min_inliers`` inliers, or an inlier
+    share below ``min_inlier_ratio`` (chance consensus among many wrong dense matches).
     """
     p2 = np.asarray(points2D, np.float64).reshape(-1, 2) + 0.5
     p3 = np.asarray(points3D, np.float64).reshape(-1, 3)
@@ -104,4 +106,6 @@ def absolute_pose(points2D: np.ndarray, points3D: np.ndarray, camera: pycolmap.C
     k = int(inl.sum())
     if k < min_inliers:
         return PnPResult(False, T, inl, k, f"{k} inliers (< {min_inliers})")
+    if k < min_inlier_ratio * n:
+        return PnPResult(False, T, inl, k, f"{k} inliers of {n} correspondences ({k / n:.0%} < {min_inlier_ratio:.0%})")
     return PnPResult(True, T, inl, k)

@@ -67,6 +67,7 @@ class LocalizeOptions:
     intrinsics: Optional[str] = None  # file of "name MODEL W H params..." lines
     ransac_thresh: Optional[float] = None  # PnP inlier threshold, query px [12 / 48 px per 4032 px longer side]
     min_inliers: int = 12  # a pose needs at least this many PnP inliers
+    min_inlier_ratio: float = 0.0  # ... and at least this share of its 2D-3D correspondences (0: off, as hloc)
     covisibility_clustering: bool = False  # SfM model: try each covisibility cluster, keep the best
     lift_radius: float = 2.0  # SfM model: px from a match to the model keypoint it is lifted through
     min_cutout_matches: int = 20  # InLoc: skip cutouts with fewer matches (hloc's skip_matches)

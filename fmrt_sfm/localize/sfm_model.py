@@ -284,7 +284,8 @@ def localize_sfm_model(queries: R.PathLike, reference: R.PathLike, images: R.Pat
             if len(pairs) < max(4, opts.min_inliers):
                 tried.append({"cluster": ci, "num_2d3d": int(len(pairs)), "inliers": 0})
                 continue
-            r = absolute_pose(kq[pairs[:, 0]], index.xyz(pairs[:, 1]), cam, thresh, opts.min_inliers, opts.seed)
+            r = absolute_pose(kq[pairs[:, 0]], index.xyz(pairs[:, 1]), cam, thresh, opts.min_inliers, opts.seed,
+                              min_inlier_ratio=opts.min_inlier_ratio)
             tried.append({"cluster": ci, "num_2d3d": int(len(pairs)), "inliers": r.num_inliers,
                           "success": r.success, "reason": r.reason})
             if best is None or r.num_inliers > best[1].num_inliers:
