@@ -33,9 +33,7 @@ from __future__ import annotations
 import fcntl
 import hashlib
 import json
-import os
 import shutil
-import tempfile
 import time
 from collections import OrderedDict
 from contextlib import contextmanager
@@ -53,6 +51,7 @@ from . import logger
 from .errors import UserError
 from .image import ImageReadError
 from .io import h5 as h5io
+from .io.atomic import atomic_path, write_json_atomic
 from .matchers.base import BaseMatcher, canonical_json
 from .matchers.registry import get_conf, load_matcher
 from .pairs import Pair, check_pairs, list_images, pairs_from_spec, unique_pairs, write_pairs_file
@@ -85,33 +84,13 @@ class MatchResult:
 
 
 # -- small atomic-file helpers -----------------------------------------------------------------
-def _atomic_tmp(path: Path) -> str:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name + ".", suffix=".tmp")
-    os.close(fd)
-    return tmp
-
-
 def _save_npz_atomic(path: Path, arrays: Mapping[str, Any]) -> None:
-    tmp = _atomic_tmp(path)
-    try:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez(f, **arrays)
 
 
 def _write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = _atomic_tmp(path)
-    try:
-        with open(tmp, "w") as f:
-            json.dump(obj, f, indent=2, sort_keys=True)
-            f.write("\n")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    write_json_atomic(path, obj, indent=2, sort_keys=True)
 
 
 def _hash_name(*names: str) -> str:
@@ -203,17 +182,11 @@ class FeatureCache:
         if self.spill_dir is None or self._spill_path(name).is_file():
             return
         self.spill_dir.mkdir(parents=True, exist_ok=True)
-        p = self._spill_path(name)
-        tmp = _atomic_tmp(p)
-        try:
-            cpu = {k: (v.cpu() if isinstance(v, torch.Tensor) else (list(v) if isinstance(v, tuple) else v))
-                   for k, v in feats.items()}
+        cpu = {k: (v.cpu() if isinstance(v, torch.Tensor) else (list(v) if isinstance(v, tuple) else v))
+               for k, v in feats.items()}
+        with atomic_path(self._spill_path(name)) as tmp:
             torch.save(cpu, tmp)
-            os.replace(tmp, p)
-            self.stats["spilled"] += 1
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        self.stats["spilled"] += 1
 
 
 # -- input checks --------------------------------------------------------------------------------
@@ -443,8 +416,8 @@ def _final_stage(matcher: BaseMatcher, pairs: List[Pair], raw: Path, features_pa
             images[n] = {k: f[k] for k in ("keypoints", "scores", "descriptors", "scales", "orientations",
                                            "image_size") if k in f}
         pair_matches = None
-    ftmp, mtmp = _atomic_tmp(features_path), _atomic_tmp(matches_path)
-    try:
+    # both files move into place only when both are complete
+    with atomic_path(features_path) as ftmp, atomic_path(matches_path) as mtmp:
         with h5py.File(ftmp, "w", track_order=True) as f:
             h5io._stamp(f, "features")
             for n in prog(sorted(images), desc="writing features.h5"):
@@ -460,12 +433,6 @@ def _final_stage(matcher: BaseMatcher, pairs: List[Pair], raw: Path, features_pa
                     r = _npz(pair_file[i])
                     m0, s0 = r["matches0"], r["matching_scores0"]
                 h5io.write_pair_matches(f, a, b, m0, s0)
-        os.replace(ftmp, features_path)
-        os.replace(mtmp, matches_path)
-    finally:
-        for t in (ftmp, mtmp):
-            if os.path.exists(t):
-                os.unlink(t)
 
 
 def match_images_dir(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf: Union[str, Mapping, None],

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 from pathlib import Path
 from typing import Dict, Iterable, List, Optional, Sequence, Tuple, Union
 
@@ -30,6 +29,7 @@ import numpy as np
 
 from . import logger
 from .errors import UserError
+from .io.atomic import write_text_atomic
 
 Pair = Tuple[str, str]
 PathLike = Union[str, Path]
@@ -130,18 +130,7 @@ def read_pairs_file(path: PathLike) -> List[Pair]:
 
 def write_pairs_file(path: PathLike, pairs: Iterable[Pair]) -> Path:
     """Write "name0 name1" lines atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            for a, b in pairs:
-                f.write(f"{a} {b}\n")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return write_text_atomic(path, "".join(f"{a} {b}\n" for a, b in pairs))
 
 
 def pairs_from_covisibility(model: Union[PathLike, "pycolmap.Reconstruction"], num_matched: int = 20, min_shared: int = 1

@@ -9,9 +9,6 @@ plus a human-readable ``<file>.json`` sidecar holding the same config and card.
 """
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any, Dict, Optional, Tuple, Union
 
@@ -19,6 +16,7 @@ import torch
 
 from .config import FMRTConfig
 from .errors import UserError
+from .io.atomic import atomic_path, write_json_atomic
 from .model import FMRT
 
 FORMAT = "fmrt-sfm-weights/1"
@@ -40,16 +38,10 @@ def save_weights(model: FMRT, path: Union[str, Path], card: Optional[Dict[str, A
         v = v.detach().cpu()
         sd[k] = v.half() if half and v.is_floating_point() else v.clone()
     blob = {"format": FORMAT, "config": model.config.to_dict(), "state_dict": sd, "card": card or {}}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save(blob, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    path.with_suffix(path.suffix + ".json").write_text(
-        json.dumps({"config": blob["config"], "card": blob["card"]}, indent=2, sort_keys=True) + "\n")
+    write_json_atomic(path.with_suffix(path.suffix + ".json"), {"config": blob["config"], "card": blob["card"]},
+                      indent=2, sort_keys=True)
     return path
 
 

@@ -7,11 +7,9 @@ epipolar distance < 5e-4; red = wrong).
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 import platform
-import tempfile
 import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
@@ -20,6 +18,7 @@ import cv2
 import numpy as np
 
 from .. import __version__
+from ..io.atomic import write_json_atomic
 from . import metrics as M
 from .runner import EvalConfig, MatcherResult
 
@@ -160,16 +159,8 @@ def results_dict(task: str, dataset: str, config: EvalConfig, results: Sequence[
 
 
 def write_json(path: Path, data: Dict[str, Any]) -> Path:
-    """Atomic JSON write."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=1, sort_keys=False, allow_nan=False)
-        f.write("\n")
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
-    return path
+    """Atomic JSON write (strict JSON: no NaN/Infinity)."""
+    return write_json_atomic(path, data, allow_nan=False)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -21,8 +21,6 @@ query without an estimate (failed, or missing from the predictions) is a miss.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
@@ -31,6 +29,7 @@ import numpy as np
 
 from .. import logger
 from ..errors import UserError
+from ..io.atomic import write_text_atomic
 from ..eval.metrics import angle_error_mat
 
 PathLike = Union[str, Path]
@@ -168,18 +167,8 @@ def _has_space(s: str) -> bool:
 def write_poses(path: PathLike, poses: Mapping[str, Union[Pose, np.ndarray]],
                 labels: Optional[Mapping[str, str]] = None) -> Path:
     """Write a poses file atomically (a temporary file moved into place), names in given order."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     text = "".join(format_pose_line(n, p, (labels or {}).get(n)) + "\n" for n, p in poses.items())
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return write_text_atomic(path, text)
 
 
 # -- errors and accuracy -----------------------------------------------------------------------

@@ -25,7 +25,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field
@@ -37,6 +36,7 @@ from tqdm import tqdm
 
 from .. import __version__, logger
 from ..errors import UserError
+from ..io.atomic import write_json_atomic as _write_json_atomic
 from .pnp import camera_from_string, camera_to_dict
 from .poses import Pose, write_poses
 
@@ -89,17 +89,7 @@ class LocalizeResult:
 
 # -- small helpers -----------------------------------------------------------------------------
 def write_json_atomic(path: Path, obj: Any) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=1, default=_json_default)
-            f.write("\n")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return _write_json_atomic(path, obj, default=_json_default)
 
 
 def _json_default(o):

@@ -19,7 +19,7 @@ import json
 import os
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
@@ -28,6 +28,7 @@ import pycolmap
 
 from .. import __version__, logger
 from ..errors import UserError
+from ..io.atomic import write_json_atomic
 from . import colmap as C
 
 STATE_FILE = "reconstruct_state.json"
@@ -169,9 +170,7 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
     times: Dict[str, float] = {}
 
     def save_state():
-        tmp = state_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(state, indent=1, default=str) + "\n")
-        os.replace(tmp, state_path)
+        write_json_atomic(state_path, state, default=str)
 
     save_state()
     log_path = out / "colmap.log"
@@ -271,9 +270,7 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
     if opts.plots:
         summary["plots"] = [str(p) for p in _plot_pairs(image_dir, feats, matches, db_path, ids, pairs, opts.plots,
                                                          out / "plots")]
-    tmp = out / "summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2, default=str) + "\n")
-    os.replace(tmp, out / "summary.json")
+    write_json_atomic(out / "summary.json", summary, indent=2, default=str)
     return summary
 
 

@@ -18,7 +18,6 @@ import json
 import math
 import os
 import platform
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +29,7 @@ import torch.distributed as dist
 
 from .. import logger
 from ..config import get_config
+from ..io.atomic import atomic_path
 from ..model import FMRT
 from ..weights import save_weights
 from .losses import fmrt_loss
@@ -99,14 +99,8 @@ def _to(batch: Dict[str, Any], device) -> Dict[str, Any]:
 
 
 def _atomic_save(obj, path: Path):
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 @torch.no_grad()

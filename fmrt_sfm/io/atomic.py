@@ -1,0 +1,43 @@
+"""Atomic file writes: a file is either the complete new version or untouched (never half-written).
+
+Every output of the pipelines (match files, states, logs, poses, weights, reports) goes through
+:func:`atomic_path`: the writer fills a temporary file next to the target, which replaces the
+target only when the writer finished without an exception.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Iterator, Union
+
+PathLike = Union[str, Path]
+
+
+@contextmanager
+def atomic_path(path: PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; on success it is moved onto ``path``, else removed."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name + ".", suffix=".tmp")
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; outputs are ordinary files
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def write_text_atomic(path: PathLike, text: str) -> Path:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+    return Path(path)
+
+
+def write_json_atomic(path: PathLike, obj: Any, indent: int = 1, **dump_kw) -> Path:
+    """``json.dump(obj, indent=indent, **dump_kw)`` plus a final newline, atomically."""
+    return write_text_atomic(path, json.dumps(obj, indent=indent, **dump_kw) + "\n")
