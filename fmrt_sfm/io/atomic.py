@@ -1,6 +1,6 @@
 """Atomic file writes: a file is either the complete new version or untouched (never half-written).
 
-Every output of the pipelines (match files, states, logs, poses, weights, reports) goes through
+Match files, stage states, logs, poses, pair lists, weights and reports go through
 :func:`atomic_path`: the writer fills a temporary file next to the target, which replaces the
 target only when the writer finished without an exception.
 """
