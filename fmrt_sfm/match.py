@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import fcntl
 import hashlib
-import json
 import shutil
 import time
 from collections import OrderedDict
@@ -51,7 +50,7 @@ from . import logger
 from .errors import UserError
 from .image import ImageReadError
 from .io import h5 as h5io
-from .io.atomic import atomic_path, write_json_atomic
+from .io.atomic import atomic_path, read_json_or_none, write_json_atomic
 from .matchers.base import BaseMatcher, canonical_json
 from .matchers.registry import get_conf, load_matcher
 from .pairs import Pair, check_pairs, list_images, pairs_from_spec, unique_pairs, write_pairs_file
@@ -266,12 +265,7 @@ def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf
     result = MatchResult(features_path, matches_path, pairs_path, len(names), len(pairs))
 
     # output folder policy (before anything is written)
-    state = None
-    if state_path.is_file():
-        try:
-            state = json.loads(state_path.read_text())
-        except (OSError, json.JSONDecodeError):
-            state = None
+    state = read_json_or_none(state_path) if state_path.is_file() else None
     ours = state is not None and state.get("format") == STATE_FORMAT
     exists = [p.name for p in (features_path, matches_path, state_path, raw) if p.exists()]
     if exists and not overwrite:

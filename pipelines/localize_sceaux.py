@@ -40,6 +40,29 @@ def prepare(data: Path, out: Path, side: int = 640):
     return db, qd
 
 
+def align_to_reference(rec, ref: Dict[str, Any], exclude=LEFT_OUT):
+    """Sim(3) taking the model ``rec`` into the reference frame, fitted on the camera centres of
+    the reference views not in ``exclude``; returns (4×4 matrix, extent of the reference centres =
+    max distance from their centroid, rotation errors of the mapped views after the alignment —
+    the floor for localized queries), or None when fewer than 3 views are shared."""
+    from fmrt_sfm.localize import apply_similarity, pose_errors
+    from fmrt_sfm.sfm.colmap import align_to_reference_centres
+
+    centres = {n: -c["cam_from_world"][:3, :3].T @ c["cam_from_world"][:3, 3] for n, c in ref.items()}
+    sim, _ = align_to_reference_centres(rec, {n: centres[n] for n in centres if n not in exclude})
+    if sim is None:
+        return None
+    M = np.asarray(sim.matrix())
+    c = np.stack(list(centres.values()))
+    extent = float(np.linalg.norm(c - c.mean(0), axis=1).max())
+    db_rot = []
+    for im in rec.images.values():
+        T = np.eye(4)
+        T[:3] = np.asarray(im.cam_from_world().matrix())
+        db_rot.append(pose_errors(apply_similarity(T, M), ref[im.name]["cam_from_world"])[1])
+    return M, extent, db_rot
+
+
 def run(matcher: str, out: Path, data: Path = DATA, resize: Optional[int] = None, weights: Optional[str] = None
         ) -> Dict[str, Any]:
     import pycolmap
@@ -47,7 +70,6 @@ def run(matcher: str, out: Path, data: Path = DATA, resize: Optional[int] = None
     from fmrt_sfm.datasets.multiview import MultiViewDataset
     from fmrt_sfm.errors import UserError
     from fmrt_sfm.localize import LocalizeOptions, apply_similarity, localize_sfm_model, pose_errors
-    from fmrt_sfm.sfm.colmap import align_to_reference_centres
     from fmrt_sfm.sfm.reconstruct import ReconstructOptions, reconstruct
 
     tag = matcher.replace("+", "-")
@@ -67,18 +89,10 @@ def run(matcher: str, out: Path, data: Path = DATA, resize: Optional[int] = None
                              LocalizeOptions(matcher=matcher, camera=camera, resize=resize, weights=weights),
                              overwrite=True)
     ref = MultiViewDataset(data).cameras()
-    centres = {n: -c["cam_from_world"][:3, :3].T @ c["cam_from_world"][:3, 3] for n, c in ref.items()}
-    sim, _ = align_to_reference_centres(rec, {n: centres[n] for n in centres if n not in LEFT_OUT})
-    if sim is None:
+    aligned = align_to_reference(rec, ref)
+    if aligned is None:
         return {**result, "error": "model could not be aligned to the reference (< 3 common views)"}
-    M = np.asarray(sim.matrix())
-    c = np.stack(list(centres.values()))
-    extent = float(np.linalg.norm(c - c.mean(0), axis=1).max())
-    db_rot = []
-    for im in rec.images.values():
-        T = np.eye(4)
-        T[:3] = np.asarray(im.cam_from_world().matrix())
-        db_rot.append(pose_errors(apply_similarity(T, M), ref[im.name]["cam_from_world"])[1])
+    M, extent, db_rot = aligned
     per = {}
     for q in LEFT_OUT:
         e = res.log["queries"][q]

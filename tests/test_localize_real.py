@@ -28,8 +28,8 @@ LEFT_OUT = ("100_7103.JPG", "100_7107.JPG")
 @pytest.mark.shared
 def test_sceaux_views_left_out_of_the_model_localize_at_their_reference_poses(shared_data, tmp_path):
     from fmrt_sfm.datasets.multiview import MultiViewDataset
-    from fmrt_sfm.sfm.colmap import align_to_reference_centres
     from fmrt_sfm.sfm.reconstruct import ReconstructOptions, reconstruct
+    from pipelines.localize_sceaux import align_to_reference
 
     src = shared_data / "eval" / "multiview" / "sceaux"
     db, qd = tmp_path / "db", tmp_path / "queries"
@@ -56,18 +56,11 @@ def test_sceaux_views_left_out_of_the_model_localize_at_their_reference_poses(sh
 
     # reference poses (openMVG frame, arbitrary scale): align the model by its 9 camera centres
     ref = MultiViewDataset(src).cameras()
-    centres = {n: -c["cam_from_world"][:3, :3].T @ c["cam_from_world"][:3, 3] for n, c in ref.items()}
-    sim, _ = align_to_reference_centres(rec, {n: centres[n] for n in centres if n not in LEFT_OUT})
-    M = np.asarray(sim.matrix())
-    c = np.stack(list(centres.values()))
-    extent = float(np.linalg.norm(c - c.mean(0), axis=1).max())
+    aligned = align_to_reference(rec, ref, exclude=LEFT_OUT)
+    assert aligned is not None
     # the mapped views themselves differ from the reference by ~1° in rotation (the reference was
     # computed on undistorted images with another principal point): that is the floor for queries
-    db_rot = []
-    for im in rec.images.values():
-        T = np.eye(4)
-        T[:3] = np.asarray(im.cam_from_world().matrix())
-        db_rot.append(pose_errors(apply_similarity(T, M), ref[im.name]["cam_from_world"])[1])
+    M, extent, db_rot = aligned
     for q in LEFT_OUT:
         dp, dr = pose_errors(apply_similarity(res.poses[q], M), ref[q]["cam_from_world"])
         print(f"{q}: position {dp:.4f} ({100 * dp / extent:.2f} % of the camera extent), rotation {dr:.2f}° "

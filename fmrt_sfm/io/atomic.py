@@ -11,7 +11,7 @@ import os
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator, Union
+from typing import Any, Iterator, Optional, Union
 
 PathLike = Union[str, Path]
 
@@ -41,3 +41,11 @@ def write_text_atomic(path: PathLike, text: str) -> Path:
 def write_json_atomic(path: PathLike, obj: Any, indent: int = 1, **dump_kw) -> Path:
     """``json.dump(obj, indent=indent, **dump_kw)`` plus a final newline, atomically."""
     return write_text_atomic(path, json.dumps(obj, indent=indent, **dump_kw) + "\n")
+
+
+def read_json_or_none(path: PathLike) -> Optional[Any]:
+    """The JSON in ``path``, or None when it is missing or unreadable (e.g. a foreign or damaged state file)."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+        return None

@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from .. import __version__, logger
 from ..errors import UserError
-from ..io.atomic import write_json_atomic as _write_json_atomic
+from ..io.atomic import read_json_or_none, write_json_atomic as _write_json_atomic
 from .pnp import camera_from_string, camera_to_dict
 from .poses import Pose, write_poses
 
@@ -322,12 +322,7 @@ def prepare_output(out: Path, fingerprint: Dict[str, Any], overwrite: bool) -> b
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: exists and is not a folder; choose another --out")
     if out.is_dir() and any(out.iterdir()):
-        state = None
-        if state_path.is_file():
-            try:
-                state = json.loads(state_path.read_text())
-            except (OSError, json.JSONDecodeError):
-                state = None
+        state = read_json_or_none(state_path) if state_path.is_file() else None
         stale = (state is not None and state.get("format") == LOG_FORMAT and state.get("status") == "running"
                  and not any((out / f).exists() for f in (MATCH_DIR, LOG_FILE, POSES_FILE)))
         if state is not None and state.get("format") == LOG_FORMAT and state.get("sha") == sha(fingerprint):
