@@ -133,6 +133,12 @@ def test_bad_inputs_give_one_line_errors(tmp_path):
     with pytest.raises(UserError, match="not a fmrt-sfm reconstruction"):
         reconstruct(two, busy, ReconstructOptions(matcher="sift"), progress=False)
     assert (busy / "precious.txt").read_text() == "user data"
+    damaged = tmp_path / "damaged"
+    damaged.mkdir()
+    (damaged / "reconstruct_state.json").write_text('{"options": {"images": [')  # cut-off write
+    with pytest.raises(UserError, match=r"reconstruct_state.json: unreadable reconstruction state.*--overwrite"):
+        reconstruct(two, damaged, ReconstructOptions(matcher="sift"), progress=False)
+    assert (damaged / "reconstruct_state.json").read_text().startswith('{"options"')
 
 
 # -- real photographs with reference poses (../shared/data/eval/multiview/sceaux) -------------

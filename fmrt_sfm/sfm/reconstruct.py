@@ -28,7 +28,7 @@ import pycolmap
 
 from .. import __version__, logger
 from ..errors import UserError
-from ..io.atomic import write_json_atomic
+from ..io.atomic import read_json_or_none, write_json_atomic
 from . import colmap as C
 
 STATE_FILE = "reconstruct_state.json"
@@ -157,7 +157,10 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
             logger.info("--overwrite: removing previous outputs in %s", out)
             shutil.rmtree(out)
         elif state_path.is_file():
-            state = json.loads(state_path.read_text())
+            state = read_json_or_none(state_path)
+            if not isinstance(state, dict):
+                raise UserError(f"{state_path}: unreadable reconstruction state (damaged or not written by "
+                                f"fmrt-sfm); pass --overwrite to start again or use another --out")
             if state.get("options") != options_fp:
                 raise UserError(f"{out}: holds a reconstruction made with other inputs or options; "
                                 f"use another --out or pass --overwrite")
