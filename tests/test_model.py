@@ -404,6 +404,22 @@ def test_fine_offsets_stay_inside_window():
     assert d.max() > 0.5 * r_px
 
 
+def test_returned_heatmaps_are_the_distributions_behind_the_offsets():
+    m = _tiny(match_threshold=0.0, border_rm=0)
+    i0, i1, _ = _pair(64, 96, seed=2)
+    with torch.inference_mode():
+        plain = m({"image0": i0, "image1": i1})
+        m.fmb.return_heatmap = True
+        out = m({"image0": i0, "image1": i1})
+    assert "heatmap" not in plain
+    heat = out["heatmap"]
+    ww = m.config.window ** 2
+    assert heat.shape == (out["keypoints1"].shape[0], ww)
+    torch.testing.assert_close(heat.sum(1), torch.ones(len(heat)))
+    torch.testing.assert_close(heat @ m.fmb.grid, out["expec_f"])  # eq. 12: expectation over the grid
+    torch.testing.assert_close(out["keypoints1"], plain["keypoints1"])  # the switch changes nothing else
+
+
 # -- training step ------------------------------------------------------------------------------------
 def _train_step(model, seed=0):
     cfg = model.config

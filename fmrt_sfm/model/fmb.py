@@ -60,10 +60,12 @@ class FMB(nn.Module):
         gy, gx = torch.meshgrid(g, g, indexing="ij")
         self.register_buffer("grid", torch.stack([gx, gy], -1).reshape(-1, 2), persistent=False)  # win²×2
         self.radius_px = float(r * FINE_STRIDE)  # expectation in [-1, 1] ↦ ±radius_px
+        self.return_heatmap = False  # analysis switch: also return the K×w² window heatmaps
 
     def forward(self, feat_f0, feat_f1, feat_c0, feat_c1, b_ids, i_ids, j_ids, w_c0: int, w_c1: int,
                 chunk: int = 512) -> Dict[str, torch.Tensor]:
-        """Returns ``expec_f`` (K×2 in [-1, 1]), ``offset`` (K×2, network px), ``std`` (K).
+        """Returns ``expec_f`` (K×2 in [-1, 1]), ``offset`` (K×2, network px), ``std`` (K), and
+        ``heatmap`` (K×w², row-major over B's window) when ``return_heatmap`` is set.
 
         Without gradients the K windows are processed ``chunk`` at a time (the 8C̄-channel LPFFN
         intermediates of thousands of windows would otherwise take GBs); results are identical.
@@ -81,7 +83,10 @@ class FMB(nn.Module):
         ww = self.win * self.win
         if k == 0:
             z = feat_f0.new_zeros(0, 2)
-            return {"expec_f": z, "offset": z, "std": feat_f0.new_zeros(0)}
+            res = {"expec_f": z, "offset": z, "std": feat_f0.new_zeros(0)}
+            if self.return_heatmap:
+                res["heatmap"] = feat_f0.new_zeros(0, ww)
+            return res
         wa = crop_windows(feat_f0, b_ids, i_ids, w_c0, self.win)
         wb = crop_windows(feat_f1, b_ids, j_ids, w_c1, self.win)
         if self.concat_coarse:
@@ -97,4 +102,7 @@ class FMB(nn.Module):
         expec = heat @ self.grid  # K×2, expectation over the window grid
         var = heat @ self.grid ** 2 - expec ** 2
         std = var.clamp(min=1e-10).sqrt().sum(-1)
-        return {"expec_f": expec, "offset": expec * self.radius_px, "std": std}
+        res = {"expec_f": expec, "offset": expec * self.radius_px, "std": std}
+        if self.return_heatmap:
+            res["heatmap"] = heat
+        return res

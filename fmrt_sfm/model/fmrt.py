@@ -101,6 +101,8 @@ class FMRT(nn.Module):
             f = self.fmb(x0["feat_f"], x1["feat_f"], fa, fb, b_ids, i_ids, j_ids, w0, w1)
             kpts1 = kpts1_c + f["offset"]
             out.update(expec_f=f["expec_f"], std=f["std"])
+            if "heatmap" in f:
+                out["heatmap"] = f["heatmap"]
         else:
             kpts1 = kpts1_c
         out.update(keypoints0=kpts0, keypoints1=kpts1, keypoints1_coarse=kpts1_c, confidence=m["mconf"],
