@@ -108,7 +108,7 @@ def test_fmrt_localizes_the_rendered_duc1_duc2_queries(inloc, tmp_path):
             top[q].append(c)
     (tmp_path / "top3.txt").write_text("".join(f"{q} {c}\n" for q, cs in top.items() for c in cs))
     # Dense matches of an unrelated image still reach 12 chance PnP inliers at InLoc's wide
-    # threshold (step-2500 weights: 14 of 124 on the unmatchable query; wrong poses had 7-11 %,
+    # threshold (weights shipped before the v5 continuation: 14 of 124 on the unmatchable query; wrong poses had 7-11 %,
     # right ones ≥ 22 %), so this run asks for an inlier share as well (--min-inlier-ratio).
     res = localize_inloc(inloc, tmp_path / "fmrt", LocalizeOptions(matcher="fmrt", resize=480, min_inlier_ratio=0.15,
                                                                    pairs=str(tmp_path / "top3.txt")), progress=False)

@@ -83,6 +83,26 @@ def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tmp_path):
     assert cfg.name == "tiny" and card["steps"] == 4 and all(v.dtype != torch.float32 for v in sd.values())
 
 
+def test_a_continuation_card_names_its_parent_and_sums_the_lineage(tmp_path):
+    import shutil
+
+    from fmrt_sfm.matchers.base import file_sha256
+
+    train(_cfg(tmp_path / "first", max_steps=2))
+    parent = tmp_path / "parent.pt"
+    shutil.copy(tmp_path / "first" / "fmrt_cpu.pt", parent)
+    sha = file_sha256(parent)
+    cont = dict(init_weights=str(parent), decay_every_epochs=8)
+    train(_cfg(tmp_path / "cont", max_steps=2, **cont))
+    parent.write_bytes(b"overwritten by a later export")  # resume must not re-read it
+    train(_cfg(tmp_path / "cont", max_steps=4, **cont))
+    _, _, card = read_weights(tmp_path / "cont" / "fmrt_cpu.pt")
+    assert card["steps"] == 4
+    assert card["initialised_from"]["sha256"] == sha and card["initialised_from"]["card"]["steps"] == 2
+    assert card["total"]["steps"] == 6 and card["total"]["pairs_seen"] == 12
+    assert "every 24 steps" in card["recipe"]  # the run's own schedule (8 epochs of 3 steps)
+
+
 def test_resume_refuses_a_different_model_config(tmp_path):
     train(_cfg(tmp_path / "r", max_steps=2))
     with pytest.raises(RuntimeError, match="another model config"):

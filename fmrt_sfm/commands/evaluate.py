@@ -142,7 +142,7 @@ def _factory(conf: Dict[str, Any], device: str, fingerprints: Dict[str, Any], na
             card = getattr(model, "card", None) or {}
             sha = fingerprints[name].get("weights_sha256", "")
             notes[name] = (f"{name} weights: {model.weights_path} (sha256 {sha[:12]}, "
-                           f"{card.get('steps', '?')} training steps, preset {card.get('preset', '?')})")
+                           f"{card.get('total', card).get('steps', '?')} training steps, preset {card.get('preset', '?')})")
 
         def call(image0, image1):
             with torch.inference_mode():

@@ -149,10 +149,13 @@ def train(cfg: TrainConfig) -> Path:
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
     mcfg = get_config(cfg.preset, **cfg.model_overrides)
     model = FMRT(mcfg)
-    if cfg.init_weights:
+    parent = None
+    ckpt = out / "last.pt"
+    if cfg.init_weights and not ckpt.is_file():  # a resumed run takes its weights and lineage from last.pt
         from ..weights import read_weights
 
         _, sd, _ = read_weights(cfg.init_weights)
+        parent = parent_record(cfg.init_weights)
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in sd.items()})
     elif mcfg.backbone.type == "xfeat":
         from ..model.backbone import load_xfeat_trunk
@@ -166,7 +169,6 @@ def train(cfg: TrainConfig) -> Path:
     opt = torch.optim.AdamW(params, lr=base_lr, weight_decay=cfg.weight_decay)
     step = 0
     wall_before = 0.0
-    ckpt = out / "last.pt"
     if ckpt.is_file():
         st = torch.load(ckpt, map_location="cpu", weights_only=True)
         from ..config import FMRTConfig
@@ -182,6 +184,8 @@ def train(cfg: TrainConfig) -> Path:
         step = int(st["step"])
         wall_before = float(st.get("wall", 0.0))
         torch.set_rng_state(st["rng"])
+        if st.get("parent_json"):  # the lineage as it was when the run started (init file may have changed)
+            parent = json.loads(st["parent_json"])
         if rank == 0:
             logger.info("resumed from %s at step %d", ckpt, step)
     ddp_model = model
@@ -256,9 +260,10 @@ def train(cfg: TrainConfig) -> Path:
             if rank == 0 and (step % cfg.ckpt_every == 0 or step == cfg.max_steps or stop):
                 wall = wall_before + time.time() - t0
                 _atomic_save({"model": model.state_dict(), "optim": opt.state_dict(), "step": step,
-                              "wall": wall, "rng": torch.get_rng_state(), "model_config": mcfg.to_dict()}, ckpt)
+                              "wall": wall, "rng": torch.get_rng_state(), "model_config": mcfg.to_dict(),
+                              "parent_json": json.dumps(parent) if parent else ""}, ckpt)
                 save_weights(model, out / cfg.export_name, card=training_card(cfg, step, wall, last_val, world,
-                                                                             device))
+                                                                             device, base_lr, parent))
             if stop:
                 break
         if stop:
@@ -286,13 +291,34 @@ def train(cfg: TrainConfig) -> Path:
     return out / cfg.export_name
 
 
-def training_card(cfg: TrainConfig, step: int, wall: float, val: Dict[str, float], world: int, device) -> Dict:
-    return {
+def parent_record(path: str) -> Dict[str, Any]:
+    """File, sha256 and card of the weights a run starts from (read once, when they are loaded)."""
+    from ..matchers.base import file_sha256
+    from ..weights import read_weights
+
+    return {"file": str(path), "sha256": file_sha256(Path(path)), "card": read_weights(path)[2]}
+
+
+def training_card(cfg: TrainConfig, step: int, wall: float, val: Dict[str, float], world: int, device,
+                  base_lr: Optional[float] = None, parent: Optional[Dict[str, Any]] = None) -> Dict:
+    """What the exported weights were trained on and how; a run started from other weights
+    (``parent``, see :func:`parent_record`) names them and carries their card, with totals over
+    the whole lineage."""
+    lr = base_lr if base_lr is not None else (cfg.lr or CANONICAL_LR * cfg.batch_size * world / CANONICAL_BS)
+    warm, every = cfg.warmup_epochs * cfg.epoch_steps, cfg.decay_every_epochs * cfg.epoch_steps
+    card = {
         "preset": cfg.preset, "model_overrides": cfg.model_overrides, "sources": cfg.sources,
         "image_size": cfg.size, "batch_size": cfg.batch_size, "world_size": world, "steps": step,
         "pairs_seen": step * cfg.batch_size * world, "wall_time_s": round(wall, 1),
         "hardware": f"{device.type} ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
         if device.type == "cpu" else torch.cuda.get_device_name(device),
         "torch": str(torch.__version__), "validation": val,
-        "recipe": "AdamW wd 0.1, lr 8e-3·bs/64, warm-up 3 epochs from lr/10, ×0.5 every 4 epochs, clip 0.5, β 0.2",
+        "recipe": (f"AdamW wd {cfg.weight_decay:g}, lr {lr:.3g}, warm-up {warm:g} steps from lr/10, "
+                   f"×{cfg.decay_gamma:g} every {every:g} steps after it, clip {cfg.clip:g}, "
+                   f"β {get_config(cfg.preset, **cfg.model_overrides).beta:g}"),
     }
+    if parent is not None:
+        card["initialised_from"] = parent
+        ps = parent["card"].get("total", parent["card"])
+        card["total"] = {k: ps.get(k, 0) + card[k] for k in ("steps", "pairs_seen", "wall_time_s")}
+    return card
