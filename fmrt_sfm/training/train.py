@@ -154,8 +154,8 @@ def train(cfg: TrainConfig) -> Path:
     if cfg.init_weights and not ckpt.is_file():  # a resumed run takes its weights and lineage from last.pt
         from ..weights import read_weights
 
-        _, sd, _ = read_weights(cfg.init_weights)
-        parent = parent_record(cfg.init_weights)
+        _, sd, init_card = read_weights(cfg.init_weights)
+        parent = parent_record(cfg.init_weights, init_card)
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in sd.items()})
     elif mcfg.backbone.type == "xfeat":
         from ..model.backbone import load_xfeat_trunk
@@ -291,12 +291,14 @@ def train(cfg: TrainConfig) -> Path:
     return out / cfg.export_name
 
 
-def parent_record(path: str) -> Dict[str, Any]:
-    """File, sha256 and card of the weights a run starts from (read once, when they are loaded)."""
+def parent_record(path: str, card: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
+    """File, sha256 and card of the weights a run starts from (recorded once, when they are loaded;
+    ``card``: the one :func:`~fmrt_sfm.weights.read_weights` already returned)."""
     from ..matchers.base import file_sha256
     from ..weights import read_weights
 
-    return {"file": str(path), "sha256": file_sha256(Path(path)), "card": read_weights(path)[2]}
+    return {"file": str(path), "sha256": file_sha256(Path(path)),
+            "card": card if card is not None else read_weights(path)[2]}
 
 
 def training_card(cfg: TrainConfig, step: int, wall: float, val: Dict[str, float], world: int, device,
