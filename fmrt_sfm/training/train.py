@@ -186,6 +186,9 @@ def train(cfg: TrainConfig) -> Path:
         torch.set_rng_state(st["rng"])
         if st.get("parent_json"):  # the lineage as it was when the run started (init file may have changed)
             parent = json.loads(st["parent_json"])
+        elif cfg.init_weights and rank == 0:
+            logger.warning("%s: written before checkpoints kept their lineage; the exported card will not "
+                           "name init_weights (%s)", ckpt, cfg.init_weights)
         if rank == 0:
             logger.info("resumed from %s at step %d", ckpt, step)
     ddp_model = model
