@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 from typing import Dict, List
 
@@ -30,10 +29,11 @@ from fmrt_sfm.commands.evaluate import matcher_conf
 from fmrt_sfm.datasets.multiview import MultiViewDataset
 from fmrt_sfm.eval import metrics as M
 from fmrt_sfm.eval.runner import resized_hw
+from fmrt_sfm.io.paths import SHARED_DATA
 from fmrt_sfm.matchers.registry import load_matcher
 from fmrt_sfm.model.fmrt import to_original
 
-DATA = Path(os.environ.get("FMRT_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+DATA = SHARED_DATA
 
 
 def readouts(heat: torch.Tensor, grid: torch.Tensor, win: int) -> Dict[str, torch.Tensor]:

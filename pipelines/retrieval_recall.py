@@ -14,17 +14,17 @@ same numbers for ``sequential:K`` for comparison.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
+from fmrt_sfm.io.paths import SHARED_DATA
 from fmrt_sfm.matchers.sift import SIFTMatcher
 from fmrt_sfm.pairs import list_images, pairs_exhaustive, pairs_from_retrieval, pairs_sequential, vlad_descriptors
 
-DATA = Path(os.environ.get("FMRT_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+DATA = SHARED_DATA
 MIN_MATCHES = 50
 
 

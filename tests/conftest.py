@@ -1,15 +1,15 @@
 """Shared fixtures. Tests that need ../shared/data skip with a stated reason when it is absent."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
 import torch
 
+from fmrt_sfm.io.paths import SHARED_DATA  # $FMRT_SHARED_DATA, else ../shared/data
+
 REPO = Path(__file__).resolve().parents[1]
 TEST_DATA = REPO / "tests" / "data"
-SHARED_DATA = Path(os.environ.get("FMRT_SHARED_DATA", REPO.parent / "shared" / "data"))
 
 torch.set_num_threads(1)  # oversubscribed OpenMP threads on a shared 2-core box are ~30x slower
 

@@ -21,8 +21,7 @@ from typing import Any, Callable, Dict, List, Optional, Tuple
 
 from ..errors import UserError
 
-REPO = Path(__file__).resolve().parents[2]
-SHARED_DATA = Path(os.environ.get("FMRT_SHARED_DATA", REPO.parent / "shared" / "data"))
+from ..io.paths import SHARED_DATA
 DEFAULT_PAIR = ("eval/scannet/images/scene0711_00_frame-001680.jpg", "eval/scannet/images/scene0711_00_frame-001995.jpg")
 LOFTR = "loftr"
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
@@ -35,12 +34,13 @@ from .. import logger
 from ..errors import UserError
 from .render import View, covisible, covisible_share, photometric_rgb, render, visibility
 from .scene import Camera, Scene, build_scene, intrinsics, look_at, plane_scene, room_scene, yaw_pitch_rotation
+from ..io.paths import SHARED_DATA
 from .textures import PhotoPool, TextureFactory, list_photos
 from .writers import (atomic_dir, write_colmap_model, write_hpatches_sequence, write_inloc_alignment,
                       write_depth_h5, write_image, write_inloc_cutout, write_megadepth_scene, write_poses)
 
 # the project's photo pool: $FMRT_SHARED_DATA/photos, else ../shared/data/photos next to the repo
-DEFAULT_PHOTOS = Path(os.environ.get("FMRT_SHARED_DATA", Path(__file__).resolve().parents[2].parent / "shared" / "data")) / "photos"
+DEFAULT_PHOTOS = SHARED_DATA / "photos"
 
 
 def texture_factory(photos, max_side: int = 1024, size: int = 256) -> TextureFactory:
