@@ -31,10 +31,14 @@ class BackboneConfig:
     initial_dim: int = 128  # resnetfpn stem width
     block_dims: Tuple[int, int, int] = (128, 196, 256)  # resnetfpn stage widths (1/2, 1/4, 1/8)
     freeze: bool = False  # freeze the trunk (xfeat: everything but the trainable neck)
+    fine_blocks: int = 0  # xfeat: residual full-3×3 blocks on C̃ at 1/2 after the neck (docs/design.md)
 
     def __post_init__(self):
         if self.type not in BACKBONES:
             raise ValueError(f"backbone.type must be one of {BACKBONES}, got {self.type!r}")
+        if self.fine_blocks < 0 or (self.fine_blocks and self.type != "xfeat"):
+            raise ValueError(f"backbone.fine_blocks must be ≥ 0 and is only used by the xfeat backbone, "
+                             f"got {self.fine_blocks} with {self.type!r}")
 
 
 @dataclass(frozen=True)

@@ -121,3 +121,25 @@ def test_two_gloo_processes_agree(tmp_path):
     rec = json.loads((out / "ddp_agreement.json").read_text())
     assert rec["world"] == 2 and rec["step"] == 3 and rec["agree"] is True
     assert rec["checksums"][0] == rec["checksums"][1]
+
+
+def test_growing_fine_blocks_starts_from_the_same_function_and_names_the_new_modules():
+    """backbone.fine_blocks adds zero-initialised residual blocks: weights trained without them
+    load into the grown model (the new modules reported), and the fine maps are unchanged."""
+    from fmrt_sfm.training.train import load_init_weights
+
+    torch.manual_seed(0)
+    small = FMRT(get_config("cpu")).eval()
+    grown = FMRT(get_config("cpu", **{"backbone.fine_blocks": 1})).eval()
+    fresh = load_init_weights(grown, small.state_dict(), "small.pt")
+    assert fresh and all(name.startswith("backbone.fine_res.0.") for name in fresh)
+    img = torch.rand(1, 1, 64, 80)
+    with torch.no_grad():
+        a, b = small.extract(img), grown.extract(img)
+    assert torch.equal(a["feat_c"], b["feat_c"])
+    torch.testing.assert_close(a["feat_f"], b["feat_f"])
+    # and the reverse (weights with modules the model lacks) is refused
+    with pytest.raises(RuntimeError, match="init_weights hold parameters this model config lacks"):
+        load_init_weights(small, grown.state_dict(), "grown.pt")
+    with pytest.raises(ValueError, match="fine_blocks"):
+        get_config("tiny", **{"backbone.fine_blocks": 1})

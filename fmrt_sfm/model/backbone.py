@@ -162,6 +162,19 @@ def _sep_block(c: int) -> nn.Sequential:
                          conv1x1(c, c))
 
 
+class FineResBlock(nn.Module):
+    """x + 1×1(LeakyReLU(BN(3×3(x)))) on the 1/2 map, the 1×1 zero-initialised: a model grown from
+    weights trained without the block computes exactly what they did until training moves it."""
+
+    def __init__(self, c: int):
+        super().__init__()
+        self.body = nn.Sequential(conv3x3(c, c), nn.BatchNorm2d(c), nn.LeakyReLU(), conv1x1(c, c))
+        nn.init.zeros_(self.body[3].weight)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.body(x)
+
+
 class XFeatFPN(nn.Module):
     """Pretrained XFeat trunk + trainable neck → (C̄ @1/8, C̃ @1/2).
 
@@ -169,7 +182,7 @@ class XFeatFPN(nn.Module):
     in ResNetFPN) made the neck ~30× the cost of the frozen trunk in a CPU training step.
     """
 
-    def __init__(self, d_coarse: int, d_fine: int, freeze: bool = True):
+    def __init__(self, d_coarse: int, d_fine: int, freeze: bool = True, fine_blocks: int = 0):
         super().__init__()
         self.trunk = XFeatTrunk()
         self.freeze = freeze
@@ -188,6 +201,8 @@ class XFeatFPN(nn.Module):
         self.out4 = _sep_block(d_fine)
         self.lat2 = conv1x1(8 + stem, d_fine)
         self.out2 = _sep_block(d_fine)
+        # full 3×3 context at 1/2 for the sub-pixel stage (the neck above is depth-wise for cost)
+        self.fine_res = nn.Sequential(*[FineResBlock(d_fine) for _ in range(fine_blocks)])
         if freeze:
             for p in self.trunk.parameters():
                 p.requires_grad_(False)
@@ -207,7 +222,7 @@ class XFeatFPN(nn.Module):
         feat_c = self.coarse_proj(x8)
         p4 = self.out4(self.lat4(x4) + _up2(self.top8(feat_c), x4))
         p2 = self.out2(self.lat2(torch.cat([h2, self.stem(x)], 1)) + _up2(p4, h2))
-        return feat_c, p2
+        return feat_c, self.fine_res(p2)
 
 
 def build_backbone(cfg: FMRTConfig) -> nn.Module:
@@ -217,5 +232,5 @@ def build_backbone(cfg: FMRTConfig) -> nn.Module:
             raise ValueError("resnetfpn: block_dims[0] must equal d_fine")
         return ResNetFPN_8_2(b.initial_dim, b.block_dims)
     if b.type == "xfeat":
-        return XFeatFPN(cfg.d_coarse, cfg.d_fine, freeze=b.freeze)
+        return XFeatFPN(cfg.d_coarse, cfg.d_fine, freeze=b.freeze, fine_blocks=b.fine_blocks)
     raise ValueError(f"unknown backbone type {b.type!r}")

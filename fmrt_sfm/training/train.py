@@ -156,7 +156,12 @@ def train(cfg: TrainConfig) -> Path:
 
         _, sd, init_card = read_weights(cfg.init_weights)
         parent = parent_record(cfg.init_weights, init_card)
-        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in sd.items()})
+        fresh = load_init_weights(model, sd, cfg.init_weights)
+        if fresh:
+            parent["fresh_modules"] = fresh
+            if rank == 0:
+                logger.info("modules not in %s start from their initialisation: %s", cfg.init_weights,
+                            ", ".join(fresh))
     elif mcfg.backbone.type == "xfeat":
         from ..model.backbone import load_xfeat_trunk
 
@@ -292,6 +297,18 @@ def train(cfg: TrainConfig) -> Path:
         dist.barrier()
         dist.destroy_process_group()
     return out / cfg.export_name
+
+
+def load_init_weights(model: torch.nn.Module, sd: Dict[str, torch.Tensor], path) -> List[str]:
+    """Load ``sd`` into ``model``; the model may have modules the weights lack (a network grown
+    by a config option such as ``backbone.fine_blocks``), which keep their initialisation.
+    Returns those modules' names; keys the model lacks, or other shapes, are an error."""
+    res = model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in sd.items()},
+                                strict=False)
+    if res.unexpected_keys:
+        raise RuntimeError(f"{path}: init_weights hold parameters this model config lacks "
+                           f"({', '.join(res.unexpected_keys[:4])}, ...); pass weights of the same preset")
+    return sorted({k.rsplit(".", 1)[0] for k in res.missing_keys})
 
 
 def parent_record(path: str, card: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
