@@ -129,7 +129,7 @@ def test_growing_fine_blocks_starts_from_the_same_function_and_names_the_new_mod
     from fmrt_sfm.training.train import load_init_weights
 
     torch.manual_seed(0)
-    small = FMRT(get_config("cpu")).eval()
+    small = FMRT(get_config("cpu", **{"backbone.fine_blocks": 0})).eval()
     grown = FMRT(get_config("cpu", **{"backbone.fine_blocks": 1})).eval()
     fresh = load_init_weights(grown, small.state_dict(), "small.pt")
     assert fresh and all(name.startswith("backbone.fine_res.0.") for name in fresh)
@@ -143,3 +143,11 @@ def test_growing_fine_blocks_starts_from_the_same_function_and_names_the_new_mod
         load_init_weights(small, grown.state_dict(), "grown.pt")
     with pytest.raises(ValueError, match="fine_blocks"):
         get_config("tiny", **{"backbone.fine_blocks": 1})
+
+
+def test_the_card_says_which_step_its_validation_was_measured_at(tmp_path):
+    """A run stopped between validations exports later weights than its last validation: the
+    card must not pass that validation off as the exported step's."""
+    train(_cfg(tmp_path / "run", max_steps=4, val_every=3, val_pairs=2))
+    _, _, card = read_weights(tmp_path / "run" / "fmrt_cpu.pt")
+    assert card["steps"] == 4 and card["validation_step"] == 3 and card["validation"]

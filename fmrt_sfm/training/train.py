@@ -211,6 +211,7 @@ def train(cfg: TrainConfig) -> Path:
     t0 = t_log = time.time()
     radius = model.fmb.radius_px if model.fmb is not None else 1.0
     last_val: Dict[str, float] = {}
+    val_step: Optional[int] = None  # the step last_val was measured at (the card says which)
     epoch = step // cfg.epoch_steps
     stop = False
     while step < cfg.max_steps:
@@ -254,7 +255,7 @@ def train(cfg: TrainConfig) -> Path:
                             rec["loss_c"], rec.get("loss_f", float("nan")), lr, (now - t_log) / cfg.log_every)
                 t_log = now
             if rank == 0 and val and step % cfg.val_every == 0:
-                last_val = validate(model, val, device)
+                last_val, val_step = validate(model, val, device), step
                 log_f.write(json.dumps({"step": step, **last_val}) + "\n")
                 log_f.flush()
                 logger.info("validation @%d: %s", step, {k: round(v, 4) for k, v in last_val.items()})
@@ -271,7 +272,7 @@ def train(cfg: TrainConfig) -> Path:
                               "wall": wall, "rng": torch.get_rng_state(), "model_config": mcfg.to_dict(),
                               "parent_json": json.dumps(parent) if parent else ""}, ckpt)
                 save_weights(model, out / cfg.export_name, card=training_card(cfg, step, wall, last_val, world,
-                                                                             device, base_lr, parent))
+                                                                             device, base_lr, parent, val_step))
             if stop:
                 break
         if stop:
@@ -322,10 +323,11 @@ def parent_record(path: str, card: Optional[Dict[str, Any]] = None) -> Dict[str,
 
 
 def training_card(cfg: TrainConfig, step: int, wall: float, val: Dict[str, float], world: int, device,
-                  base_lr: Optional[float] = None, parent: Optional[Dict[str, Any]] = None) -> Dict:
+                  base_lr: Optional[float] = None, parent: Optional[Dict[str, Any]] = None,
+                  val_step: Optional[int] = None) -> Dict:
     """What the exported weights were trained on and how; a run started from other weights
     (``parent``, see :func:`parent_record`) names them and carries their card, with totals over
-    the whole lineage."""
+    the whole lineage. ``val``: the last validation, measured at step ``val_step``."""
     lr = base_lr if base_lr is not None else (cfg.lr or CANONICAL_LR * cfg.batch_size * world / CANONICAL_BS)
     warm, every = cfg.warmup_epochs * cfg.epoch_steps, cfg.decay_every_epochs * cfg.epoch_steps
     card = {
@@ -334,7 +336,7 @@ def training_card(cfg: TrainConfig, step: int, wall: float, val: Dict[str, float
         "pairs_seen": step * cfg.batch_size * world, "wall_time_s": round(wall, 1),
         "hardware": f"{device.type} ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
         if device.type == "cpu" else torch.cuda.get_device_name(device),
-        "torch": str(torch.__version__), "validation": val,
+        "torch": str(torch.__version__), "validation": val, "validation_step": val_step,
         "recipe": (f"AdamW wd {cfg.weight_decay:g}, lr {lr:.3g}, warm-up {warm:g} steps from lr/10, "
                    f"×{cfg.decay_gamma:g} every {every:g} steps after it, clip {cfg.clip:g}, "
                    f"β {get_config(cfg.preset, **cfg.model_overrides).beta:g}"),
