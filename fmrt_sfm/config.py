@@ -178,14 +178,15 @@ def paper() -> FMRTConfig:
 def cpu() -> FMRTConfig:
     """Same blocks, sized for CPU training and inference here.
 
-    Pretrained XFeat trunk (frozen) with a trainable FPN neck, C̄ = 128, C̃ = 64, 4 heads, L1 = 4 and
-    L2 = 2 as the paper, and fewer fine-stage training samples per batch (docs/training.md).
+    Pretrained XFeat trunk (frozen) with a trainable FPN neck and two full-3×3 residual blocks at
+    1/2, C̄ = 128, C̃ = 64, 4 heads, L1 = 4 and L2 = 2 as the paper, and fewer fine-stage training
+    samples per batch (docs/training.md).
     """
     return FMRTConfig(
         name="cpu",
         d_coarse=128,
         d_fine=64,
-        backbone=BackboneConfig(type="xfeat", freeze=True),
+        backbone=BackboneConfig(type="xfeat", freeze=True, fine_blocks=2),
         awpe_hidden=(32, 64),
         coarse=TransformerConfig(nhead=4),
         fine=TransformerConfig(nhead=4),
