@@ -65,6 +65,11 @@ def read_weights(path: Union[str, Path]) -> Tuple[FMRTConfig, Dict[str, torch.Te
     return cfg, blob["state_dict"], blob.get("card", {})
 
 
+def as_float32(sd: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+    """A stored (fp16) state dict with its floating tensors back in fp32 for loading."""
+    return {k: v.float() if v.is_floating_point() else v for k, v in sd.items()}
+
+
 def load_model(weights: Union[str, Path, None] = None, config: Optional[FMRTConfig] = None,
                device: Union[str, torch.device] = "cpu") -> FMRT:
     """Build FMRT from a weight file (default: the shipped ``fmrt_cpu.pt``) in eval mode.
@@ -84,7 +89,7 @@ def load_model(weights: Union[str, Path, None] = None, config: Optional[FMRTConf
     else:
         cfg = stored
     model = FMRT(cfg)
-    sd = {k: v.float() if v.is_floating_point() else v for k, v in sd.items()}
+    sd = as_float32(sd)
     try:
         missing, unexpected = model.load_state_dict(sd, strict=False)
     except RuntimeError as e:  # strict=False still raises on shape mismatches

@@ -162,7 +162,7 @@ def train(cfg: TrainConfig) -> Path:
             if rank == 0:
                 logger.info("modules not in %s start from their initialisation: %s", cfg.init_weights,
                             ", ".join(fresh))
-    elif mcfg.backbone.type == "xfeat":
+    elif mcfg.backbone.type == "xfeat" and not ckpt.is_file():  # last.pt holds the trunk too
         from ..model.backbone import load_xfeat_trunk
 
         p = load_xfeat_trunk(model.backbone.trunk, cfg.init_xfeat)
@@ -304,8 +304,9 @@ def load_init_weights(model: torch.nn.Module, sd: Dict[str, torch.Tensor], path)
     """Load ``sd`` into ``model``; the model may have modules the weights lack (a network grown
     by a config option such as ``backbone.fine_blocks``), which keep their initialisation.
     Returns those modules' names; keys the model lacks, or other shapes, are an error."""
-    res = model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in sd.items()},
-                                strict=False)
+    from ..weights import as_float32
+
+    res = model.load_state_dict(as_float32(sd), strict=False)
     if res.unexpected_keys:
         raise RuntimeError(f"{path}: init_weights hold parameters this model config lacks "
                            f"({', '.join(res.unexpected_keys[:4])}, ...); pass weights of the same preset")
