@@ -116,6 +116,65 @@ def test_restricted_unpickler_admits_numpy_and_refuses_code(tmp_path):
         load_npz_or_pickle(junk)
 
 
+
+def _attr_walk_payload(module: str, name: str, code: str) -> bytes:
+    """Protocol-4 pickle: STACK_GLOBAL(module, name)('eval')(code) — the attribute walk that reached
+    ``numpy.dtypes.__builtins__.get`` when a whole module was admitted."""
+    def u(s):
+        b = s.encode()
+        return b"\x8c" + bytes([len(b)]) + b
+
+    return (b"\x80\x04" + u(module) + u(name) + b"\x93" + u("eval") + b"\x85R" + u(code) + b"\x85R.")
+
+
+def _npy_with_object_payload(payload: bytes) -> bytes:
+    import io
+
+    fp = io.BytesIO()
+    np.lib.format.write_array_header_1_0(fp, {"descr": "|O", "fortran_order": False, "shape": ()})
+    return fp.getvalue() + payload
+
+
+@pytest.mark.parametrize("module,name", [
+    ("numpy.dtypes", "__builtins__.get"),            # the reported hole
+    ("numpy", "dtype.__init__.__globals__.get"),     # an allowed global, walked
+    ("numpy.dtypes", "Float64DType.__init__.__globals__.get"),
+    ("numpy._core.multiarray", "_reconstruct.__globals__.get"),
+    ("builtins", "getattr"), ("numpy", "load"), ("numpy.dtypes", "np"),
+])
+def test_restricted_unpickler_refuses_attribute_walks(tmp_path, module, name):
+    import zipfile
+
+    from fmrt_sfm.datasets.safe_pickle import load_npz_or_pickle
+
+    sentinel = tmp_path / "pwned"
+    payload = _attr_walk_payload(module, name, f"open({str(sentinel)!r}, 'w').write('x')")
+    if (module, name) == ("numpy.dtypes", "__builtins__.get"):
+        # the payload is live: the standard unpickler runs it
+        pickle.loads(payload)
+        assert sentinel.is_file()
+        sentinel.unlink()
+    plain = tmp_path / "scene_info.npz"
+    plain.write_bytes(payload)
+    npy = tmp_path / "scene_info.npy"
+    npy.write_bytes(_npy_with_object_payload(payload))
+    member = tmp_path / "member.npz"
+    with zipfile.ZipFile(member, "w") as z:
+        z.writestr("image_paths.npy", _npy_with_object_payload(payload))
+    for path in (plain, npy, member):
+        with pytest.raises(DatasetError, match=rf"{path.name}.*refusing to unpickle"):
+            load_npz_or_pickle(path)
+        assert not sentinel.exists(), f"{path.name}: the payload ran"
+
+
+def test_restricted_unpickler_admits_numpy2_dtype_classes(tmp_path):
+    from fmrt_sfm.datasets.safe_pickle import load_npz_or_pickle
+
+    p = tmp_path / "dtypes.npz"
+    p.write_bytes(pickle.dumps({"t": type(np.dtype("f8")), "a": np.zeros(2, np.float32)}, protocol=4))
+    d = load_npz_or_pickle(p)
+    assert d["t"] is type(np.dtype("f8")) and d["a"].dtype == np.float32
+
 # ---------------------------------------------------------------------------------------- MAT files
 
 def test_matfile_reads_matlab_written_files():

@@ -3,7 +3,7 @@
 MegaDepth scene-info files come in two shapes: a real ``.npz`` (zip of ``.npy`` members, object
 members pickled inside) or a plain pickled ``dict`` saved under an ``.npz`` name. Unpickling
 arbitrary data runs arbitrary code, so both go through :class:`RestrictedUnpickler`, which only
-admits numpy arrays, dtypes and scalars plus plain containers (dict, list, tuple, set, str, bytes,
+admits exact (module, name) pairs for numpy arrays, dtypes and scalars plus plain containers (dict, list, tuple, set, str, bytes,
 numbers, None — those need no global look-up). Anything else is refused with a clear error.
 Numeric ``.npz`` members are read with ``np.load(allow_pickle=False)``.
 """
@@ -29,8 +29,15 @@ _ALLOWED = {
     ("builtins", "bytearray"), ("collections", "OrderedDict"),
     ("_codecs", "encode"),  # bytes pickled with protocol < 3 (py2-compatible numpy pickles)
 }
-# numpy dtype classes (numpy 2 pickles dtypes as numpy.dtypes.Float64DType etc.)
-_ALLOWED_MODULE_PREFIX = ("numpy.dtypes",)
+# numpy 2's DType classes (numpy.dtypes.Float64DType, ...), by exact name. Never the whole module:
+# protocol 4 resolves dotted names, and numpy.dtypes.__builtins__.get('eval') is one attribute walk
+# away from any module.
+_ALLOWED |= {("numpy.dtypes", n) for n in (
+    "BoolDType", "ByteDType", "BytesDType", "CLongDoubleDType", "Complex128DType", "Complex64DType",
+    "DateTime64DType", "Float16DType", "Float32DType", "Float64DType", "Int16DType", "Int32DType", "Int64DType",
+    "Int8DType", "IntDType", "LongDType", "LongDoubleDType", "LongLongDType", "ObjectDType", "ShortDType",
+    "StrDType", "StringDType", "TimeDelta64DType", "UByteDType", "UInt16DType", "UInt32DType", "UInt64DType",
+    "UInt8DType", "UIntDType", "ULongDType", "ULongLongDType", "UShortDType", "VoidDType")}
 
 
 class RestrictedUnpickler(pickle.Unpickler):
@@ -42,7 +49,8 @@ class RestrictedUnpickler(pickle.Unpickler):
         self._reconstructor_ok = False
 
     def find_class(self, module: str, name: str):
-        if (module, name) in _ALLOWED or module.startswith(_ALLOWED_MODULE_PREFIX):
+        # exact (module, name) pairs only; a dotted name (protocol 4 attribute walk) is never admitted
+        if "." not in name and (module, name) in _ALLOWED:
             return super().find_class(module, name)
         raise DatasetError(
             f"{self.source}: refusing to unpickle {module}.{name}; scene-info files may only contain "
