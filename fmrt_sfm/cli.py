@@ -7,9 +7,11 @@ missing files) are raised as :class:`fmrt_sfm.errors.UserError` and printed as o
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import logging
 import sys
+from pathlib import Path
 from typing import List, Optional
 
 from . import __version__, logger
@@ -46,6 +48,29 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled like Ctrl-C: finished work is kept, the exit status is 143."""
+
+
+def _install_signal_handlers() -> None:
+    """SIGTERM ends a run as Ctrl-C does. pycolmap installs glog's failure handler (a native stack
+    dump) on import, so it is imported first and then replaced."""
+    import signal
+
+    try:
+        import pycolmap  # noqa: F401 - its import installs the handler we replace
+    except ImportError:
+        pass
+
+    def on_term(signum, frame):
+        raise Terminated()
+
+    try:
+        signal.signal(signal.SIGTERM, on_term)
+    except ValueError:  # not the main thread (main() called from a thread): leave signals alone
+        pass
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -56,14 +81,39 @@ def main(argv: Optional[List[str]] = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    _install_signal_handlers()
     try:
         return int(args.func(args) or 0)
     except UserError as e:
         print(f"fmrt-sfm {args.command}: error: {e}", file=sys.stderr)
         return int(getattr(e, "exit_code", 2))
-    except KeyboardInterrupt:
-        print(f"fmrt-sfm {args.command}: interrupted; finished work is kept, re-run to resume", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:
+        what = "terminated" if isinstance(e, Terminated) else "interrupted"
+        print(f"fmrt-sfm {args.command}: {what}; finished work is kept, re-run to resume", file=sys.stderr)
+        return 143 if isinstance(e, Terminated) else 130
+    except OSError as e:
+        if e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+            print(f"fmrt-sfm {args.command}: error: {_disk_full_message(e)}", file=sys.stderr)
+            return 2
+        raise
+
+
+def _disk_full_message(e: OSError) -> str:
+    import shutil
+
+    where = e.filename or "an output file"
+    free = ""
+    try:
+        probe = Path(e.filename).parent if e.filename else Path.cwd()
+        while not probe.exists() and probe != probe.parent:
+            probe = probe.parent
+        free = f" ({shutil.disk_usage(probe).free / 2 ** 20:.0f} MB free on that filesystem)"
+    except OSError:
+        pass
+    reason = {errno.ENOSPC: "no space left on the device", errno.EDQUOT: "disk quota exceeded",
+              errno.EFBIG: "file size limit reached"}[e.errno]
+    return (f"{where}: cannot write, {reason}{free}; free some space or choose an --out on another disk, "
+            f"then re-run (finished work is kept)")
 
 
 if __name__ == "__main__":

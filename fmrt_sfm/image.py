@@ -1,22 +1,153 @@
 """Image loading and the resize / pad-to-8 preprocessing every matcher shares."""
 from __future__ import annotations
 
+import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Tuple, Union
+from typing import List, Optional, Tuple, Union
 
 import cv2
 import numpy as np
 import torch
 
+from .errors import UserError
+
 ImageLike = Union[str, Path, np.ndarray, torch.Tensor]
 
-
-from .errors import UserError
+# The one set of image file extensions every reader lists (OpenCV decodes them all; COLMAP's
+# reader does not take WebP, which `reconstruct` says in one line).
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".pbm", ".bmp", ".tif", ".tiff", ".webp")
 
 
 class ImageReadError(UserError, ValueError):
     """An image file is missing, unreadable or corrupt."""
+
+
+# Smallest image side any matcher here handles (DISK's U-Net halves the image four times).
+MIN_IMAGE_SIDE = 32
+
+
+def check_image_size(path: Union[str, Path], width: int, height: int) -> None:
+    """One clear error for an image too small to match."""
+    if min(width, height) < MIN_IMAGE_SIDE:
+        raise ImageReadError(f"{path}: image is {width}×{height} px; matching needs at least {MIN_IMAGE_SIDE} px "
+                             f"on each side — remove it or drop it from the pairs")
+
+
+def available_memory() -> Optional[int]:
+    """Bytes of memory available to a new allocation (Linux MemAvailable; None where unknown)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(need: int, what: str, hint: str) -> None:
+    """Refuse work that would need more memory than is available (one line with both figures)."""
+    have = available_memory()
+    if have is not None and need > 0.8 * have:
+        raise UserError(f"{what} needs ≈ {_size(need)} of memory, {_size(have)} are available; {hint}")
+
+
+def _size(n: float) -> str:
+    return f"{n / 2 ** 30:.1f} GiB" if n >= 2 ** 30 else f"{n / 2 ** 20:.0f} MiB"
+
+
+def decoded_size(path: Union[str, Path]) -> Tuple[int, int]:
+    """(W, H) of an image file, decoding it at 1/8 size where the codec allows (a full decode for
+    tiny images, which the reduced decoders reject); one clear error if it cannot be decoded."""
+    path = Path(path)
+    try:
+        data = np.fromfile(str(path), dtype=np.uint8)
+    except OSError as e:
+        raise ImageReadError(f"{path}: cannot read image file ({e.strerror}); check its permissions") from e
+    img = None
+    if data.size:
+        try:
+            img = cv2.imdecode(data, cv2.IMREAD_REDUCED_GRAYSCALE_8 | cv2.IMREAD_IGNORE_ORIENTATION)
+        except cv2.error:
+            img = None
+        if img is not None and min(img.shape[:2]) * 8 <= 2 * MIN_IMAGE_SIDE:
+            img = None  # small: decode fully for the exact size
+        if img is not None:
+            h, w = img.shape[:2]
+            return w * 8, h * 8  # approximate (ceil), only used to see that the image is large enough
+        try:
+            img = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
+        except cv2.error:
+            img = None
+    if img is None:
+        raise ImageReadError(f"{path}: cannot decode image (corrupt or unsupported format); remove or replace it, "
+                             f"or drop it from the pairs")
+    return int(img.shape[1]), int(img.shape[0])
+
+
+def is_image_file(name: Union[str, Path]) -> bool:
+    """An image by the listing rule: a known extension and not a hidden (dot) file."""
+    n = Path(name).name
+    return not n.startswith(".") and os.path.splitext(n)[1].lower() in IMAGE_EXTENSIONS
+
+
+def natural_key(s: str):
+    """Sort key that orders 2.jpg before 10.jpg."""
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s)]
+
+
+def walk_images(root: Union[str, Path], recursive: bool = True) -> Tuple[List[str], List[str]]:
+    """(image names relative to ``root`` in natural order, symlinks to folders that were skipped).
+
+    Hidden files and folders are skipped. Symlinked folders are followed once: a link into a
+    folder already being walked (a loop such as ``loop -> .``) or already listed through another
+    path is skipped, so every image is listed once and a tree with loops ends.
+    """
+    root = Path(root)
+    names: List[str] = []
+    skipped: List[str] = []
+    seen = set()
+
+    def key(p: Path):
+        st = p.stat()
+        return st.st_dev, st.st_ino
+
+    stack = [(root, "")]
+    while stack:
+        d, rel = stack.pop()
+        try:
+            k = key(d)
+        except OSError:
+            continue
+        if k in seen:
+            skipped.append(rel)
+            continue
+        seen.add(k)
+        try:
+            entries = sorted(os.scandir(d), key=lambda e: e.name)
+        except OSError:
+            continue
+        subdirs = []
+        for e in entries:
+            if e.name.startswith("."):
+                continue
+            r = f"{rel}{e.name}"
+            try:
+                if e.is_dir():  # follows symlinks
+                    if recursive:
+                        subdirs.append((Path(e.path), r + "/"))
+                elif e.is_file() and is_image_file(e.name):
+                    names.append(r)
+            except OSError:  # a dangling or unreadable link
+                continue
+        stack.extend(reversed(subdirs))
+    skipped = [s.rstrip("/") for s in skipped]
+    return sorted(names, key=natural_key), skipped
 
 
 def read_image(path: Union[str, Path], grayscale: bool = False) -> np.ndarray:

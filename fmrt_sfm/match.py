@@ -30,27 +30,25 @@ All user errors (missing/corrupt images, bad pairs, bad output folder) are raise
 """
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import shutil
 import time
 from collections import OrderedDict
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Collection, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
-import cv2
 import h5py
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from . import logger
+from .device import resolve_device
 from .errors import UserError
-from .image import ImageReadError
 from .io import h5 as h5io
-from .io.atomic import atomic_path, read_json_or_none, write_json_atomic
+from .io.atomic import atomic_path
+from .io.stage import OutputExistsError, file_signature, open_stage  # noqa: F401 (re-exported)
 from .matchers.base import BaseMatcher, canonical_json
 from .matchers.registry import get_conf, load_matcher
 from .pairs import Pair, check_pairs, list_images, pairs_from_spec, unique_pairs, write_pairs_file
@@ -62,14 +60,10 @@ FEATURES_FILE = "features.h5"
 MATCHES_FILE = "matches.h5"
 PAIRS_FILE = "pairs.txt"
 RAW_DIR = "raw"
-LOCK_FILE = ".match.lock"
 DEFAULT_CACHE_MB = 2048
+OUTPUTS = (FEATURES_FILE, MATCHES_FILE, PAIRS_FILE, RAW_DIR, STATE_FILE)
 
 PathLike = Union[str, Path]
-
-
-class OutputExistsError(UserError, FileExistsError):
-    """The output folder holds results this run would replace (pass overwrite / --overwrite)."""
 
 
 @dataclass
@@ -88,10 +82,6 @@ def _save_npz_atomic(path: Path, arrays: Mapping[str, Any]) -> None:
         np.savez(f, **arrays)
 
 
-def _write_json_atomic(path: Path, obj: Any) -> None:
-    write_json_atomic(path, obj, indent=2, sort_keys=True)
-
-
 def _hash_name(*names: str) -> str:
     return hashlib.sha1("\n".join(names).encode()).hexdigest()
 
@@ -101,18 +91,25 @@ def _npz(path: Path) -> Dict[str, np.ndarray]:
         return {k: z[k] for k in z.files}
 
 
-@contextmanager
-def _lock(out: Path):
-    f = open(out / LOCK_FILE, "w")
+PAIR_KEYS = ("keypoints0", "keypoints1", "scores", "image_size0", "image_size1")
+
+
+def _npz_ok(path: Path, keys: Sequence[str], names: Optional[Tuple[str, str]] = None) -> bool:
+    """Whether a raw result file is complete: it loads, holds ``keys`` and (when it records them)
+    the expected image names. A damaged one (a truncated file after a crash) is removed."""
+    if not path.is_file():
+        return False
     try:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            raise UserError(f"{out}: another fmrt-sfm match run is writing this folder; wait for it or use "
-                            f"another --out") from None
-        yield
-    finally:
-        f.close()
+        with np.load(path, allow_pickle=False) as z:
+            ok = all(k in z.files for k in keys) and all(z[k] is not None for k in keys)
+            if ok and names is not None and "names" in z.files:
+                ok = tuple(str(x) for x in z["names"]) == tuple(names)
+    except Exception:  # noqa: BLE001 - BadZipFile, EOFError, ValueError, OSError: not done
+        ok = False
+    if not ok:
+        logger.warning("%s: damaged raw result; computing it again", path)
+        path.unlink()
+    return ok
 
 
 # -- per-image feature cache -------------------------------------------------------------------
@@ -189,19 +186,18 @@ class FeatureCache:
 
 
 # -- input checks --------------------------------------------------------------------------------
-def check_images_readable(image_dir: Path, names: Iterable[str], progress: bool = True) -> None:
-    """Decode every image (at 1/8 size where the codec allows) so a corrupt file is reported
-    before anything is written."""
+def check_images_readable(image_dir: Path, names: Iterable[str], progress: bool = True) -> tuple:
+    """Decode every image (at 1/8 size where the codec allows) so that a corrupt, unreadable or
+    too small file is reported before anything is written; returns (W, H, name) of the largest."""
+    from .image import check_image_size, decoded_size
+
+    largest = (0, 0)
     for n in tqdm(list(names), desc="checking images", disable=not progress, leave=False):
-        p = image_dir / n
-        try:
-            data = np.fromfile(str(p), dtype=np.uint8)
-        except OSError as e:
-            raise ImageReadError(f"{p}: cannot read image file ({e.strerror}); check its permissions") from e
-        img = cv2.imdecode(data, cv2.IMREAD_REDUCED_GRAYSCALE_8 | cv2.IMREAD_IGNORE_ORIENTATION) if data.size else None
-        if img is None:
-            raise ImageReadError(f"{p}: cannot decode image (corrupt or unsupported format); remove or replace "
-                                 f"it, or drop it from the pairs")
+        w, h = decoded_size(image_dir / n)
+        check_image_size(image_dir / n, w, h)
+        if w * h > largest[0] * largest[1]:
+            largest = (w, h, n)
+    return largest
 
 
 # -- the stage -----------------------------------------------------------------------------------
@@ -245,6 +241,7 @@ def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf
         matcher = load_matcher(conf, device=device)
     else:
         conf = get_conf(conf if conf is not None else {"model": {"name": matcher.conf["name"]}})
+        device = resolve_device(device)
         if device is not None:
             matcher = matcher.to(device)
     cell_size = float(conf["cell_size"] if cell_size is None else cell_size)
@@ -261,51 +258,47 @@ def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf
     fp_sha = hashlib.sha256(canonical_json(fingerprint).encode()).hexdigest()
 
     features_path, matches_path, pairs_path = out / FEATURES_FILE, out / MATCHES_FILE, out / PAIRS_FILE
-    state_path, raw = out / STATE_FILE, out / RAW_DIR
+    raw = out / RAW_DIR
     result = MatchResult(features_path, matches_path, pairs_path, len(names), len(pairs))
-
-    # output folder policy (before anything is written)
-    state = read_json_or_none(state_path) if state_path.is_file() else None
-    ours = state is not None and state.get("format") == STATE_FORMAT
-    exists = [p.name for p in (features_path, matches_path, state_path, raw) if p.exists()]
-    if exists and not overwrite:
-        if not ours:
-            raise OutputExistsError(f"{out}: already holds {', '.join(exists)} not written by a matching run with "
-                                    f"these inputs; pass --overwrite to replace them, or choose another --out")
-        if state.get("fingerprint_sha256") != fp_sha:
-            diff = _fingerprint_diff(state.get("fingerprint", {}), fingerprint)
-            raise OutputExistsError(f"{out}: holds results of a different matching run (differs in {diff}); pass "
-                                    f"--overwrite to replace them, or choose another --out")
     if matcher.detector_free is False and unquantized:
         logger.info("detector-based matcher: keypoints are never quantized, 'unquantized' has no effect")
 
-    check_images_readable(image_dir, names, progress)
-    logger.info("matching %d pairs of %d images from %s with %s -> %s", len(pairs), len(names), image_dir,
-                conf.get("output") or conf["model"]["name"], out)
-    logger.info("matcher conf: %s; quantization: %s", canonical_json(matcher.conf),
-                canonical_json(fingerprint["quantization"]))
+    # lock, then decide on the folder under it (fmrt_sfm.io.stage), then check the images
+    with open_stage(out, "match", STATE_FORMAT, fingerprint, outputs=OUTPUTS, inputs=[image_dir],
+                    overwrite=overwrite, state_file=STATE_FILE) as run:
+        big = check_images_readable(image_dir, names, progress)
+        need = matcher.memory_estimate(big[:2]) if len(big) == 3 else None
+        if need:
+            from .image import check_memory
 
-    out.mkdir(parents=True, exist_ok=True)
-    with _lock(out):
-        if overwrite and exists:
-            logger.info("--overwrite: removing previous results in %s", out)
-            for p in (features_path, matches_path, pairs_path, state_path):
+            check_memory(need, f"{big[2]} ({big[0]}×{big[1]} px) with {conf.get('output') or conf['model']['name']}",
+                         "pass a smaller --resize (e.g. 1600), or match on a machine with more memory")
+        images = {n: file_signature(image_dir / n) for n in names}
+        before = (run.previous or {}).get("images") or {}
+        changed = sorted(n for n in names if n in before and list(before[n]) != images[n])
+        if changed:
+            logger.warning("%s: %d image(s) changed since they were matched (e.g. %s); matching their pairs again",
+                           out, len(changed), changed[0])
+        if run.previously_done:
+            damage = _check_outputs(features_path, matches_path, names, pairs, run.previous.get("files") or {})
+            if damage is None and not changed:
+                shutil.rmtree(raw, ignore_errors=True)
+                logger.info("%s: up to date (%d pairs); nothing to do", out, len(pairs))
+                result.stats["up_to_date"] = True
+                return result
+            if damage is not None:
+                logger.warning("%s: %s; matching again", out, damage)
+            for p in (features_path, matches_path, pairs_path):  # raw/ is gone: every pair is matched again
                 if p.exists():
                     p.unlink()
-            shutil.rmtree(raw, ignore_errors=True)
-            state = None
-        if state is not None and state.get("status") == "done" and features_path.is_file() \
-                and matches_path.is_file() and state.get("fingerprint_sha256") == fp_sha:
-            shutil.rmtree(raw, ignore_errors=True)
-            logger.info("%s: up to date (%d pairs); nothing to do", out, len(pairs))
-            result.stats["up_to_date"] = True
-            return result
-        for stale in out.glob(f".{FEATURES_FILE}.*.tmp"):
+        _forget_changed(raw, changed)
+        for stale in list(out.glob(f".{FEATURES_FILE}.*.tmp")) + list(out.glob(f".{MATCHES_FILE}.*.tmp")):
             stale.unlink()
-        for stale in out.glob(f".{MATCHES_FILE}.*.tmp"):
-            stale.unlink()
-        _write_json_atomic(state_path, {"format": STATE_FORMAT, "status": "running", "fingerprint": fingerprint,
-                                        "fingerprint_sha256": fp_sha})
+        run.begin(images=images, files={})
+        logger.info("matching %d pairs of %d images from %s with %s -> %s", len(pairs), len(names), image_dir,
+                    conf.get("output") or conf["model"]["name"], out)
+        logger.info("matcher conf: %s; quantization: %s", canonical_json(matcher.conf),
+                    canonical_json(fingerprint["quantization"]))
         (raw / "pairs").mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
         stats = _raw_stage(matcher, image_dir, pairs, raw, cache_mb, progress)
@@ -314,8 +307,7 @@ def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf
         _final_stage(matcher, pairs, raw, features_path, matches_path, cell_size, max_error, unquantized, progress)
         stats["file_stage_s"] = time.perf_counter() - t1
         write_pairs_file(pairs_path, pairs)
-        _write_json_atomic(state_path, {"format": STATE_FORMAT, "status": "done", "fingerprint": fingerprint,
-                                        "fingerprint_sha256": fp_sha})
+        run.finish(files={FEATURES_FILE: file_signature(features_path), MATCHES_FILE: file_signature(matches_path)})
         if not keep_raw:
             shutil.rmtree(raw, ignore_errors=True)
         else:
@@ -327,15 +319,68 @@ def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf
     return result
 
 
-def _fingerprint_diff(old: Mapping, new: Mapping) -> str:
-    keys = [k for k in sorted(set(old) | set(new)) if canonical_json(old.get(k)) != canonical_json(new.get(k))]
-    return ", ".join(keys) or "format"
+def _check_outputs(features_path: Path, matches_path: Path, names: Sequence[str], pairs: Sequence[Pair],
+                   signatures: Mapping[str, Any]) -> Optional[str]:
+    """None when a finished run's files hold every image and pair, else what is wrong. Files whose
+    size or time changed since the run finished are read in full."""
+    deep = False
+    for p in (features_path, matches_path):
+        if not p.is_file():
+            return f"{p.name} is missing"
+        if list(signatures.get(p.name) or []) != file_signature(p):
+            deep = True
+    try:
+        with h5py.File(features_path, "r") as f:
+            for n in names:
+                g = f.get(n)
+                if not isinstance(g, h5py.Group) or not isinstance(g.get("keypoints"), h5py.Dataset):
+                    return f"{features_path.name} has no keypoints for {n!r}"
+                if deep:
+                    for d in g.values():
+                        if isinstance(d, h5py.Dataset):
+                            d[()]
+        with h5py.File(matches_path, "r") as f:
+            for a, b in pairs:
+                g = f.get(h5io.pair_key(a, b))
+                if not isinstance(g, h5py.Group) or not isinstance(g.get("matches0"), h5py.Dataset):
+                    return f"{matches_path.name} has no matches for ({a}, {b})"
+                if deep:
+                    g["matches0"][()]
+                    if "matching_scores0" in g:
+                        g["matching_scores0"][()]
+    except (OSError, KeyError, ValueError, RuntimeError) as e:
+        return f"the written files are damaged ({type(e).__name__}: {e})"
+    return None
+
+
+def _forget_changed(raw: Path, changed: Sequence[str]) -> None:
+    """Remove the raw results that depend on images whose content changed."""
+    if not changed or not raw.is_dir():
+        return
+    ch = set(changed)
+    for n in ch:
+        for sub in ("cache", "features"):
+            for p in (raw / sub).glob(f"{_hash_name(n)}.*"):
+                p.unlink()
+    for p in (raw / "pairs").glob("*.npz"):
+        pair = _raw_pair_names(p)
+        if pair is None or ch & set(pair):
+            p.unlink()
+
+
+def _raw_pair_names(path: Path) -> Optional[Tuple[str, str]]:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return tuple(str(x) for x in z["names"]) if "names" in z.files else None
+    except Exception:  # noqa: BLE001 - damaged: the raw stage redoes it
+        return None
 
 
 def _raw_stage(matcher: BaseMatcher, image_dir: Path, pairs: List[Pair], raw: Path, cache_mb: float,
                progress: bool) -> Dict[str, Any]:
     pair_file = [raw / "pairs" / f"{_hash_name(a, b)}.npz" for a, b in pairs]
-    todo = [i for i, p in enumerate(pair_file) if not p.is_file()]
+    need = PAIR_KEYS if matcher.detector_free else PAIR_KEYS + ("matches0", "matching_scores0")
+    todo = [i for i, p in enumerate(pair_file) if not _npz_ok(p, need, pairs[i])]
     stats: Dict[str, Any] = {"pairs_done_before": len(pairs) - len(todo), "pairs_matched": len(todo)}
     if len(todo) < len(pairs):
         logger.info("resuming: %d of %d pairs already matched", len(pairs) - len(todo), len(pairs))
@@ -360,7 +405,7 @@ def _raw_stage(matcher: BaseMatcher, image_dir: Path, pairs: List[Pair], raw: Pa
         def feat_path(n):
             return feat_dir / f"{_hash_name(n)}.npz"
 
-        missing = [n for n in needed if not feat_path(n).is_file()]
+        missing = [n for n in needed if not _npz_ok(feat_path(n), ("keypoints",))]
         for n in tqdm(missing, desc="extracting features", disable=not progress):
             t = time.perf_counter()
             f = matcher.extract(matcher.load_image(image_dir / n))
@@ -376,7 +421,8 @@ def _raw_stage(matcher: BaseMatcher, image_dir: Path, pairs: List[Pair], raw: Pa
         t = time.perf_counter()
         r = matcher.match(f0, f1)
         t_match += time.perf_counter() - t
-        arrays = {"keypoints0": r["keypoints0"], "keypoints1": r["keypoints1"], "scores": r["scores"],
+        arrays = {"names": np.array([a, b]), "keypoints0": r["keypoints0"], "keypoints1": r["keypoints1"],
+                  "scores": r["scores"],
                   "image_size0": np.asarray(f0.get("image_size", f0.get("original_size")), np.int64),
                   "image_size1": np.asarray(f1.get("image_size", f1.get("original_size")), np.int64)}
         if not matcher.detector_free:

@@ -19,7 +19,6 @@ Pair specs (the ``--pairs`` argument of ``fmrt-sfm match``), parsed by :func:`pa
 """
 from __future__ import annotations
 
-import os
 import re
 from pathlib import Path
 from typing import Dict, Iterable, List, Optional, Sequence, Tuple, Union
@@ -29,35 +28,31 @@ import numpy as np
 
 from . import logger
 from .errors import UserError
+from .image import IMAGE_EXTENSIONS, natural_key, walk_images
 from .io.atomic import write_text_atomic
 
 Pair = Tuple[str, str]
 PathLike = Union[str, Path]
 
-IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".pbm", ".bmp", ".tif", ".tiff", ".webp")
 
 
 class PairsError(UserError, ValueError):
     """A pair spec, pairs file or image list that cannot be used as given."""
 
 
-def _natural_key(s: str):
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s)]
+_natural_key = natural_key
 
 
 def list_images(image_dir: PathLike) -> List[str]:
-    """All image files under ``image_dir`` (recursive), as sorted relative POSIX names."""
+    """All image files under ``image_dir`` (recursive, :func:`fmrt_sfm.image.walk_images`: hidden
+    files skipped, symlink loops cut), as relative POSIX names in natural order."""
     root = Path(image_dir)
     if not root.is_dir():
         raise PairsError(f"{root}: image folder not found; pass the folder that holds the images")
-    names = []
-    for dirpath, dirnames, filenames in os.walk(root, followlinks=True):
-        dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
-        for fn in filenames:
-            if fn.startswith("."):
-                continue
-            if os.path.splitext(fn)[1].lower() in IMAGE_EXTENSIONS:
-                names.append((Path(dirpath) / fn).relative_to(root).as_posix())
+    names, skipped = walk_images(root)
+    if skipped:
+        logger.warning("%s: skipped %d symlinked folder(s) that lead back into folders already listed: %s",
+                       root, len(skipped), ", ".join(skipped[:5]) + (" …" if len(skipped) > 5 else ""))
     if not names:
         raise PairsError(f"{root}: no images found (looked for {', '.join(IMAGE_EXTENSIONS)} in it and its "
                          f"sub-folders); point --images at the image root")

@@ -55,7 +55,12 @@ def read_weights(path: Union[str, Path]) -> Tuple[FMRTConfig, Dict[str, torch.Te
         with torch.serialization.safe_globals([torch.torch_version.TorchVersion]):
             blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - report any unpickling failure the same way
-        raise WeightsError(f"{path}: not a readable FMRT weights file ({type(e).__name__}: {e})") from e
+        # one line, and never torch's advice to retry with weights_only=False (that runs code)
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        if "weights_only" in first or "Weights only load failed" in first:
+            first = "it holds data a weights file cannot hold, or is not a torch file"
+        raise WeightsError(f"{path}: not a readable FMRT weights file ({type(e).__name__}: {first[:160]}); pass a "
+                           f"file written by `fmrt-sfm train` or fmrt_sfm.save_weights") from e
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise WeightsError(f"{path}: not an fmrt-sfm weights file (expected format {FORMAT!r})")
     try:
@@ -97,9 +102,11 @@ def load_model(weights: Union[str, Path, None] = None, config: Optional[FMRTConf
     if missing or unexpected:
         raise WeightsError(f"{path}: state dict does not fit config {cfg.name!r} "
                            f"(missing {sorted(missing)[:4]}, unexpected {sorted(unexpected)[:4]})")
+    from .device import resolve_device
+
     model.weights_path = str(path)
     model.card = card
-    return model.to(device).eval()
+    return model.to(resolve_device(device) or "cpu").eval()
 
 
 def _diff(a: Dict[str, Any], b: Dict[str, Any], prefix: str = "") -> list:

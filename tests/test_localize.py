@@ -140,7 +140,7 @@ def test_cli_resumes_the_same_run_and_prints_the_duc_table(sift_run, inloc):
                         "--pairs", str(inloc / PAIRS), "--out", str(sift_run.out), "--no-progress",
                         "--gt", str(inloc / "query" / "gt_poses.txt")], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    assert "resuming a localization with the same inputs" in r.stderr and "nothing to do" in r.stderr
+    assert "resuming a localize run with the same inputs" in r.stderr and "nothing to do" in r.stderr
     assert f"localized {sift_run.summary['ok']} / 10 queries" in r.stdout
     rows = {ln.split()[0]: ln.split() for ln in r.stdout.splitlines()
             if ln.split()[:1] in (["DUC1"], ["DUC2"], ["all"])}
@@ -164,9 +164,11 @@ def test_other_options_on_the_same_output_need_overwrite(sift_run, inloc, tmp_pa
     busy = tmp_path / "busy"
     busy.mkdir()
     (busy / "notes.txt").write_text("user data")
-    with pytest.raises(UserError, match="not a fmrt-sfm localization"):
+    (busy / "poses.txt").write_text("someone else's poses\n")  # an output name this run did not write
+    with pytest.raises(UserError, match="already holds poses.txt not written by a fmrt-sfm localize run"):
         localize_inloc(inloc, busy, LocalizeOptions(matcher="sift", pairs=str(inloc / PAIRS)), progress=False)
-    assert sorted(p.name for p in busy.iterdir()) == ["notes.txt"]
+    assert sorted(p.name for p in busy.iterdir()) == ["notes.txt", "poses.txt"]
+    assert (busy / "poses.txt").read_text() == "someone else's poses\n"
 
 
 def test_a_corrupt_query_and_a_broken_scan_do_not_stop_the_batch(sift_run, inloc, tmp_path):

@@ -130,13 +130,14 @@ def test_bad_inputs_give_one_line_errors(tmp_path):
     two = tmp_path / "two"
     shutil.copytree(one, two)
     shutil.copy(PHOTOS / "kitti__000100.jpg", two / "b.jpg")
-    with pytest.raises(UserError, match="not a fmrt-sfm reconstruction"):
+    (busy / "model").mkdir()  # an output name of the pipeline, not written by it
+    with pytest.raises(UserError, match=r"already holds model not written by a fmrt-sfm reconstruct run.*--overwrite"):
         reconstruct(two, busy, ReconstructOptions(matcher="sift"), progress=False)
     assert (busy / "precious.txt").read_text() == "user data"
     damaged = tmp_path / "damaged"
     damaged.mkdir()
     (damaged / "reconstruct_state.json").write_text('{"options": {"images": [')  # cut-off write
-    with pytest.raises(UserError, match=r"reconstruct_state.json: unreadable reconstruction state.*--overwrite"):
+    with pytest.raises(UserError, match=r"reconstruct_state.json: unreadable or foreign reconstruct state.*--overwrite"):
         reconstruct(two, damaged, ReconstructOptions(matcher="sift"), progress=False)
     assert (damaged / "reconstruct_state.json").read_text().startswith('{"options"')
 

@@ -211,12 +211,10 @@ def run(args) -> int:
     for fmt, _ in datasets:
         parse_options(args.reader_opt, fmt)  # syntax errors before any work
     confs = {n: matcher_conf(n, args.resize, args.weights) for n in names}
-    cuda = str(args.device).startswith("cuda")
-    if cuda:
-        import torch
+    from ..device import resolve_device
 
-        if not torch.cuda.is_available():
-            raise UserError(f"--device {args.device}: CUDA is not available here; use --device cpu")
+    dev = resolve_device(args.device)
+    cuda = dev is not None and dev.type == "cuda"
     args.out.mkdir(parents=True, exist_ok=True)
 
     tags = []

@@ -84,8 +84,10 @@ def run(args) -> int:
         covisibility_clustering=args.covisibility_clustering,
         lift_radius=args.lift_radius, min_cutout_matches=args.min_cutout_matches)
     progress = not args.no_progress
-    if args.gt is not None and not args.gt.is_file():
-        raise UserError(f"{args.gt}: ground-truth poses file not found")
+    if args.gt is not None:  # a malformed --gt is reported before any query is localized
+        from ..localize.poses import read_poses
+
+        read_poses(args.gt)
     if args.reference is not None:
         if args.images is None:
             raise UserError("--reference needs --images DB_DIR (the folder the model's image names are relative to)")

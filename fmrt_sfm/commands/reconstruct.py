@@ -27,7 +27,9 @@ def add_parser(sub):
     p.add_argument("--min-inliers", type=int, default=15, help="verified matches a pair needs (default 15)")
     p.add_argument("--plots", type=int, default=0, metavar="N", help="write match plots of N pairs to OUT/plots")
     p.add_argument("--device", help="torch device for the matcher (default: cpu)")
-    p.add_argument("--overwrite", action="store_true", help="delete previous outputs in --out and start over")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace a previous run's outputs in --out (only the files this command writes)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
 
@@ -44,7 +46,7 @@ def run(args) -> int:
                               weights=str(args.weights) if args.weights else None, resize=args.resize,
                               min_num_inliers=args.min_inliers, plots=args.plots, device=args.device,
                               verbose=args.verbose)
-    summary = reconstruct(args.images, out, opts, overwrite=args.overwrite)
+    summary = reconstruct(args.images, out, opts, overwrite=args.overwrite, progress=not args.no_progress)
     print(format_summary(summary))
     print(f"summary: {Path(out) / 'summary.json'}")
     return 0

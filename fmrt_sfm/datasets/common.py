@@ -18,7 +18,6 @@ from ..image import read_image
 from .base import PairSample, _scale_matrix
 
 PathLike = Union[str, Path]
-IMAGE_EXTS = (".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp")
 
 
 class DatasetError(UserError, ValueError):
@@ -152,9 +151,11 @@ def validate_depth(depth: np.ndarray, where: str, invalid: Optional[float] = Non
 
 
 def list_images(root: PathLike, recursive: bool = True) -> List[Path]:
+    """Image files under ``root`` by the project's one listing rule (fmrt_sfm.image.walk_images)."""
+    from ..image import walk_images
+
     root = Path(root)
-    it = root.rglob("*") if recursive else root.iterdir()
-    return sorted(p for p in it if p.is_file() and p.suffix.lower() in IMAGE_EXTS)
+    return [root / n for n in walk_images(root, recursive)[0]]
 
 
 def resize_sample(sample: PairSample, max_side: Optional[int]) -> PairSample:

@@ -31,7 +31,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from .common import (DatasetError, PairDataset, PathLike, Problem, check_rigid, load_image, problem_of,
+from .common import (DatasetError, PairDataset, PathLike, Problem, check_rigid, list_images, load_image, problem_of,
                      read_pairs_file)
 from .matfile import loadmat
 
@@ -74,8 +74,7 @@ def list_queries(root: PathLike) -> List[str]:
     d = root / QUERY_DIR
     if not d.is_dir():
         raise DatasetError(f"{d}: InLoc query folder not found")
-    out = sorted(p.relative_to(root).as_posix() for p in d.iterdir()
-                 if p.is_file() and p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+    out = sorted(p.relative_to(root).as_posix() for p in list_images(d, recursive=False))
     if not out:
         raise DatasetError(f"{d}: no query images")
     return out

@@ -53,7 +53,8 @@ def find_pair(hfile: h5py.File, name0: str, name1: str) -> Tuple[str, bool]:
     new key, reversed new key, legacy key, reversed legacy key."""
     for key, rev in ((pair_key(name0, name1), False), (pair_key(name1, name0), True),
                      (legacy_pair_key(name0, name1), False), (legacy_pair_key(name1, name0), True)):
-        if key in hfile and isinstance(hfile[key], h5py.Group) and "matches0" in hfile[key]:
+        g = _group(hfile, key)
+        if g is not None and "matches0" in g:
             return key, rev
     raise H5FormatError(f"{hfile.filename}: no matches for pair ({name0}, {name1}) "
                         f"(tried {pair_key(name0, name1)!r}, its reverse and the legacy '_' keys)")
@@ -159,14 +160,68 @@ def format_version(path: PathLike) -> Optional[str]:
     return v.decode() if isinstance(v, bytes) else v
 
 
+def _group(f: h5py.File, name: str) -> Optional[h5py.Group]:
+    try:
+        g = f.get(name)
+    except (KeyError, ValueError, TypeError, RuntimeError):
+        return None
+    return g if isinstance(g, h5py.Group) else None
+
+
+def _array(g: h5py.Group, key: str, path: PathLike, what: str, ndim: int, cols: Optional[int] = None,
+           length: Optional[int] = None, integer: bool = False) -> np.ndarray:
+    """A dataset of the layout's shape and kind, read; one clear error otherwise."""
+    d = g.get(key) if key in g else None
+    if not isinstance(d, h5py.Dataset):
+        raise H5FormatError(f"{path}: {what} has no {key!r} dataset")
+    try:
+        a = d[()]
+    except (OSError, ValueError, TypeError, RuntimeError) as e:
+        raise H5FormatError(f"{path}: {what}: {key!r} cannot be read ({e}); re-run the stage that writes it") from e
+    a = np.asarray(a)
+    ok = a.ndim == ndim and a.dtype.kind in ("iu" if integer else "iuf")
+    if ok and cols is not None:
+        ok = a.shape[1] == cols
+    if ok and length is not None:
+        ok = a.shape[0] == length
+    if ok and a.dtype.kind == "f":
+        ok = bool(np.all(np.isfinite(a)))
+    if not ok:
+        want = f"{ndim}-D {'integer' if integer else 'numeric'}" + (f" ×{cols}" if cols else "") + \
+            (f" of length {length}" if length is not None else "")
+        raise H5FormatError(f"{path}: {what}: {key!r} is {a.dtype} with shape {a.shape}, expected {want} (finite); "
+                            f"the file does not follow hloc's layout")
+    return a
+
+
 def read_features(path: PathLike, name: str) -> Dict[str, np.ndarray]:
     """One image's datasets: ``keypoints`` N×2, ``image_size``, and when present ``scores``
     (also hloc's ``score``) and ``descriptors`` (returned N×D)."""
     with _open(path) as f:
-        if name not in f or not isinstance(f[name], h5py.Group) or "keypoints" not in f[name]:
+        g = _group(f, name)
+        if g is None or "keypoints" not in g:
             raise H5FormatError(f"{path}: no features for image {name!r}")
-        g = f[name]
-        out = {k: g[k][()] for k in g.keys() if isinstance(g[k], h5py.Dataset)}
+        what = f"image {name!r}"
+        kp = _array(g, "keypoints", path, what, 2, cols=2)
+        out = {"keypoints": kp}
+        for k in g.keys():
+            if k == "keypoints" or not isinstance(g[k], h5py.Dataset):
+                continue
+            if k in ("scores", "score"):
+                out[k] = _array(g, k, path, what, 1, length=len(kp))
+            elif k == "descriptors":
+                d = _array(g, k, path, what, 2)
+                if d.shape[1] != len(kp):
+                    raise H5FormatError(f"{path}: {what}: descriptors are {d.shape}, expected D×{len(kp)} "
+                                        f"(hloc's layout)")
+                out[k] = d
+            elif k == "image_size":
+                out[k] = _array(g, k, path, what, 1, length=2)
+            else:
+                try:
+                    out[k] = g[k][()]
+                except (OSError, ValueError, TypeError, RuntimeError) as e:
+                    raise H5FormatError(f"{path}: {what}: {k!r} cannot be read ({e})") from e
     if "score" in out and "scores" not in out:
         out["scores"] = out.pop("score")
     if "descriptors" in out:
@@ -176,9 +231,10 @@ def read_features(path: PathLike, name: str) -> Dict[str, np.ndarray]:
 
 def read_keypoints(path: PathLike, name: str) -> np.ndarray:
     with _open(path) as f:
-        if name not in f or "keypoints" not in f[name]:
+        g = _group(f, name)
+        if g is None or "keypoints" not in g:
             raise H5FormatError(f"{path}: no keypoints for image {name!r}")
-        return f[name]["keypoints"][()]
+        return _array(g, "keypoints", path, f"image {name!r}", 2, cols=2)
 
 
 def list_images(path: PathLike) -> List[str]:
@@ -196,10 +252,16 @@ def read_matches(path: PathLike, name0: str, name1: str) -> Tuple[np.ndarray, np
     """(M×2 int index pairs into image 0 / image 1 keypoints, M scores), whatever the stored order."""
     with _open(path) as f:
         key, rev = find_pair(f, name0, name1)
-        m0 = f[key]["matches0"][()].astype(np.int64)
-        s0 = f[key]["matching_scores0"][()] if "matching_scores0" in f[key] else np.ones(len(m0), np.float32)
+        what = f"pair {key!r}"
+        m0 = _array(f[key], "matches0", path, what, 1, integer=True).astype(np.int64)
+        if "matching_scores0" in f[key]:
+            s0 = _array(f[key], "matching_scores0", path, what, 1, length=len(m0))
+        else:
+            s0 = np.ones(len(m0), np.float32)
+    if m0.size and m0.min() < -1:
+        raise H5FormatError(f"{path}: {what}: matches0 holds {int(m0.min())}; indices are ≥ 0, or -1 for unmatched")
     idx = np.nonzero(m0 != -1)[0]
-    matches = np.stack([idx, m0[idx]], -1)
+    matches = np.stack([idx, m0[idx]], -1).reshape(-1, 2)
     scores = s0[idx].astype(np.float32)
     if rev:
         matches = np.flip(matches, -1).copy()

@@ -168,93 +168,95 @@ def localize_inloc(root: R.PathLike, out: R.PathLike, opts: Optional[R.LocalizeO
     if pairs_path is not None:
         retrieved = R.retrieval_from_file(pairs_path, ok_queries, space, db, _cutout_alias)
         check_scans(root, [all_cutouts[d] for d in sorted({d for ds in retrieved.values() for d in ds})])
-    overwrite = R.prepare_output(out, fingerprint, overwrite)
-    logger.info("localizing %d queries from %s against %s (%d cutouts) with %s", len(qs.names), qs.source, root,
-                len(all_cutouts), opts.matcher)
-    if retrieved is not None:
-        retrieval = f"file:{pairs_path}"
-    else:
-        space.link()
-        k = opts.num_retrieved or DEFAULT_NUM_RETRIEVED
-        if len(db) > 2000:
-            logger.warning("computing retrieval over %d cutouts (slow); pass --pairs with a NetVLAD pairs file",
-                           len(db))
-        retrieved = R.computed_retrieval(space, ok_queries, db, min(k, len(db)), None, progress) if ok_queries else {}
-        retrieval = f"retrieval:{k} (VLAD of RootSIFT)"
-    used = sorted({d for ds in retrieved.values() for d in ds})
-    check_scans(root, [all_cutouts[d] for d in used])
-    to_match = {q: ds for q, ds in retrieved.items() if ds}
-    features = matches = None
-    if to_match:
-        mres = R.run_matching(space, to_match, opts, out, overwrite, progress)
-        features, matches = mres.features_path, mres.matches_path
-    xyz_cache = _XYZCache(root)
+    with R.open_output(out, fingerprint, overwrite, inputs=[root / "database", qs.root]) as run:
+        run.begin()
+        logger.info("localizing %d queries from %s against %s (%d cutouts) with %s", len(qs.names), qs.source, root,
+                    len(all_cutouts), opts.matcher)
+        if retrieved is not None:
+            retrieval = f"file:{pairs_path}"
+        else:
+            space.link()
+            k = opts.num_retrieved or DEFAULT_NUM_RETRIEVED
+            if len(db) > 2000:
+                logger.warning("computing retrieval over %d cutouts (slow); pass --pairs with a NetVLAD pairs file",
+                               len(db))
+            retrieved = (R.computed_retrieval(space, ok_queries, db, min(k, len(db)), None, progress)
+                         if ok_queries else {})
+            retrieval = f"retrieval:{k} (VLAD of RootSIFT)"
+        used = sorted({d for ds in retrieved.values() for d in ds})
+        check_scans(root, [all_cutouts[d] for d in used])
+        to_match = {q: ds for q, ds in retrieved.items() if ds}
+        features = matches = None
+        if to_match:
+            mres = R.run_matching(space, to_match, opts, out, run, progress)
+            features, matches = mres.features_path, mres.matches_path
+        xyz_cache = _XYZCache(root)
 
-    def localize_one(q: str) -> Dict[str, Any]:
-        if q in unreadable:
-            return {"status": R.ERROR, "message": unreadable[q]}
-        cam, src = cams[q]
-        side = max(sizes[q])  # InLoc queries are 4032×3024: scale by the longer side
-        thresh = (opts.ransac_thresh if opts.ransac_thresh is not None
-                  else RANSAC_THRESH_FULL_RES * side / D.QUERY_FULL_WIDTH)
-        e: Dict[str, Any] = {"camera": R.camera_log(cam, src), "retrieved": list(retrieved.get(q, [])),
-                             "ransac_thresh_px": thresh}
-        if not e["retrieved"]:
-            return {**e, "status": R.TOO_FEW, "message": "no cutout retrieved (pairs file has none)",
-                    "num_matches": 0, "num_2d3d": 0, "inliers": 0}
-        qn = space.query(q)
-        kq = h5io.read_keypoints(features, qn)
-        per_cutout: Dict[str, Dict[str, Any]] = {}
-        by_floor: Dict[str, List[Tuple[np.ndarray, np.ndarray]]] = {}
-        for d in e["retrieved"]:
-            c = all_cutouts[d]
-            m, _ = h5io.read_matches(matches, qn, space.db(d))
-            info = {"matches": int(len(m)), "points3D": 0, "skipped": len(m) < opts.min_cutout_matches}
-            per_cutout[d] = info
-            if info["skipped"]:
-                continue
-            fc = h5io.read_features(features, space.db(d))
-            xyz = xyz_cache.get(c)
-            W_c, H_c = (int(v) for v in fc["image_size"])
-            if xyz.shape[:2] != (H_c, W_c):
-                raise UserError(f"{root / (c.name + '.mat')}: XYZcut is {xyz.shape[1]}x{xyz.shape[0]} but the cutout "
-                                f"image is {W_c}x{H_c}; XYZcut must have one point per cutout pixel")
-            X, valid = interpolate_xyz(xyz, fc["keypoints"][m[:, 1]])
-            P = D.load_alignment(root, c.floor, c.scan, c.building)
-            Xf = X[valid] @ P[:3, :3].T + P[:3, 3]
-            info["points3D"] = int(valid.sum())
-            by_floor.setdefault(c.floor, []).append((kq[m[valid, 0]], Xf))
-        e["per_cutout"] = per_cutout
-        e["num_matches"] = int(sum(v["matches"] for v in per_cutout.values()))
-        e["skipped_cutouts"] = int(sum(v["skipped"] for v in per_cutout.values()))
-        attempts, best = {}, None
-        for floor, parts in sorted(by_floor.items()):
-            p2 = np.concatenate([p for p, _ in parts])
-            p3 = np.concatenate([x for _, x in parts])
-            if len(p2) < max(4, opts.min_inliers):
-                attempts[floor] = {"num_2d3d": int(len(p2)), "inliers": 0}
-                continue
-            r = absolute_pose(p2, p3, cam, thresh, opts.min_inliers, opts.seed,
-                              min_inlier_ratio=opts.min_inlier_ratio)
-            attempts[floor] = {"num_2d3d": int(len(p2)), "inliers": r.num_inliers, "success": r.success,
-                               "reason": r.reason}
-            if best is None or r.num_inliers > best[1].num_inliers:
-                best = (floor, r, len(p2))
-        e["floors"] = attempts
-        total = max((a["num_2d3d"] for a in attempts.values()), default=0)
-        if best is None:
-            kept = len(per_cutout) - e["skipped_cutouts"]
-            return {**e, "status": R.TOO_FEW, "num_2d3d": int(total), "inliers": 0,
-                    "message": f"{kept} of {len(per_cutout)} cutouts with ≥ {opts.min_cutout_matches} matches, "
-                               f"{total} 2D-3D correspondences (< {max(4, opts.min_inliers)})"}
-        floor, r, n = best
-        e.update(floor=floor, num_2d3d=int(n), inliers=int(r.num_inliers))
-        if not r.success:
-            return {**e, "status": R.PNP_FAILED, "message": r.reason}
-        return {**e, "status": R.OK, "pose": R.pose_entry(r.cam_from_world)}
+        def localize_one(q: str) -> Dict[str, Any]:
+            if q in unreadable:
+                return {"status": R.ERROR, "message": unreadable[q]}
+            cam, src = cams[q]
+            side = max(sizes[q])  # InLoc queries are 4032×3024: scale by the longer side
+            thresh = (opts.ransac_thresh if opts.ransac_thresh is not None
+                      else RANSAC_THRESH_FULL_RES * side / D.QUERY_FULL_WIDTH)
+            e: Dict[str, Any] = {"camera": R.camera_log(cam, src), "retrieved": list(retrieved.get(q, [])),
+                                 "ransac_thresh_px": thresh}
+            if not e["retrieved"]:
+                return {**e, "status": R.TOO_FEW, "message": "no cutout retrieved (pairs file has none)",
+                        "num_matches": 0, "num_2d3d": 0, "inliers": 0}
+            qn = space.query(q)
+            kq = h5io.read_keypoints(features, qn)
+            per_cutout: Dict[str, Dict[str, Any]] = {}
+            by_floor: Dict[str, List[Tuple[np.ndarray, np.ndarray]]] = {}
+            for d in e["retrieved"]:
+                c = all_cutouts[d]
+                m, _ = h5io.read_matches(matches, qn, space.db(d))
+                info = {"matches": int(len(m)), "points3D": 0, "skipped": len(m) < opts.min_cutout_matches}
+                per_cutout[d] = info
+                if info["skipped"]:
+                    continue
+                fc = h5io.read_features(features, space.db(d))
+                xyz = xyz_cache.get(c)
+                W_c, H_c = (int(v) for v in fc["image_size"])
+                if xyz.shape[:2] != (H_c, W_c):
+                    raise UserError(f"{root / (c.name + '.mat')}: XYZcut is {xyz.shape[1]}x{xyz.shape[0]} but the "
+                                    f"cutout image is {W_c}x{H_c}; XYZcut must have one point per cutout pixel")
+                X, valid = interpolate_xyz(xyz, fc["keypoints"][m[:, 1]])
+                P = D.load_alignment(root, c.floor, c.scan, c.building)
+                Xf = X[valid] @ P[:3, :3].T + P[:3, 3]
+                info["points3D"] = int(valid.sum())
+                by_floor.setdefault(c.floor, []).append((kq[m[valid, 0]], Xf))
+            e["per_cutout"] = per_cutout
+            e["num_matches"] = int(sum(v["matches"] for v in per_cutout.values()))
+            e["skipped_cutouts"] = int(sum(v["skipped"] for v in per_cutout.values()))
+            attempts, best = {}, None
+            for floor, parts in sorted(by_floor.items()):
+                p2 = np.concatenate([p for p, _ in parts])
+                p3 = np.concatenate([x for _, x in parts])
+                if len(p2) < max(4, opts.min_inliers):
+                    attempts[floor] = {"num_2d3d": int(len(p2)), "inliers": 0}
+                    continue
+                r = absolute_pose(p2, p3, cam, thresh, opts.min_inliers, opts.seed,
+                                  min_inlier_ratio=opts.min_inlier_ratio)
+                attempts[floor] = {"num_2d3d": int(len(p2)), "inliers": r.num_inliers, "success": r.success,
+                                   "reason": r.reason}
+                if best is None or r.num_inliers > best[1].num_inliers:
+                    best = (floor, r, len(p2))
+            e["floors"] = attempts
+            total = max((a["num_2d3d"] for a in attempts.values()), default=0)
+            if best is None:
+                kept = len(per_cutout) - e["skipped_cutouts"]
+                return {**e, "status": R.TOO_FEW, "num_2d3d": int(total), "inliers": 0,
+                        "message": f"{kept} of {len(per_cutout)} cutouts with ≥ {opts.min_cutout_matches} matches, "
+                                   f"{total} 2D-3D correspondences (< {max(4, opts.min_inliers)})"}
+            floor, r, n = best
+            e.update(floor=floor, num_2d3d=int(n), inliers=int(r.num_inliers))
+            if not r.success:
+                return {**e, "status": R.PNP_FAILED, "message": r.reason}
+            return {**e, "status": R.OK, "pose": R.pose_entry(r.cam_from_world)}
 
-    entries = R.run_batch(qs.names, localize_one, progress)
-    info = {"root": str(root), "queries_from": qs.source, "retrieval": retrieval, "matcher_conf": conf}
-    unique_base = len({Path(q).name for q in qs.names}) == len(qs.names)
-    return R.finish(out, "inloc", entries, (lambda q: Path(q).name) if unique_base else (lambda q: q), opts, info,
-                    fingerprint, t0)
+        entries = R.run_batch(qs.names, localize_one, progress)
+        info = {"root": str(root), "queries_from": qs.source, "retrieval": retrieval, "matcher_conf": conf}
+        unique_base = len({Path(q).name for q in qs.names}) == len(qs.names)
+        return R.finish(run, "inloc", entries, (lambda q: Path(q).name) if unique_base else (lambda q: q), opts,
+                        info, t0)

@@ -141,7 +141,10 @@ def read_poses(path: PathLike, with_labels: bool = False
         except ValueError as e:
             raise PosesFileError(f"{path}:{n}: non-numeric pose field ({e}); fix or remove the line") from e
         q = v[:4]
-        if not np.all(np.isfinite(v)) or abs(np.linalg.norm(q) - 1.0) > 1e-3:
+        if not np.all(np.isfinite(v[4:])):
+            raise PosesFileError(f"{path}:{n}: the translation tx ty tz must be finite numbers (found "
+                                 f"{' '.join(tok[5:8])}); fix or remove the line")
+        if not np.all(np.isfinite(q)) or abs(np.linalg.norm(q) - 1.0) > 1e-3:
             raise PosesFileError(f"{path}:{n}: the quaternion must be finite and of unit norm "
                                  f"(|q| = {np.linalg.norm(q):.6g}); write qw qx qy qz of a rotation")
         if tok[0] in poses:

@@ -36,12 +36,13 @@ from tqdm import tqdm
 
 from .. import __version__, logger
 from ..errors import UserError
-from ..io.atomic import read_json_or_none, write_json_atomic as _write_json_atomic
+from ..io.atomic import write_json_atomic as _write_json_atomic
 from .pnp import camera_from_string, camera_to_dict
 from .poses import Pose, write_poses
 
 PathLike = Union[str, Path]
 LOG_FORMAT = "fmrt-sfm-localize/1"
+STATE_FORMAT = "fmrt-sfm-localize-state/2"
 STATE_FILE = "localize_state.json"
 LOG_FILE = "localize_log.json"
 POSES_FILE = "poses.txt"
@@ -150,6 +151,13 @@ def read_queries(spec: PathLike, list_root: Optional[PathLike] = None) -> QueryS
         if not tok or tok[0].startswith("#"):
             continue
         name = tok[0]
+        from ..io.h5 import H5FormatError, check_name
+
+        try:
+            check_name(name)  # the rule pairs files follow: relative, '/'-separated, no '..'
+        except H5FormatError:
+            raise UserError(f"{spec}:{n}: query name {name!r} is not a path relative to --query-images ({root}) "
+                            f"with '/' separators and no '..'; fix the list") from None
         if len(tok) > 1:
             cams[name] = camera_from_string(" ".join(tok[1:]), where=f"{spec}:{n}:")
         if not (root / name).is_file():
@@ -192,12 +200,13 @@ def query_cameras(qs: QuerySet, sizes: Mapping[str, Tuple[int, int]], opts: Loca
 def readable_sizes(root: Path, names: Sequence[str], progress: bool
                    ) -> Tuple[Dict[str, Tuple[int, int]], Dict[str, str]]:
     """(W, H) of every query that decodes, and {name: message} for those that do not."""
-    from ..image import ImageReadError, read_image
+    from ..image import ImageReadError, check_image_size, read_image
 
     sizes, bad = {}, {}
     for n in tqdm(list(names), desc="reading queries", disable=not progress, leave=False):
         try:
             im = read_image(root / n, grayscale=True)
+            check_image_size(root / n, int(im.shape[1]), int(im.shape[0]))
             sizes[n] = (int(im.shape[1]), int(im.shape[0]))
         except ImageReadError as e:
             bad[n] = str(e)
@@ -314,47 +323,37 @@ def retrieval_from_file(path: PathLike, queries: Sequence[str], space: ImageSpac
 
 
 # -- output folder -------------------------------------------------------------------------------
-def prepare_output(out: Path, fingerprint: Dict[str, Any], overwrite: bool) -> bool:
-    """Apply the output-folder policy before anything is written; returns True when the match
-    stage may have to replace its own results (``overwrite``)."""
-    state_path = out / STATE_FILE
-    ours = [out / f for f in (STATE_FILE, LOG_FILE, POSES_FILE, PAIRS_FILE, "accuracy.json")]
-    if out.exists() and not out.is_dir():
-        raise UserError(f"{out}: exists and is not a folder; choose another --out")
-    if out.is_dir() and any(out.iterdir()):
-        state = read_json_or_none(state_path) if state_path.is_file() else None
-        stale = (state is not None and state.get("format") == LOG_FORMAT and state.get("status") == "running"
-                 and not any((out / f).exists() for f in (MATCH_DIR, LOG_FILE, POSES_FILE)))
-        if state is not None and state.get("format") == LOG_FORMAT and state.get("sha") == sha(fingerprint):
-            logger.info("%s: resuming a localization with the same inputs", out)
-        elif overwrite or stale:
-            if stale and not overwrite:
-                logger.info("%s: replacing an unfinished localization that had matched nothing", out)
-            logger.info("--overwrite: replacing previous localization outputs in %s", out)
-            for p in ours:
-                if p.exists():
-                    p.unlink()
-        elif state is not None and state.get("format") == LOG_FORMAT:
-            old = state.get("fingerprint", {})
-            diff = sorted(k for k in set(old) | set(fingerprint) if sha(old.get(k)) != sha(fingerprint.get(k)))
-            raise UserError(f"{out}: holds a localization made with other inputs or options (differs in "
-                            f"{', '.join(diff) or 'format'}); pass --overwrite to replace it, or use another --out")
-        else:
-            raise UserError(f"{out}: folder exists and is not a fmrt-sfm localization; use another --out "
-                            f"(or pass --overwrite to write into it)")
-    out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(state_path, {"format": LOG_FORMAT, "sha": sha(fingerprint), "fingerprint": fingerprint,
-                                   "status": "running"})
-    return overwrite
+OUTPUTS = (STATE_FILE, LOG_FILE, POSES_FILE, PAIRS_FILE, "accuracy.json", MATCH_DIR, LINK_DIR)
+
+
+def _legacy_state(state: Dict[str, Any]) -> Optional[Dict[str, Any]]:
+    """States written before fmrt_sfm.io.stage kept a short hash under "sha"."""
+    if (state.get("format") == LOG_FORMAT and "fingerprint_sha256" not in state
+            and isinstance(state.get("fingerprint"), dict)):
+        from ..io.stage import fingerprint_sha
+
+        return {**state, "format": STATE_FORMAT, "fingerprint_sha256": fingerprint_sha(state["fingerprint"])}
+    return None
+
+
+def open_output(out: Path, fingerprint: Dict[str, Any], overwrite: bool, inputs: Sequence[Path] = ()):
+    """The output folder under fmrt_sfm.io.stage's protocol (lock, resume, --overwrite removes only
+    this stage's outputs); the state is written once the caller's checks passed. Use as a
+    context manager; the run is passed on to :func:`run_matching` and :func:`finish`."""
+    from ..io.stage import open_stage
+
+    return open_stage(out, "localize", STATE_FORMAT, fingerprint, outputs=OUTPUTS, inputs=inputs,
+                      overwrite=overwrite, state_file=STATE_FILE, upgrade=_legacy_state)
 
 
 def run_matching(space: ImageSpace, retrieved: Mapping[str, Sequence[str]], opts: LocalizeOptions, out: Path,
-                 overwrite: bool, progress: bool):
+                 run, progress: bool):
     """Match every query with its retrieved database images (queries unquantized); returns the
     match stage's result (paths of features.h5 / matches.h5)."""
     from ..match import OutputExistsError, run_match_stage
     from ..pairs import write_pairs_file
 
+    overwrite = not run.resumed  # the match folder belongs to this localization: a new run replaces it
     space.link()
     pairs = [(space.query(q), space.db(d)) for q, ds in retrieved.items() for d in ds]
     write_pairs_file(out / PAIRS_FILE, pairs)
@@ -393,9 +392,10 @@ def pose_entry(T: np.ndarray) -> Dict[str, List[float]]:
     return {"qvec": [float(v) for v in p.qvec], "tvec": [float(v) for v in p.t]}
 
 
-def finish(out: Path, mode: str, entries: Dict[str, Dict[str, Any]], output_name: Callable[[str], str],
-           opts: LocalizeOptions, info: Dict[str, Any], fingerprint: Dict[str, Any], t0: float) -> LocalizeResult:
+def finish(run, mode: str, entries: Dict[str, Dict[str, Any]], output_name: Callable[[str], str],
+           opts: LocalizeOptions, info: Dict[str, Any], t0: float) -> LocalizeResult:
     """Write poses.txt, the JSON log and the finished state; return the result."""
+    out = run.out
     poses: Dict[str, Pose] = {}
     for q, e in entries.items():
         if e["status"] == OK:
@@ -411,8 +411,7 @@ def finish(out: Path, mode: str, entries: Dict[str, Dict[str, Any]], output_name
            **info, "summary": summary, "seconds": round(time.time() - t0, 2), "queries": entries}
     poses_path = write_poses(out / POSES_FILE, poses)
     log_path = write_json_atomic(out / LOG_FILE, log)
-    write_json_atomic(out / STATE_FILE, {"format": LOG_FORMAT, "sha": sha(fingerprint), "fingerprint": fingerprint,
-                                         "status": "done"})
+    run.finish()
     logger.info("localized %d / %d queries (%s); poses: %s, log: %s", summary[OK], summary["queries"],
                 ", ".join(f"{s}: {summary[s]}" for s in STATUSES[1:] if summary[s]) or "no failures",
                 poses_path, log_path)

@@ -230,80 +230,82 @@ def localize_sfm_model(queries: R.PathLike, reference: R.PathLike, images: R.Pat
     ok_queries = [q for q in qs.names if q in sizes]
     space = R.ImageSpace(images, qs.root, out)
     retrieved = R.retrieval_from_file(opts.pairs, ok_queries, space, db) if opts.pairs else None
-    overwrite = R.prepare_output(out, fingerprint, overwrite)
-    logger.info("localizing %d queries from %s against %s (%d images, %d points) with %s", len(qs.names), qs.source,
-                model_dir, len(db), rec.num_points3D(), opts.matcher)
-    if retrieved is not None:
-        retrieval = f"file:{opts.pairs}"
-    else:
-        space.link()
-        excl = _same_file_exclusions(space, ok_queries, db)
-        retrieved = R.computed_retrieval(space, ok_queries, db, min(k, len(db)), excl, progress) if ok_queries else {}
-        retrieval = f"retrieval:{k} (VLAD of RootSIFT)"
-    to_match = {q: ds for q, ds in retrieved.items() if ds}
-    features = matches = None
-    if to_match:
-        mres = R.run_matching(space, to_match, opts, out, overwrite, progress)
-        features, matches = mres.features_path, mres.matches_path
-        _check_db_sizes(rec, index, features, space, sorted({d for ds in to_match.values() for d in ds}), images)
-
-    def localize_one(q: str) -> Dict[str, Any]:
-        if q in unreadable:
-            return {"status": R.ERROR, "message": unreadable[q]}
-        cam, src = cams[q]
-        e: Dict[str, Any] = {"camera": R.camera_log(cam, src), "retrieved": list(retrieved.get(q, []))}
-        if not e["retrieved"]:
-            return {**e, "status": R.TOO_FEW, "message": "no database image retrieved (pairs file has none)",
-                    "num_matches": 0, "num_2d3d": 0, "inliers": 0}
-        qn = space.query(q)
-        kq = h5io.read_keypoints(features, qn)
-        per_image, corr = {}, {}
-        for d in e["retrieved"]:
-            m, _ = h5io.read_matches(matches, qn, space.db(d))
-            kd = h5io.read_keypoints(features, space.db(d))[m[:, 1]] if len(m) else np.zeros((0, 2), np.float32)
-            valid, pids = index.lift(d, kd, opts.lift_radius)
-            qi, pi = m[valid, 0], pids[valid]
-            corr[d] = (qi, pi)
-            per_image[d] = {"matches": int(len(m)), "points3D": int(valid.sum())}
-        e["per_image"] = per_image
-        e["num_matches"] = int(sum(v["matches"] for v in per_image.values()))
-        if opts.covisibility_clustering:
-            ids = [index.image_id[d] for d in e["retrieved"]]
-            names = {index.image_id[d]: d for d in e["retrieved"]}
-            clusters = [[names[i] for i in c] for c in covisibility_clusters(rec, ids)]
+    with R.open_output(out, fingerprint, overwrite, inputs=[images, qs.root, model_dir]) as run:
+        run.begin()
+        logger.info("localizing %d queries from %s against %s (%d images, %d points) with %s", len(qs.names), qs.source,
+                    model_dir, len(db), rec.num_points3D(), opts.matcher)
+        if retrieved is not None:
+            retrieval = f"file:{opts.pairs}"
         else:
-            clusters = [e["retrieved"]]
-        e["clusters"] = clusters if opts.covisibility_clustering else None
-        best, tried = None, []
-        total = 0
-        for ci, cl in enumerate(clusters):
-            qi = np.concatenate([corr[d][0] for d in cl])
-            pi = np.concatenate([corr[d][1] for d in cl])
-            pairs = np.unique(np.stack([qi, pi], 1), axis=0) if len(qi) else np.zeros((0, 2), np.int64)
-            total = max(total, len(pairs))
-            if len(pairs) < max(4, opts.min_inliers):
-                tried.append({"cluster": ci, "num_2d3d": int(len(pairs)), "inliers": 0})
-                continue
-            r = absolute_pose(kq[pairs[:, 0]], index.xyz(pairs[:, 1]), cam, thresh, opts.min_inliers, opts.seed,
-                              min_inlier_ratio=opts.min_inlier_ratio)
-            tried.append({"cluster": ci, "num_2d3d": int(len(pairs)), "inliers": r.num_inliers,
-                          "success": r.success, "reason": r.reason})
-            if best is None or r.num_inliers > best[1].num_inliers:
-                best = (ci, r, len(pairs))
-        e["attempts"] = tried
-        if best is None:
-            return {**e, "status": R.TOO_FEW, "num_2d3d": int(total), "inliers": 0,
-                    "message": f"{total} 2D-3D correspondences (< {max(4, opts.min_inliers)})"}
-        ci, r, n = best
-        e.update(num_2d3d=int(n), inliers=int(r.num_inliers), best_cluster=ci)
-        if not r.success:
-            return {**e, "status": R.PNP_FAILED, "message": r.reason}
-        return {**e, "status": R.OK, "pose": R.pose_entry(r.cam_from_world)}
+            space.link()
+            excl = _same_file_exclusions(space, ok_queries, db)
+            retrieved = (R.computed_retrieval(space, ok_queries, db, min(k, len(db)), excl, progress)
+                         if ok_queries else {})
+            retrieval = f"retrieval:{k} (VLAD of RootSIFT)"
+        to_match = {q: ds for q, ds in retrieved.items() if ds}
+        features = matches = None
+        if to_match:
+            mres = R.run_matching(space, to_match, opts, out, run, progress)
+            features, matches = mres.features_path, mres.matches_path
+            _check_db_sizes(rec, index, features, space, sorted({d for ds in to_match.values() for d in ds}), images)
 
-    entries = R.run_batch(qs.names, localize_one, progress)
-    info = {"reference": str(model_dir), "images": str(images), "queries_from": qs.source, "retrieval": retrieval,
-            "ransac_thresh_px": thresh, "matcher_conf": conf}
-    return R.finish(out, "sfm-model", entries, lambda q: q, opts, info, fingerprint, t0)
+        def localize_one(q: str) -> Dict[str, Any]:
+            if q in unreadable:
+                return {"status": R.ERROR, "message": unreadable[q]}
+            cam, src = cams[q]
+            e: Dict[str, Any] = {"camera": R.camera_log(cam, src), "retrieved": list(retrieved.get(q, []))}
+            if not e["retrieved"]:
+                return {**e, "status": R.TOO_FEW, "message": "no database image retrieved (pairs file has none)",
+                        "num_matches": 0, "num_2d3d": 0, "inliers": 0}
+            qn = space.query(q)
+            kq = h5io.read_keypoints(features, qn)
+            per_image, corr = {}, {}
+            for d in e["retrieved"]:
+                m, _ = h5io.read_matches(matches, qn, space.db(d))
+                kd = h5io.read_keypoints(features, space.db(d))[m[:, 1]] if len(m) else np.zeros((0, 2), np.float32)
+                valid, pids = index.lift(d, kd, opts.lift_radius)
+                qi, pi = m[valid, 0], pids[valid]
+                corr[d] = (qi, pi)
+                per_image[d] = {"matches": int(len(m)), "points3D": int(valid.sum())}
+            e["per_image"] = per_image
+            e["num_matches"] = int(sum(v["matches"] for v in per_image.values()))
+            if opts.covisibility_clustering:
+                ids = [index.image_id[d] for d in e["retrieved"]]
+                names = {index.image_id[d]: d for d in e["retrieved"]}
+                clusters = [[names[i] for i in c] for c in covisibility_clusters(rec, ids)]
+            else:
+                clusters = [e["retrieved"]]
+            e["clusters"] = clusters if opts.covisibility_clustering else None
+            best, tried = None, []
+            total = 0
+            for ci, cl in enumerate(clusters):
+                qi = np.concatenate([corr[d][0] for d in cl])
+                pi = np.concatenate([corr[d][1] for d in cl])
+                pairs = np.unique(np.stack([qi, pi], 1), axis=0) if len(qi) else np.zeros((0, 2), np.int64)
+                total = max(total, len(pairs))
+                if len(pairs) < max(4, opts.min_inliers):
+                    tried.append({"cluster": ci, "num_2d3d": int(len(pairs)), "inliers": 0})
+                    continue
+                r = absolute_pose(kq[pairs[:, 0]], index.xyz(pairs[:, 1]), cam, thresh, opts.min_inliers, opts.seed,
+                                  min_inlier_ratio=opts.min_inlier_ratio)
+                tried.append({"cluster": ci, "num_2d3d": int(len(pairs)), "inliers": r.num_inliers,
+                              "success": r.success, "reason": r.reason})
+                if best is None or r.num_inliers > best[1].num_inliers:
+                    best = (ci, r, len(pairs))
+            e["attempts"] = tried
+            if best is None:
+                return {**e, "status": R.TOO_FEW, "num_2d3d": int(total), "inliers": 0,
+                        "message": f"{total} 2D-3D correspondences (< {max(4, opts.min_inliers)})"}
+            ci, r, n = best
+            e.update(num_2d3d=int(n), inliers=int(r.num_inliers), best_cluster=ci)
+            if not r.success:
+                return {**e, "status": R.PNP_FAILED, "message": r.reason}
+            return {**e, "status": R.OK, "pose": R.pose_entry(r.cam_from_world)}
+
+        entries = R.run_batch(qs.names, localize_one, progress)
+        info = {"reference": str(model_dir), "images": str(images), "queries_from": qs.source, "retrieval": retrieval,
+                "ransac_thresh_px": thresh, "matcher_conf": conf}
+        return R.finish(run, "sfm-model", entries, lambda q: q, opts, info, t0)
 
 
 def _check_db_sizes(rec, index: ModelIndex, features: Path, space: R.ImageSpace, names: Sequence[str],

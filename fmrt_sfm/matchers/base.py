@@ -37,7 +37,7 @@ import hashlib
 import json
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Dict, List, Mapping, Optional
+from typing import Any, Dict, List, Mapping, Optional, Tuple
 
 import numpy as np
 import torch
@@ -136,6 +136,10 @@ class BaseMatcher(nn.Module):
         return self.match(f0, f1)
 
     # -- the split the pipeline stage uses ---------------------------------------------------
+    def memory_estimate(self, size: Tuple[int, int]) -> Optional[int]:
+        """Bytes one pair of images of ``size`` (W, H, as stored) needs, or None when unknown."""
+        return None
+
     def load_image(self, path: Path) -> Any:
         """Read one image file and apply this matcher's preprocessing."""
         from ..image import read_image

@@ -82,6 +82,23 @@ class FMRTMatcher(BaseMatcher):
         return fp
 
     # -- per image ---------------------------------------------------------------------------
+    # measured peak of one pair on CPU, per network pixel and fine channel (≈ 800 B/px for the
+    # cpu preset, 1500 for the paper preset): feature maps at 1/2 dominate
+    BYTES_PER_PIXEL_PER_FINE_CHANNEL = 13
+
+    def network_size(self, size) -> tuple:
+        from ..image import resized_size
+
+        w, h = size
+        r = self.conf["preprocessing"]["resize_max"] or None
+        if r is not None and max(w, h) <= r:
+            r = None
+        return resized_size(int(w), int(h), r)
+
+    def memory_estimate(self, size) -> int:
+        nw, nh = self.network_size(size)
+        return int(self.BYTES_PER_PIXEL_PER_FINE_CHANNEL * self.model.config.d_fine * nw * nh)
+
     def load_image(self, path: Path) -> Preprocessed:
         return self.prepare(read_image(path, grayscale=True))
 
@@ -92,6 +109,12 @@ class FMRTMatcher(BaseMatcher):
                 and not hasattr(image, "dim") else (None, None))
         if r is not None and h is not None and max(h, w) <= r:
             r = None
+        if h is not None:
+            from ..image import check_memory
+
+            at = "its full size" if r is None else f"{r} px"
+            check_memory(self.memory_estimate((w, h)), f"FMRT on a {w}×{h} image at {at}",
+                         "pass a smaller --resize (e.g. 1600), or match on a machine with more memory")
         return preprocess(image, r)
 
     @torch.inference_mode()

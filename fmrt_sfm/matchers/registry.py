@@ -176,6 +176,9 @@ def conf_for(name: str, weights: Union[str, Path, None] = None, resize: Optional
 
 def load_matcher(conf: Union[str, Mapping[str, Any]], device: Union[str, "torch.device", None] = None) -> BaseMatcher:
     """Build the matcher a conf (or conf name) describes, in eval mode, on ``device`` (default CPU)."""
+    from ..device import resolve_device
+
+    device = resolve_device(device)  # a bad --device is one line before any model is built
     conf = get_conf(conf)
     cls = get_matcher_class(conf["model"]["name"])
     mconf = dict(conf["model"])

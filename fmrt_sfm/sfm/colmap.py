@@ -9,7 +9,6 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 
@@ -19,6 +18,7 @@ import pycolmap
 from .. import logger
 from ..errors import UserError
 
+VERIFY_PAIRS_FILE = ".verify_pairs.txt"
 CAMERA_MODES = {"auto": pycolmap.CameraMode.AUTO, "single": pycolmap.CameraMode.SINGLE,
                 "per_image": pycolmap.CameraMode.PER_IMAGE, "per_folder": pycolmap.CameraMode.PER_FOLDER}
 
@@ -141,9 +141,10 @@ def verify(db_path: Path, pairs: Sequence[Tuple[str, str]], min_num_inliers: int
     opts = pycolmap.TwoViewGeometryOptions()
     opts.min_num_inliers = min_num_inliers
     opts.ransac.max_error = max_error
-    with tempfile.NamedTemporaryFile("w", suffix=".txt", delete=False, dir=db_path.parent) as f:
-        f.write("\n".join(f"{a} {b}" for a, b in pairs) + "\n")
-        pairs_txt = f.name
+    # a fixed name in the stage's folder (listed among its outputs), not a random temporary file
+    # that a killed run would leave behind
+    pairs_txt = db_path.parent / VERIFY_PAIRS_FILE
+    pairs_txt.write_text("\n".join(f"{a} {b}" for a, b in pairs) + "\n")
     try:
         with colmap_log(db_path.parent / "colmap.log"):
             pycolmap.verify_matches(db_path, pairs_txt, options=opts)
@@ -304,15 +305,3 @@ def align_to_reference_centres(rec: pycolmap.Reconstruction, ref_centres: Dict[s
 def _robust_scale(tgt: np.ndarray) -> float:
     d = np.linalg.norm(tgt - tgt.mean(0), axis=1)
     return float(max(np.median(d) * 0.1, 1e-6))
-
-
-def image_names_in(image_dir: Path, exts=(".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".bmp", ".tif", ".tiff")
-                   ) -> List[str]:
-    image_dir = Path(image_dir)
-    if not image_dir.is_dir():
-        raise UserError(f"{image_dir}: image folder not found")
-    names = sorted(p.relative_to(image_dir).as_posix() for p in image_dir.rglob("*")
-                   if p.is_file() and p.suffix.lower() in exts)
-    if not names:
-        raise UserError(f"{image_dir}: no images found (looked for {', '.join(exts)})")
-    return names

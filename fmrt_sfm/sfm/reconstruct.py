@@ -1,7 +1,8 @@
 """``fmrt-sfm reconstruct``: a folder of photos → a COLMAP model built from matcher output.
 
 Stages (each recorded in ``OUT/reconstruct_state.json`` and reused by a re-run with the same
-inputs; ``overwrite=True`` starts over):
+inputs; ``overwrite=True`` starts over, removing only what this pipeline wrote — the output
+folder protocol of fmrt_sfm.io.stage):
 
 1. pairs      exhaustive (small sets), sequential:K, retrieval:K, file:PATH, covisibility:MODEL
 2. matching   fmrt_sfm.match → ``OUT/matches/{features,matches}.h5`` (hloc layout, resumes per pair)
@@ -28,10 +29,15 @@ import pycolmap
 
 from .. import __version__, logger
 from ..errors import UserError
-from ..io.atomic import read_json_or_none, write_json_atomic
+from ..io.atomic import write_json_atomic
 from . import colmap as C
 
 STATE_FILE = "reconstruct_state.json"
+STATE_FORMAT = "fmrt-sfm-reconstruct/1"
+# everything the pipeline writes into OUT (what --overwrite may remove; nothing else is touched)
+OUTPUTS = ("matches", "database.db", "sparse", "model", "plots", "summary.json", "colmap.log", C.VERIFY_PAIRS_FILE,
+           STATE_FILE)
+COLMAP_UNREADABLE = (".webp",)
 
 
 class StageFailed(UserError):
@@ -133,53 +139,54 @@ def _plot_pairs(image_dir: Path, features: Path, matches: Path, db_path: Path, i
     return written
 
 
+def list_reconstruct_images(image_dir: Path) -> List[str]:
+    """The images of ``image_dir`` by the project's one listing rule, refusing formats COLMAP's
+    image reader does not take (it needs each image's size and EXIF)."""
+    from ..pairs import list_images
+
+    names = list_images(image_dir)
+    webp = [n for n in names if n.lower().endswith(COLMAP_UNREADABLE)]
+    if webp:
+        raise UserError(f"{image_dir / webp[0]}: COLMAP cannot read WebP images ({len(webp)} here); convert them to "
+                        f"JPEG or PNG (e.g. `mogrify -format png *.webp`) or match them with `fmrt-sfm match`")
+    return names
+
+
+def _legacy_state(state: Dict[str, Any]) -> Optional[Dict[str, Any]]:
+    """A state written before fmrt_sfm.io.stage ({"options", "stages"}) in the current form."""
+    if "format" in state or not isinstance(state.get("options"), dict):
+        return None
+    from ..io.stage import fingerprint_sha
+
+    return {"format": STATE_FORMAT, "status": "running", "fingerprint": state["options"],
+            "fingerprint_sha256": fingerprint_sha(state["options"]), "stages": state.get("stages", {}),
+            "mapping_attempts": state.get("mapping_attempts", [])}
+
+
 def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[ReconstructOptions] = None,
                 overwrite: bool = False, progress: bool = True) -> Dict[str, Any]:
     """Run the whole pipeline; returns the summary dict (also written to OUT/summary.json).
 
-    Raises :class:`fmrt_sfm.errors.UserError` for bad input and :class:`StageFailed` (naming the
-    stage and the reason) when the scene does not reconstruct.
+    The output folder follows fmrt_sfm.io.stage: one run at a time, a re-run with the same inputs
+    reuses finished stages, other inputs are refused unless ``overwrite`` — which removes only this
+    pipeline's own outputs, never the images or other files. Raises
+    :class:`fmrt_sfm.errors.UserError` for bad input and :class:`StageFailed` (naming the stage and
+    the reason) when the scene does not reconstruct.
     """
+    from ..io.stage import open_stage
     from ..match import run_match_stage
 
     opts = opts or ReconstructOptions()
     image_dir, out = Path(image_dir), Path(out_dir)
-    names = C.image_names_in(image_dir)
+    if not image_dir.is_dir():
+        raise UserError(f"{image_dir}: image folder not found; pass the folder that holds the photos")
+    names = list_reconstruct_images(image_dir)
     if len(names) < 2:
         raise UserError(f"{image_dir}: found {len(names)} image; a reconstruction needs at least 2")
     conf = _matcher_conf(opts)
     options_fp = {k: v for k, v in asdict(opts).items() if k not in ("plots", "verbose", "device")}
-    options_fp.update(images=names, version=__version__, image_dir=str(image_dir.resolve()))
-    state_path = out / STATE_FILE
-    state: Dict[str, Any] = {}
-    if out.exists() and any(out.iterdir()):
-        if overwrite:
-            logger.info("--overwrite: removing previous outputs in %s", out)
-            shutil.rmtree(out)
-        elif state_path.is_file():
-            state = read_json_or_none(state_path)
-            if not isinstance(state, dict):
-                raise UserError(f"{state_path}: unreadable reconstruction state (damaged or not written by "
-                                f"fmrt-sfm); pass --overwrite to start again or use another --out")
-            if state.get("options") != options_fp:
-                raise UserError(f"{out}: holds a reconstruction made with other inputs or options; "
-                                f"use another --out or pass --overwrite")
-        else:
-            raise UserError(f"{out}: folder exists and is not a fmrt-sfm reconstruction; "
-                            f"use another --out or pass --overwrite")
-    out.mkdir(parents=True, exist_ok=True)
-    state["options"] = options_fp
-    state.setdefault("stages", {})
-    times: Dict[str, float] = {}
-
-    def save_state():
-        write_json_atomic(state_path, state, default=str)
-
-    save_state()
-    log_path = out / "colmap.log"
-
-    # 1-2. pairs and matching (the match stage resumes per pair on its own)
-    t = time.time()
+    options_fp.update(images=sorted(names), version=__version__, image_dir=str(image_dir.resolve()))
+    inputs: List[Path] = [image_dir]
     ref = None
     if opts.reference:
         ref_dir = Path(opts.reference)
@@ -194,86 +201,102 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
             raise UserError(f"{ref_dir}: reference images {missing[:3]} are not in {image_dir}; "
                             f"the model's image names must be paths relative to --images")
         names = sorted(im.name for im in ref.images.values())
-    pair_spec, pairs = resolve_pairs(opts.pairs, image_dir, names, opts.auto_exhaustive_max)
-    times["pairs"] = time.time() - t
-    t = time.time()
-    mres = run_match_stage(image_dir, pairs, conf, out / "matches", device=opts.device, progress=progress)
-    times["matching"] = time.time() - t
-    feats, matches = mres.features_path, mres.matches_path
-
-    # 3. database + verification
-    t = time.time()
+        inputs.append(ref_dir)
     intr = C.read_intrinsics_file(Path(opts.intrinsics)) if opts.intrinsics else None
-    db_fp = _sha([options_fp, _file_sig(feats), _file_sig(matches)])
-    db_path = out / "database.db"
-    if state["stages"].get("database", {}).get("fp") == db_fp and db_path.is_file():
-        ids = state["stages"]["database"]["ids"]
-        n_verified = state["stages"]["database"]["verified_pairs"]
-        logger.info("database: reusing %s (%d verified pairs)", db_path, n_verified)
-    else:
-        from ..io import h5 as h5io
+    if opts.intrinsics:
+        inputs.append(Path(opts.intrinsics))
+    times: Dict[str, float] = {}
+    log_path = out / "colmap.log"
 
-        if ref is not None:
-            ids = create_database_from_reference(ref, db_path)
+    with open_stage(out, "reconstruct", STATE_FORMAT, options_fp, outputs=OUTPUTS, inputs=inputs,
+                    overwrite=overwrite, state_file=STATE_FILE, upgrade=_legacy_state) as run:
+        # 1. pairs (a bad spec or pairs file is refused before the state is written)
+        t = time.time()
+        pair_spec, pairs = resolve_pairs(opts.pairs, image_dir, names, opts.auto_exhaustive_max)
+        times["pairs"] = time.time() - t
+        stages: Dict[str, Any] = dict((run.previous or {}).get("stages") or {})
+        run.begin(stages=stages)
+        (out / C.VERIFY_PAIRS_FILE).unlink(missing_ok=True)  # left by a killed run
+
+        # 2. matching (the match stage resumes per pair on its own)
+        t = time.time()
+        mres = run_match_stage(image_dir, pairs, conf, out / "matches", device=opts.device, progress=progress)
+        times["matching"] = time.time() - t
+        feats, matches = mres.features_path, mres.matches_path
+
+        # 3. database + verification
+        t = time.time()
+        db_fp = _sha([options_fp, _file_sig(feats), _file_sig(matches)])
+        db_path = out / "database.db"
+        if stages.get("database", {}).get("fp") == db_fp and db_path.is_file():
+            ids = stages["database"]["ids"]
+            n_verified = stages["database"]["verified_pairs"]
+            logger.info("database: reusing %s (%d verified pairs)", db_path, n_verified)
         else:
-            ids = C.create_database(db_path, image_dir, names, opts.camera_mode, intr, opts.camera_model)
-        C.import_features(db_path, ids, lambda n: h5io.read_keypoints(feats, n))
+            from ..io import h5 as h5io
 
-        C.import_matches(db_path, ids, pairs, lambda a, b: h5io.read_matches(matches, a, b)[0])
-        n_verified = C.verify(db_path, pairs, min_num_inliers=opts.min_num_inliers)
-        state["stages"]["database"] = {"fp": db_fp, "ids": ids, "verified_pairs": n_verified}
-        state["stages"].pop("mapping", None)
-        save_state()
-    times["database+verification"] = time.time() - t
-    if n_verified == 0:
-        raise StageFailed(f"geometric verification: none of the {len(pairs)} pairs has ≥ {opts.min_num_inliers} "
-                          f"verified matches — the images do not overlap, or matching failed "
-                          f"(look at --plots; COLMAP log: {log_path})")
+            if ref is not None:
+                ids = create_database_from_reference(ref, db_path)
+            else:
+                ids = C.create_database(db_path, image_dir, names, opts.camera_mode, intr, opts.camera_model)
+            C.import_features(db_path, ids, lambda n: h5io.read_keypoints(feats, n))
 
-    # 4. mapping / triangulation
-    t = time.time()
-    map_fp = _sha([db_fp, opts.mapper, opts.reference, C.MAPPING_ATTEMPTS])
-    model_dir = out / "model"
-    if state["stages"].get("mapping", {}).get("fp") == map_fp and (model_dir / "images.bin").is_file():
-        rec = pycolmap.Reconstruction(str(model_dir))
-        logger.info("mapping: reusing %s", model_dir)
-    else:
-        sparse = out / "sparse"
-        if sparse.exists():
-            shutil.rmtree(sparse)
-        if ref is not None:
-            rec = C.triangulate(pycolmap.Reconstruction(ref), db_path, image_dir, sparse / "0")
-            models = {0: rec}
+            C.import_matches(db_path, ids, pairs, lambda a, b: h5io.read_matches(matches, a, b)[0])
+            n_verified = C.verify(db_path, pairs, min_num_inliers=opts.min_num_inliers)
+            stages["database"] = {"fp": db_fp, "ids": ids, "verified_pairs": n_verified}
+            stages.pop("mapping", None)
+            run.save(stages=stages)
+        times["database+verification"] = time.time() - t
+        if n_verified == 0:
+            raise StageFailed(f"geometric verification: none of the {len(pairs)} pairs has ≥ {opts.min_num_inliers} "
+                              f"verified matches — the images do not overlap, or matching failed "
+                              f"(look at --plots; COLMAP log: {log_path})")
+
+        # 4. mapping / triangulation
+        t = time.time()
+        map_fp = _sha([db_fp, opts.mapper, opts.reference, C.MAPPING_ATTEMPTS])
+        model_dir = out / "model"
+        if stages.get("mapping", {}).get("fp") == map_fp and (model_dir / "images.bin").is_file():
+            rec = pycolmap.Reconstruction(str(model_dir))
+            logger.info("mapping: reusing %s", model_dir)
         else:
-            attempts: List[Dict[str, Any]] = []
-            models = C.map_scene(db_path, image_dir, sparse, opts.mapper, fixed_cameras=intr is not None,
-                                 attempts_log=attempts)
-            state["mapping_attempts"] = attempts
-        rec = C.largest(models)
-        if rec is None or rec.num_reg_images() < 2:
-            raise StageFailed(f"mapping ({opts.mapper}): COLMAP built no model from {n_verified} verified pairs — "
-                              f"no pair has enough baseline/inliers to initialise (see {log_path})")
-        if model_dir.exists():
-            shutil.rmtree(model_dir)
-        C.write_model(rec, model_dir)
-        state["stages"]["mapping"] = {"fp": map_fp, "num_models": len(models)}
-        save_state()
-    times["mapping"] = time.time() - t
+            sparse = out / "sparse"
+            if sparse.exists():
+                shutil.rmtree(sparse)
+            if ref is not None:
+                rec = C.triangulate(pycolmap.Reconstruction(ref), db_path, image_dir, sparse / "0")
+                models = {0: rec}
+            else:
+                attempts: List[Dict[str, Any]] = []
+                models = C.map_scene(db_path, image_dir, sparse, opts.mapper, fixed_cameras=intr is not None,
+                                     attempts_log=attempts)
+                run.save(mapping_attempts=attempts)
+            rec = C.largest(models)
+            if rec is None or rec.num_reg_images() < 2:
+                raise StageFailed(f"mapping ({opts.mapper}): COLMAP built no model from {n_verified} verified "
+                                  f"pairs — no pair has enough baseline/inliers to initialise (see {log_path})")
+            if model_dir.exists():
+                shutil.rmtree(model_dir)
+            C.write_model(rec, model_dir)
+            stages["mapping"] = {"fp": map_fp, "num_models": len(models)}
+            run.save(stages=stages)
+        times["mapping"] = time.time() - t
 
-    # 5. summary + plots
-    summary = C.summarize(rec, len(names))
-    summary.update({
-        "matcher": opts.matcher, "matcher_conf": conf, "pairs": pair_spec, "num_pairs": len(pairs),
-        "verified_pairs": n_verified, "mapper": "triangulation" if ref is not None else opts.mapper,
-        "mapping_attempts": state.get("mapping_attempts", []),
-        "seconds": {k: round(v, 2) for k, v in times.items()}, "model": str(model_dir),
-        "unregistered": sorted(set(names) - {im.name for im in rec.images.values() if im.has_pose}),
-        "fmrt_sfm": __version__, "pycolmap": pycolmap.__version__,
-    })
-    if opts.plots:
-        summary["plots"] = [str(p) for p in _plot_pairs(image_dir, feats, matches, db_path, ids, pairs, opts.plots,
-                                                         out / "plots")]
-    write_json_atomic(out / "summary.json", summary, indent=2, default=str)
+        # 5. summary + plots
+        summary = C.summarize(rec, len(names))
+        summary.update({
+            "matcher": opts.matcher, "matcher_conf": conf, "pairs": pair_spec, "num_pairs": len(pairs),
+            "verified_pairs": n_verified, "mapper": "triangulation" if ref is not None else opts.mapper,
+            "mapping_attempts": run.state.get("mapping_attempts", []),
+            "seconds": {k: round(v, 2) for k, v in times.items()}, "model": str(model_dir),
+            "unregistered": sorted(set(names) - {im.name for im in rec.images.values() if im.has_pose}),
+            "fmrt_sfm": __version__, "pycolmap": pycolmap.__version__,
+        })
+        if opts.plots:
+            summary["plots"] = [str(p) for p in _plot_pairs(image_dir, feats, matches, db_path, ids, pairs,
+                                                             opts.plots, out / "plots")]
+        write_json_atomic(out / "summary.json", summary, indent=2, default=str)
+        run.finish()
     return summary
 
 

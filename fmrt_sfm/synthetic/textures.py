@@ -21,8 +21,8 @@ import cv2
 import numpy as np
 
 from ..errors import UserError
+from ..image import IMAGE_EXTENSIONS as IMAGE_EXTS, walk_images  # the one listing rule
 
-IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp"}
 MIP_LEVELS = 6
 
 
@@ -81,7 +81,7 @@ def check_photo_root(root: Path) -> Path:
 
 def list_photos(root: Path) -> List[Path]:
     root = check_photo_root(root)
-    paths = sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_EXTS)
+    paths = sorted(root / n for n in walk_images(root)[0])
     if not paths:
         raise UserError(f"{root}: no images ({', '.join(sorted(IMAGE_EXTS))}) found to cut textures from")
     return paths

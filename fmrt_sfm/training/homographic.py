@@ -16,11 +16,11 @@ import cv2
 import numpy as np
 import torch
 
-IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp"}
+from ..image import walk_images  # the one listing rule
 
 
 def list_images(root: Path) -> List[Path]:
-    return sorted(p for p in Path(root).rglob("*") if p.suffix.lower() in IMAGE_EXTS and p.is_file())
+    return sorted(Path(root) / n for n in walk_images(root)[0])
 
 
 def load_pool(paths: Sequence[Path], max_side: int = 800) -> List[np.ndarray]:
