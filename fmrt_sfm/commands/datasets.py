@@ -103,7 +103,44 @@ def _add_generate(dsub) -> None:
     add_generate_parser(dsub)
 
 
-SUBCOMMANDS = {"check": _add_check, "formats": _add_formats, "spec": _add_spec, "generate": _add_generate}
+def _add_label(dsub) -> None:
+    p = dsub.add_parser("label", help="label real multi-view photos with SfM correspondences (for training)",
+                        description="Reconstruct every scene of a multi-view folder (<scene>/images/, "
+                                    "datasets_spec/train_multiview.json) with `reconstruct` and the teacher matcher, "
+                                    "then write OUT/<scene>.h5 (cameras, 3D points, observations, co-visible pairs "
+                                    "with overlap and correspondences) and OUT/index.json (teacher, versions, and "
+                                    "the check against ground-truth cameras where a scene has them). Resumable.")
+    p.add_argument("--root", type=Path, required=True, help="multi-view folder (e.g. ../shared/data/train_multiview)")
+    p.add_argument("--out", type=Path, required=True, help="label set folder")
+    p.add_argument("--work", type=Path, help="teacher matches and models (default OUT/work)")
+    p.add_argument("--matcher", default="disk+lightglue", help="teacher matcher (default disk+lightglue)")
+    p.add_argument("--scenes", help="comma-separated scene names (default: all)")
+    p.add_argument("--overwrite", action="store_true", help="label scenes again that are labelled already")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=_run_label)
+
+
+def _run_label(args) -> int:
+    from ..datasets.sfm_labels import label_scenes
+
+    scenes = [s.strip() for s in args.scenes.split(",") if s.strip()] if args.scenes else None
+    index = label_scenes(args.root, args.out, args.work, args.matcher, scenes, overwrite=args.overwrite,
+                         progress=not args.no_progress)
+    for s, v in sorted(index["scenes"].items()):
+        if "error" in v:
+            print(f"{s:32s} no model: {v['error']}")
+            continue
+        gt = v.get("gt_check", {})
+        vs = (f"  vs GT: centres {gt['centre_err_median_pct']:.2f} % median, rel. pose AUC@5 {gt['rel_pose_auc'][0]:.1f}"
+              if "rel_pose_auc" in gt else "")
+        print(f"{s:32s} {v['images']:3d}/{v['images_given']:<3d} images  {v['points3D']:6d} points  "
+              f"{v['pairs']:4d} pairs{vs}")
+    print(f"labels: {args.out}")
+    return 0
+
+
+SUBCOMMANDS = {"check": _add_check, "formats": _add_formats, "spec": _add_spec, "generate": _add_generate,
+               "label": _add_label}
 
 
 def add_parser(sub) -> None:

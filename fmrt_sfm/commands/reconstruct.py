@@ -22,6 +22,10 @@ def add_parser(sub):
     p.add_argument("--camera-model", help="COLMAP camera model for EXIF-inferred cameras (e.g. SIMPLE_RADIAL, PINHOLE)")
     p.add_argument("--intrinsics", type=Path, help="file with 'name MODEL W H params...' lines (fixed in BA)")
     p.add_argument("--reference", type=Path, help="COLMAP model with known poses: triangulate into them")
+    p.add_argument("--matches", type=Path, metavar="DIR",
+                   help="match-stage folder to reuse or fill (e.g. written by `fmrt-sfm match` with the same "
+                        "--pairs and --matcher); default OUT/matches. Lets mapping options change without "
+                        "matching again")
     p.add_argument("--weights", type=Path, help="FMRT weight file (default: the shipped fmrt_cpu.pt)")
     p.add_argument("--resize", type=int, help="longer side given to the matcher (default: the conf's)")
     p.add_argument("--min-inliers", type=int, default=15, help="verified matches a pair needs (default 15)")
@@ -43,6 +47,7 @@ def run(args) -> int:
                               camera_mode=args.camera_mode, camera_model=args.camera_model,
                               intrinsics=str(args.intrinsics) if args.intrinsics else None,
                               reference=str(args.reference) if args.reference else None,
+                              matches=str(args.matches.resolve()) if args.matches else None,
                               weights=str(args.weights) if args.weights else None, resize=args.resize,
                               min_num_inliers=args.min_inliers, plots=args.plots, device=args.device,
                               verbose=args.verbose)

@@ -33,6 +33,7 @@ _BUILTIN: Dict[str, str] = {
     "fmrt": "fmrt_sfm.matchers.fmrt:FMRTMatcher",
     "sift": "fmrt_sfm.matchers.sift:SIFTMatcher",
     "disk+lightglue": "fmrt_sfm.matchers.disk_lightglue:DiskLightGlueMatcher",
+    "trunk-mnn": "fmrt_sfm.matchers.trunk_mnn:TrunkMNNMatcher",
 }
 _REGISTERED: Dict[str, Type[BaseMatcher]] = {}
 
@@ -53,6 +54,13 @@ _CONFS: Dict[str, Dict[str, Any]] = {
         "output": "matches-fmrt-r640",
         "model": {"name": "fmrt", "weights": None},
         "preprocessing": {"resize_max": 640},
+        "cell_size": DEFAULT_CELL_SIZE,
+        "max_error": DEFAULT_MAX_ERROR,
+    },
+    "trunk-mnn": {  # FMRT's frozen trunk alone (mutual NN at 1/8): what the trained layers add to
+        "output": "matches-trunk-mnn",
+        "model": {"name": "trunk-mnn", "weights": None},
+        "preprocessing": {"resize_max": 840},
         "cell_size": DEFAULT_CELL_SIZE,
         "max_error": DEFAULT_MAX_ERROR,
     },

@@ -55,6 +55,7 @@ class ReconstructOptions:
     camera_model: Optional[str] = None  # COLMAP model for EXIF-inferred cameras (default SIMPLE_RADIAL)
     intrinsics: Optional[str] = None  # file: "name MODEL W H params..." per line
     reference: Optional[str] = None  # COLMAP model with known poses: triangulate instead of mapping
+    matches: Optional[str] = None  # a match-stage folder to reuse (or fill) instead of OUT/matches
     weights: Optional[str] = None  # FMRT weight file (fmrt matcher)
     resize: Optional[int] = None  # longer side at the matcher (None: the conf's)
     min_num_inliers: int = 15
@@ -220,7 +221,8 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
 
         # 2. matching (the match stage resumes per pair on its own)
         t = time.time()
-        mres = run_match_stage(image_dir, pairs, conf, out / "matches", device=opts.device, progress=progress)
+        match_dir = Path(opts.matches) if opts.matches else out / "matches"
+        mres = run_match_stage(image_dir, pairs, conf, match_dir, device=opts.device, progress=progress)
         times["matching"] = time.time() - t
         feats, matches = mres.features_path, mres.matches_path
 

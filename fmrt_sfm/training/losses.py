@@ -21,6 +21,8 @@ def coarse_loss(log_conf: torch.Tensor, spv: Dict[str, torch.Tensor], mask0, mas
     pos[spv["spv_b_ids"], spv["spv_i_ids"], spv["spv_j_ids"]] = True
     valid = mask0.flatten(1)[:, :, None] & mask1.flatten(1)[:, None, :]
     neg = valid & ~pos
+    if "spv_known0" in spv:  # sparse labels: an unlabelled cell is not known to be unmatched
+        neg &= spv["spv_known0"][:, :, None] | spv["spv_known1"][:, None, :]
     if cfg.coarse_loss == "focal":
         a, g = cfg.focal_alpha, cfg.focal_gamma
         lp = -a * (1 - conf[pos]) ** g * log_conf[pos]

@@ -28,7 +28,19 @@ def _homographic(spec: Dict[str, Any], cfg, seed: int):
                             photometric_strength=spec.get("photometric", 1.0))
 
 
-SOURCES: Dict[str, Callable] = {"homographic": _homographic}
+def _sfm_labels(spec: Dict[str, Any], cfg, seed: int):
+    from .real_pairs import SfMLabelPairs
+
+    return SfMLabelPairs(Path(spec["labels"]), Path(spec["images"]), size=tuple(cfg.size),
+                         length=cfg.epoch_steps * cfg.batch_size, seed=seed, split=spec.get("split", "train"),
+                         scenes=spec.get("scenes"), min_overlap=spec.get("min_overlap", 0.1),
+                         max_overlap=spec.get("max_overlap", 1.0), max_angle=spec.get("max_angle", 30.0),
+                         scale_range=tuple(spec.get("scale_range", (0.7, 1.4))),
+                         zoom_range=tuple(spec.get("zoom_range", (1.0, 1.6))),
+                         photometric_strength=spec.get("photometric", 1.0))
+
+
+SOURCES: Dict[str, Callable] = {"homographic": _homographic, "sfm_labels": _sfm_labels}
 
 
 def register_source(name: str, factory: Callable) -> None:

@@ -75,8 +75,10 @@ def _nearest_cell(p: torch.Tensor, h: int, w: int):
 def coarse_supervision(data: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
     """Mutual-nearest GT coarse matches.
 
-    Needs ``image0``/``image1`` (for sizes) and either ``H_0to1`` or depth0/1, K0/1, T_0to1 (all at
-    network resolution). Optional ``valid0``/``valid1`` (B×H×W) mark real image content (e.g. the
+    Needs ``image0``/``image1`` (for sizes) and either ``H_0to1``, or depth0/1, K0/1, T_0to1 (all at
+    network resolution), or sparse labels ``w_pt0``/``w_pt1`` (B×N×2 warped cell centres, NaN where
+    a cell has no label; fmrt_sfm.training.real_pairs) — then ``spv_known0``/``spv_known1`` (B×N)
+    mark the rows and columns whose negatives are known. Optional ``valid0``/``valid1`` (B×H×W) mark real image content (e.g. the
     black borders of a warped photo are invalid) and ``mask0``/``mask1`` the padding cells.
     Returns ``spv_b_ids``, ``spv_i_ids``, ``spv_j_ids`` and ``spv_w_pt0`` (B×N0×2 warped cell
     centres, NaN where invalid), ``spv_num_gt`` (B).
@@ -97,8 +99,14 @@ def coarse_supervision(data: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]
         return v
 
     v0, v1 = cell_valid(0, g0), cell_valid(1, g1)
-    w_pt0, ok0 = _warp(data, g0, 0)
-    w_pt1, ok1 = _warp(data, g1, 1)
+    labelled = "w_pt0" in data
+    if labelled:  # sparse labels (SfM): warped centres of the labelled cells, NaN elsewhere
+        w_pt0, w_pt1 = data["w_pt0"].float(), data["w_pt1"].float()
+        ok0, ok1 = torch.isfinite(w_pt0).all(-1), torch.isfinite(w_pt1).all(-1)
+        w_pt0, w_pt1 = torch.nan_to_num(w_pt0, nan=-1e4), torch.nan_to_num(w_pt1, nan=-1e4)
+    else:
+        w_pt0, ok0 = _warp(data, g0, 0)
+        w_pt1, ok1 = _warp(data, g1, 1)
     j_of_i, in1 = _nearest_cell(w_pt0, h1, w1)
     i_of_j, in0 = _nearest_cell(w_pt1, h0, w0)
     # the target pixel must itself be real content of the other image
@@ -114,8 +122,15 @@ def coarse_supervision(data: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]
     b_ids, i_ids = mutual.nonzero(as_tuple=True)
     j_ids = j_of_i[b_ids, i_ids]
     w_pt0 = torch.where(ok0[..., None], w_pt0, torch.full_like(w_pt0, float("nan")))
-    return {"spv_b_ids": b_ids, "spv_i_ids": i_ids, "spv_j_ids": j_ids, "spv_w_pt0": w_pt0,
-            "spv_num_gt": mutual.sum(1)}
+    out = {"spv_b_ids": b_ids, "spv_i_ids": i_ids, "spv_j_ids": j_ids, "spv_w_pt0": w_pt0,
+           "spv_num_gt": mutual.sum(1)}
+    if labelled:  # only the rows and columns of labelled matches have known negatives
+        known0 = torch.zeros(b, n0, dtype=torch.bool, device=dev)
+        known1 = torch.zeros(b, g1.shape[1], dtype=torch.bool, device=dev)
+        known0[b_ids, i_ids] = True
+        known1[b_ids, j_ids] = True
+        out.update(spv_known0=known0, spv_known1=known1)
+    return out
 
 
 def fine_targets(spv_w_pt0: torch.Tensor, b_ids, i_ids, j_ids, w1: int, radius_px: float):

@@ -1,0 +1,452 @@
+"""Correspondence labels for real photos, made by SfM (no ground truth needed).
+
+``fmrt-sfm datasets label`` reconstructs every scene of a multi-view folder (the layout of
+``train_multiview``: ``<scene>/images/`` plus optional ``SOURCE.txt``, ``filelist.txt`` and ``gt/``;
+datasets_spec/train_multiview.json) with the project's own :func:`~fmrt_sfm.sfm.reconstruct.reconstruct`
+and the strongest offline matcher (``disk+lightglue`` by default), then writes one HDF5 label file
+per scene (datasets_spec/sfm_labels.json)::
+
+    LABELS/index.json            format, teacher, versions, per-scene summary and GT check
+    LABELS/<scene>.h5
+        attrs      format, scene, teacher (JSON), pycolmap, fmrt_sfm, images_root
+        images/<k> attrs name, camera_model, width, height, params (COLMAP camera), cam_from_world (3×4)
+                   xy (N×2 float64, observed keypoints, pixel-centre convention: top-left pixel
+                   centre (0, 0)), point3D (N int64), reprojection (N×2, the 3D point projected)
+        points3D   ids (P int64), xyz (P×3), error (P, px), track_length (P)
+        pairs      image0, image1 (M int32: indices k of images/<k>), shared (M), overlap (M),
+                   gt_rel_err (M, deg: SfM vs ground-truth relative pose; NaN without GT)
+        matches/<m> idx0, idx1 (int32 into the two images' observations: the same 3D point)
+
+A pair's overlap is ``shared 3D points / min(points seen in either image)``. Labels are only as
+good as the teacher's model: scenes with ground-truth cameras (Strecha ``.camera`` files,
+Middlebury ``*_par.txt``, AliceVision ``*_P.txt``) are compared with it after a similarity
+alignment (camera centres in % of their spread, and the pairwise relative-pose AUC), and the
+figures go into ``index.json``. Training reads the label files; it never runs the teacher.
+"""
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import h5py
+import numpy as np
+
+from .. import __version__, logger
+from ..errors import UserError
+from ..io.atomic import atomic_path, write_json_atomic
+
+LABEL_FORMAT = "fmrt-sfm-sfm-labels/1"
+INDEX_FILE = "index.json"
+DEFAULT_TEACHER = "disk+lightglue"
+MIN_SHARED = 16  # a pair needs this many shared 3D points to be labelled
+MAX_EXHAUSTIVE = 30  # larger scenes pair each image with its WINDOW successors in name order
+WINDOW = 10
+GT_AGREEMENT_DEG = 5.0  # a pair whose SfM relative pose is farther than this from GT is not trained on
+
+
+# -- the multi-view folder layout ---------------------------------------------------------------
+def list_scenes(root: Path) -> List[str]:
+    """Scene folders of a multi-view root: every sub-folder holding ``images/``."""
+    root = Path(root)
+    if not root.is_dir():
+        raise UserError(f"{root}: multi-view folder not found (expected <scene>/images/ folders)")
+    scenes = sorted(p.name for p in root.iterdir() if (p / "images").is_dir() and not p.name.startswith("."))
+    if not scenes:
+        raise UserError(f"{root}: no scenes (sub-folders with an images/ folder) found")
+    return scenes
+
+
+def read_scales(scene: Path) -> Dict[str, float]:
+    """{stored name: scale from the original} from ``filelist.txt`` (``name<TAB>source<TAB>scale=s``)."""
+    p = scene / "filelist.txt"
+    out: Dict[str, float] = {}
+    if not p.is_file():
+        return out
+    for line in p.read_text().splitlines():
+        tok = line.split("\t")
+        m = re.search(r"scale=([0-9.eE+-]+)", line)
+        if tok and m:
+            out[tok[0]] = float(m.group(1))
+    return out
+
+
+def _pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+def gt_cameras(scene: Path) -> Tuple[Optional[Dict[str, np.ndarray]], str]:
+    """({stored image name: 4×4 cam_from_world}, kind) from a scene's ``gt/`` folder, or (None, why).
+
+    Readable kinds: Strecha (``gt_dense_cameras/<name>.camera``: K, distortion, R, C, size with
+    P = K[Rᵀ | −RᵀC]), Middlebury (``*_par.txt``: name K(9) R(9) t(3), P = K[R | t]) and
+    AliceVision (``<id>_P.txt``: a 3×4 projection matrix). CO3D's NDC cameras and Bundler's own
+    estimates are not ground truth to check against and are skipped."""
+    gt = scene / "gt"
+    images = {p.name for p in (scene / "images").iterdir() if p.is_file()}
+    by_stem = {Path(n).stem: n for n in images}
+    if not gt.is_dir():
+        return None, "no gt/ folder"
+    out: Dict[str, np.ndarray] = {}
+    if (gt / "gt_dense_cameras").is_dir():
+        for f in sorted((gt / "gt_dense_cameras").glob("*.camera")):
+            v = np.array([float(x) for x in f.read_text().split()])
+            R, C = v[12:21].reshape(3, 3), v[21:24]
+            name = f.name[: -len(".camera")]
+            if name in images:
+                out[name] = _pose(R.T, -R.T @ C)
+        return (out or None), "strecha"
+    par = sorted(gt.glob("*_par.txt"))
+    if par:
+        for line in par[0].read_text().splitlines()[1:]:
+            tok = line.split()
+            if len(tok) != 22:
+                continue
+            v = np.array([float(x) for x in tok[1:]])
+            name = by_stem.get(Path(tok[0]).stem)
+            if name:
+                out[name] = _pose(v[9:18].reshape(3, 3), v[18:21])
+        return (out or None), "middlebury"
+    Ps = sorted(gt.glob("*_P.txt"))
+    if Ps:
+        import cv2
+
+        for f in Ps:
+            P = np.array([float(x) for x in f.read_text().split()]).reshape(3, 4)
+            K, R, c, *_ = cv2.decomposeProjectionMatrix(P)
+            D = np.diag(np.sign(np.diag(K)))  # K with a positive diagonal (P is known up to any scale)
+            R = D @ R
+            if np.linalg.det(R) < 0:
+                R = -R
+            C = (c[:3] / c[3]).ravel()
+            stem = f.name[: -len("_P.txt")]
+            name = next((n for s, n in by_stem.items() if s.split(".")[0] == stem), None)
+            if name:
+                out[name] = _pose(R, -R @ C)
+        return (out or None), "alicevision"
+    return None, "gt format not read (not ground truth, or unverified: CO3D NDC, Bundler estimates)"
+
+
+def _rot_err(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+def relative_pose_errors(poses: Dict[str, np.ndarray], gt: Dict[str, np.ndarray]) -> Dict[Tuple[str, str], float]:
+    """{(a, b): max(rotation, translation-direction) error (deg) of the SfM relative pose against GT}."""
+    names = sorted(set(poses) & set(gt))
+    out = {}
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            Ts = poses[b] @ np.linalg.inv(poses[a])
+            Tg = gt[b] @ np.linalg.inv(gt[a])
+            er = _rot_err(Ts[:3, :3].T @ Tg[:3, :3])
+            ts, tg = Ts[:3, 3], Tg[:3, 3]
+            cos = float(np.dot(ts, tg) / max(np.linalg.norm(ts) * np.linalg.norm(tg), 1e-12))
+            et = float(np.degrees(np.arccos(np.clip(abs(cos), -1, 1))))  # sign-free, as LoFTR's metric
+            out[(a, b)] = out[(b, a)] = max(er, et)
+    return out
+
+
+def compare_with_gt(poses: Dict[str, np.ndarray], gt: Dict[str, np.ndarray]) -> Dict[str, Any]:
+    """How close SfM cameras are to ground truth: camera-centre error after a similarity
+    alignment (% of the GT centres' spread) and the pairwise relative-pose error (max of rotation
+    and translation-direction angles, deg) with its AUC@5/10/20 (%)."""
+    import pycolmap
+
+    from ..eval.metrics import pose_auc
+
+    names = sorted(set(poses) & set(gt))
+    res: Dict[str, Any] = {"images_compared": len(names)}
+    if len(names) < 3:
+        return res
+
+    def centre(T):
+        return -T[:3, :3].T @ T[:3, 3]
+
+    src = np.stack([centre(poses[n]) for n in names])
+    tgt = np.stack([centre(gt[n]) for n in names])
+    sim = pycolmap.estimate_sim3d(src, tgt)
+    if sim is not None:
+        M = np.asarray(sim.matrix())
+        err = np.linalg.norm(src @ M[:, :3].T + M[:, 3] - tgt, axis=1)
+        spread = float(np.linalg.norm(tgt - tgt.mean(0), axis=1).max())
+        res.update(centre_err_median_pct=round(100 * float(np.median(err)) / spread, 3),
+                   centre_err_max_pct=round(100 * float(err.max()) / spread, 3))
+    pair_err = relative_pose_errors(poses, gt)
+    errs = [pair_err[(a, b)] for i, a in enumerate(names) for b in names[i + 1:]]
+    auc = pose_auc(errs, (5, 10, 20))
+    res.update(pairs_compared=len(errs), rel_pose_err_median_deg=round(float(np.median(errs)), 3),
+               rel_pose_auc=[round(100 * auc[f"auc@{t}"], 2) for t in (5, 10, 20)])
+    return res
+
+
+# -- writing the labels ---------------------------------------------------------------------------
+def write_scene_labels(rec, path: Path, scene: str, teacher: Dict[str, Any], images_root: str,
+                       min_shared: int = MIN_SHARED, gt: Optional[Dict[str, np.ndarray]] = None) -> Dict[str, Any]:
+    """Write the label file of one reconstructed scene (pycolmap.Reconstruction); returns its summary.
+    With ground-truth cameras ``gt``, each pair records how far its SfM relative pose is from GT
+    (``pairs/gt_rel_err``, deg; NaN without GT), so that training can skip pairs the teacher got wrong."""
+    import pycolmap
+
+    ims = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    pid_list = sorted(rec.points3D)
+    pos = {p: i for i, p in enumerate(pid_list)}
+    obs: List[Dict[int, int]] = []  # per image: point3D id → observation index
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        f.attrs.update(format=LABEL_FORMAT, scene=scene, teacher=json.dumps(teacher, sort_keys=True),
+                       pycolmap=pycolmap.__version__, fmrt_sfm=__version__, images_root=images_root,
+                       keypoint_convention="pixel-centre: the centre of the top-left pixel is (0, 0)")
+        g_im = f.create_group("images")
+        for k, im in enumerate(ims):
+            cam = rec.cameras[im.camera_id]
+            sel = [(p.xy, p.point3D_id) for p in im.points2D if p.has_point3D()]
+            xy = np.array([s[0] for s in sel], np.float64).reshape(-1, 2) - 0.5  # COLMAP → pixel centre
+            pids = np.array([s[1] for s in sel], np.int64)
+            T = np.asarray(im.cam_from_world().matrix())
+            X = np.stack([rec.points3D[p].xyz for p in pids]) if len(pids) else np.zeros((0, 3))
+            proj = cam.img_from_cam(X @ T[:, :3].T + T[:, 3]) - 0.5 if len(pids) else np.zeros((0, 2))
+            g = g_im.create_group(str(k))
+            g.attrs.update(name=im.name, camera_model=cam.model.name, width=int(cam.width), height=int(cam.height),
+                           params=np.asarray(cam.params, np.float64), cam_from_world=T)
+            g.create_dataset("xy", data=xy.astype(np.float32), compression="gzip")
+            g.create_dataset("point3D", data=pids, compression="gzip")
+            g.create_dataset("reprojection", data=np.asarray(proj, np.float32), compression="gzip")
+            obs.append({int(p): i for i, p in enumerate(pids)})
+        g_p = f.create_group("points3D")
+        g_p.create_dataset("ids", data=np.array(pid_list, np.int64), compression="gzip")
+        g_p.create_dataset("xyz", data=np.stack([rec.points3D[p].xyz for p in pid_list]) if pid_list
+                           else np.zeros((0, 3)), compression="gzip")
+        g_p.create_dataset("error", data=np.array([rec.points3D[p].error for p in pid_list], np.float32),
+                           compression="gzip")
+        g_p.create_dataset("track_length", data=np.array([rec.points3D[p].track.length() for p in pid_list],
+                                                         np.int32), compression="gzip")
+        rows, g_m = [], f.create_group("matches")
+        for a in range(len(ims)):
+            for b in range(a + 1, len(ims)):
+                common = sorted(set(obs[a]) & set(obs[b]))
+                if len(common) < min_shared:
+                    continue
+                m = len(rows)
+                g = g_m.create_group(str(m))
+                g.create_dataset("idx0", data=np.array([obs[a][p] for p in common], np.int32), compression="gzip")
+                g.create_dataset("idx1", data=np.array([obs[b][p] for p in common], np.int32), compression="gzip")
+                rows.append((a, b, len(common), len(common) / max(1, min(len(obs[a]), len(obs[b])))))
+        g_pairs = f.create_group("pairs")
+        arr = np.array(rows, np.float64).reshape(-1, 4)
+        gt_err = np.full(len(arr), np.nan, np.float32)
+        if gt:
+            poses = {im.name: np.vstack([np.asarray(im.cam_from_world().matrix()), [0, 0, 0, 1]]) for im in ims}
+            pe = relative_pose_errors(poses, gt)
+            for r, (a, b) in enumerate(arr[:, :2].astype(int)):
+                gt_err[r] = pe.get((ims[a].name, ims[b].name), np.nan)
+        g_pairs.create_dataset("gt_rel_err", data=gt_err)
+        g_pairs.create_dataset("image0", data=arr[:, 0].astype(np.int32))
+        g_pairs.create_dataset("image1", data=arr[:, 1].astype(np.int32))
+        g_pairs.create_dataset("shared", data=arr[:, 2].astype(np.int32))
+        g_pairs.create_dataset("overlap", data=arr[:, 3].astype(np.float32))
+    ov = arr[:, 3] if len(arr) else np.zeros(0)
+    bad = int((gt_err > GT_AGREEMENT_DEG).sum())
+    return {"images": len(ims), "pairs_off_gt": bad, "points3D": len(pid_list), "observations": int(sum(len(o) for o in obs)),
+            "pairs": len(rows), "pairs_overlap_0.1_0.7": int(((ov >= 0.1) & (ov <= 0.7)).sum()),
+            "mean_reprojection_error": round(float(rec.compute_mean_reprojection_error()), 3)}
+
+
+def choose_camera_mode(scene: Path) -> str:
+    """``single`` when every image has the same size and none carries EXIF (one camera moved
+    around: turntables, video, the Strecha and Middlebury sets), else COLMAP's ``auto``."""
+    import cv2
+
+    from ..image import walk_images
+
+    sizes, exif = set(), False
+    for n in walk_images(scene / "images")[0]:
+        data = (scene / "images" / n).read_bytes()
+        exif |= b"Exif\x00\x00" in data[:65536]
+        im = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8)
+        sizes.add(None if im is None else im.shape)
+    return "single" if len(sizes) == 1 and not exif else "auto"
+
+
+def label_scenes(root: Path, out: Path, work: Optional[Path] = None, matcher: str = DEFAULT_TEACHER,
+                 scenes: Optional[Sequence[str]] = None, overwrite: bool = False, progress: bool = True,
+                 min_shared: int = MIN_SHARED) -> Dict[str, Any]:
+    """Label every scene of ``root`` into ``out`` (see the module doc); the teacher's matches and
+    models stay in ``work`` (default ``out/work``), so a re-run resumes and an interrupted run loses
+    at most the scene in progress. Returns the index written to ``out/index.json``."""
+    import pycolmap
+
+    from ..sfm.reconstruct import ReconstructOptions, StageFailed, reconstruct
+
+    root, out = Path(root), Path(out)
+    work = Path(work) if work else out / "work"
+    names = list(scenes) if scenes else list_scenes(root)
+    unknown = [s for s in names if not (root / s / "images").is_dir()]
+    if unknown:
+        raise UserError(f"{root}: no scene {unknown[0]!r} (a folder with images/)")
+    out.mkdir(parents=True, exist_ok=True)
+    index_path = out / INDEX_FILE
+    index: Dict[str, Any] = {}
+    if index_path.is_file():
+        try:
+            index = json.loads(index_path.read_text())
+        except json.JSONDecodeError:
+            index = {}
+    if index.get("format") not in (None, LABEL_FORMAT):
+        raise UserError(f"{index_path}: a label set of another format ({index.get('format')}); use another --out")
+    index.update(format=LABEL_FORMAT, teacher=matcher, fmrt_sfm=__version__, pycolmap=pycolmap.__version__,
+                 min_shared=min_shared, root=str(root.resolve()))
+    index.setdefault("scenes", {})
+    for s in names:
+        label_path = out / f"{s}.h5"
+        if label_path.is_file() and not overwrite and s in index["scenes"]:
+            logger.info("%s: labelled already (%s)", s, label_path)
+            continue
+        mode = choose_camera_mode(root / s)
+        # every pair of images, in sorted-name order (a pairs file, so that the teacher's matches
+        # do not depend on how a later version orders folder listings)
+        from ..pairs import list_images, pairs_exhaustive, write_pairs_file
+
+        names_s = sorted(list_images(root / s / "images"))
+        pairs_file = work / s / "pairs-teacher.txt"
+        if len(names_s) <= MAX_EXHAUSTIVE:
+            write_pairs_file(pairs_file, pairs_exhaustive(names_s))
+        else:  # rings and sequences: neighbours in name order, the ring closed
+            n = len(names_s)
+            write_pairs_file(pairs_file, [(names_s[i], names_s[(i + d) % n]) for i in range(n)
+                                          for d in range(1, WINDOW + 1) if i < (i + d) % n or i + d >= n])
+        gt, kind = gt_cameras(root / s)
+        # with ground truth, both camera modes are tried and the one that agrees better is kept
+        modes = [mode] + ([m for m in ("single", "auto") if m != mode] if gt is not None else [])
+        tried: Dict[str, Any] = {}
+        best = None
+        for md in modes:
+            opts = ReconstructOptions(matcher=matcher, pairs=f"file:{Path(pairs_file).resolve()}", camera_mode=md,
+                                      matches=str((work / s / "matches").resolve()))
+            logger.info("%s: reconstructing with %s (camera mode %s)", s, matcher, md)
+            try:
+                summ = reconstruct(root / s / "images", work / s / f"sfm-{md}", opts, overwrite=overwrite,
+                                   progress=progress)
+            except StageFailed as e:
+                tried[md] = {"error": str(e)}
+                continue
+            err = 0.0
+            if gt is not None:
+                r = pycolmap.Reconstruction(summ["model"])
+                ps = {im.name: np.vstack([np.asarray(im.cam_from_world().matrix()), [0, 0, 0, 1]])
+                      for im in r.images.values() if im.has_pose}
+                chk = compare_with_gt(ps, gt)
+                err = chk.get("rel_pose_err_median_deg", float("inf"))
+                tried[md] = {"registered": summ["images_registered"], "rel_pose_err_median_deg": err}
+            if best is None or err < best[0]:
+                best = (err, md, summ)
+        if best is None:
+            logger.warning("%s: no model (%s); no labels", s, tried)
+            index["scenes"][s] = {"error": "; ".join(f"{k}: {v['error']}" for k, v in tried.items())}
+            write_json_atomic(index_path, index, indent=1, sort_keys=True)
+            continue
+        _, mode, summ = best
+        rec = pycolmap.Reconstruction(summ["model"])
+        teacher = {"matcher": matcher, "matcher_conf": summ["matcher_conf"],
+                   "pairs": "exhaustive" if len(names_s) <= MAX_EXHAUSTIVE else f"name-order window {WINDOW}, ring",
+                   "camera_mode": mode, "camera_modes_tried": tried or None,
+                   "mapping_attempts": summ.get("mapping_attempts")}
+        info = write_scene_labels(rec, label_path, s, teacher, images_root=f"{s}/images", min_shared=min_shared,
+                                  gt=gt)
+        info.update(images_given=summ["images_given"], camera_mode=mode, unregistered=summ.get("unregistered", []))
+        if gt is not None:
+            poses = {im.name: np.asarray(im.cam_from_world().matrix()) for im in rec.images.values() if im.has_pose}
+            poses = {n: np.vstack([T, [0, 0, 0, 1]]) for n, T in poses.items()}
+            info["gt_check"] = {"kind": kind, **compare_with_gt(poses, gt)}
+        else:
+            info["gt_check"] = {"kind": kind}
+        from ..matchers.base import file_sha256
+
+        info["sha256"] = file_sha256(label_path)
+        index["scenes"][s] = info
+        write_json_atomic(index_path, index, indent=1, sort_keys=True)
+        logger.info("%s: %d/%d images, %d points, %d pairs%s", s, info["images"], info["images_given"],
+                    info["points3D"], info["pairs"],
+                    f"; vs GT: {info['gt_check']}" if "rel_pose_auc" in info["gt_check"] else "")
+    return index
+
+
+# -- reading --------------------------------------------------------------------------------------
+def unproject(camera, pts: np.ndarray) -> np.ndarray:
+    """Pixel-centre-convention pixels → normalised camera coordinates (distortion removed);
+    pycolmap cameras put the top-left pixel centre at (0.5, 0.5)."""
+    return np.asarray(camera.cam_from_img(np.asarray(pts, np.float64).reshape(-1, 2) + 0.5), np.float64).reshape(-1, 2)
+
+
+def project(camera, X: np.ndarray) -> np.ndarray:
+    """Camera-frame points → pixel-centre-convention pixels (distortion applied)."""
+    return np.asarray(camera.img_from_cam(np.asarray(X, np.float64).reshape(-1, 3)), np.float64).reshape(-1, 2) - 0.5
+
+
+@dataclass
+class LabelImage:
+    name: str
+    camera: Any  # pycolmap.Camera (with distortion)
+    cam_from_world: np.ndarray  # 4×4
+    xy: np.ndarray  # N×2 observed keypoints, pixel-centre convention, stored image pixels
+    point3D: np.ndarray  # N
+    reprojection: np.ndarray  # N×2
+
+
+class SceneLabels:
+    """One scene's label file, loaded: images, 3D points and labelled pairs."""
+
+    def __init__(self, path: Path):
+        import pycolmap
+
+        self.path = Path(path)
+        try:
+            f = h5py.File(self.path, "r")
+        except OSError as e:
+            raise UserError(f"{self.path}: not a readable label file ({e}); run `fmrt-sfm datasets label` again") from e
+        with f:
+            if f.attrs.get("format") != LABEL_FORMAT:
+                raise UserError(f"{self.path}: not a {LABEL_FORMAT} label file")
+            self.scene = str(f.attrs["scene"])
+            self.images_root = str(f.attrs["images_root"])
+            self.images: List[LabelImage] = []
+            for k in range(len(f["images"])):
+                g = f["images"][str(k)]
+                a = g.attrs
+                cam = pycolmap.Camera(model=str(a["camera_model"]), width=int(a["width"]), height=int(a["height"]),
+                                      params=[float(x) for x in a["params"]])
+                self.images.append(LabelImage(str(a["name"]), cam, np.vstack([a["cam_from_world"], [0, 0, 0, 1]]),
+                                              g["xy"][()], g["point3D"][()], g["reprojection"][()]))
+            self.point_ids = f["points3D"]["ids"][()]
+            self.xyz = f["points3D"]["xyz"][()]
+            p = f["pairs"]
+            self.pairs = np.stack([p["image0"][()], p["image1"][()]], 1) if len(p["image0"]) else np.zeros((0, 2), int)
+            self.shared = p["shared"][()]
+            self.overlap = p["overlap"][()]
+            self.gt_rel_err = p["gt_rel_err"][()] if "gt_rel_err" in p else np.full(len(self.overlap), np.nan)
+            self._matches = [(f["matches"][str(m)]["idx0"][()], f["matches"][str(m)]["idx1"][()])
+                             for m in range(len(self.pairs))]
+        self._pid_pos = {int(p): i for i, p in enumerate(self.point_ids)}
+
+    def correspondences(self, m: int) -> Tuple[np.ndarray, np.ndarray]:
+        """Observation indices (idx0, idx1) of pair ``m`` into its two images."""
+        return self._matches[m]
+
+    def points(self, image: int, idx: np.ndarray) -> np.ndarray:
+        """3D points (world) of observations ``idx`` of image ``image``."""
+        pids = self.images[image].point3D[idx]
+        return self.xyz[[self._pid_pos[int(p)] for p in pids]].reshape(-1, 3)
+
+    def relative_pose(self, m: int) -> np.ndarray:
+        a, b = self.pairs[m]
+        return self.images[b].cam_from_world @ np.linalg.inv(self.images[a].cam_from_world)
+
+
+def read_index(labels: Path) -> Dict[str, Any]:
+    p = Path(labels) / INDEX_FILE
+    if not p.is_file():
+        raise UserError(f"{labels}: no {INDEX_FILE}; write the label set with `fmrt-sfm datasets label`")
+    return json.loads(p.read_text())

@@ -1,0 +1,152 @@
+"""Validation on real photos: relative pose of held-out scenes of an SfM label set.
+
+Checkpoints, schedules and designs are chosen on this, never on ../shared/data/eval (the test
+sets). For each validation pair (a fixed, seeded choice among the pairs of the ``val`` scenes of
+docs/training.md with overlap in [0.1, 0.7], ≥ 50 shared points and — where the scene has
+ground-truth cameras — an SfM pose within 5° of it, balanced across scenes) a matcher returns keypoints
+in stored-image pixels; they are normalised with the labelled cameras (distortion included,
+pycolmap), the essential matrix is estimated as in LoFTR's protocol (RANSAC, 0.5 px over the mean
+focal length) and compared with the SfM relative pose. Reported: pose AUC@5/10/20 (%), the share
+of matches within 1 and 3 px of their true epipolar lines (``epi@1px``, ``epi@3px``), matches
+per pair, and seconds per pair.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+
+import cv2
+import numpy as np
+
+from ..datasets.sfm_labels import GT_AGREEMENT_DEG, SceneLabels, read_index, unproject
+from ..eval.metrics import pose_auc, relative_pose_error
+from .real_pairs import split_scenes
+
+MatchFn = Callable[[np.ndarray, np.ndarray], Tuple[np.ndarray, np.ndarray]]
+
+
+class RealPair:
+    def __init__(self, labels: SceneLabels, m: int, images_root: Path):
+        self.labels, self.m = labels, m
+        a, b = (int(x) for x in labels.pairs[m])
+        self.a, self.b = a, b
+        root = Path(images_root) / labels.images_root
+        self.paths = (root / labels.images[a].name, root / labels.images[b].name)
+        self.cams = (labels.images[a].camera, labels.images[b].camera)
+        self.T_0to1 = labels.relative_pose(m)
+        self.name = f"{labels.scene}:{labels.images[a].name}-{labels.images[b].name}"
+
+    def images(self, grayscale: bool = False) -> Tuple[np.ndarray, np.ndarray]:
+        flag = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR
+        out = []
+        for p in self.paths:
+            im = cv2.imread(str(p), flag)
+            if im is None:
+                raise FileNotFoundError(f"{p}: validation photo not found")
+            out.append(im if grayscale else im[:, :, ::-1].copy())
+        return out[0], out[1]
+
+
+def validation_pairs(labels: Path, images: Path, num_pairs: int = 48, seed: int = 0, split: str = "val",
+                     min_overlap: float = 0.1, max_overlap: float = 0.7, min_shared: int = 50,
+                     scenes: Optional[Sequence[str]] = None) -> List[RealPair]:
+    """A fixed choice of pairs of the ``split`` scenes, as balanced across scenes as they allow."""
+    index = read_index(labels)
+    names = split_scenes(index, split, scenes)
+    per_scene = []
+    for s in names:
+        lab = SceneLabels(Path(labels) / f"{s}.h5")
+        ok = np.nonzero((lab.overlap >= min_overlap) & (lab.overlap <= max_overlap) & (lab.shared >= min_shared)
+                        & ~(lab.gt_rel_err > GT_AGREEMENT_DEG))[0]
+        rng = np.random.default_rng([seed, len(per_scene)])
+        per_scene.append([RealPair(lab, int(m), images) for m in rng.permutation(ok)])
+    out: List[RealPair] = []
+    while len(out) < num_pairs and any(per_scene):
+        for lst in per_scene:
+            if lst and len(out) < num_pairs:
+                out.append(lst.pop(0))
+    return out
+
+
+def _epipolar_px(n0: np.ndarray, n1: np.ndarray, T: np.ndarray, f0: float, f1: float) -> np.ndarray:
+    """Mean of the two point-to-epipolar-line distances, in pixels (normalised coords × focal)."""
+    t, R = T[:3, 3], T[:3, :3]
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    E = tx @ R
+    x0 = np.concatenate([n0, np.ones((len(n0), 1))], 1)
+    x1 = np.concatenate([n1, np.ones((len(n1), 1))], 1)
+    l1 = x0 @ E.T  # lines in image 1
+    l0 = x1 @ E  # lines in image 0
+    d1 = np.abs((x1 * l1).sum(1)) / np.maximum(np.linalg.norm(l1[:, :2], axis=1), 1e-12)
+    d0 = np.abs((x0 * l0).sum(1)) / np.maximum(np.linalg.norm(l0[:, :2], axis=1), 1e-12)
+    return 0.5 * (d0 * f0 + d1 * f1)
+
+
+def _focal(cam) -> float:
+    return float(np.mean(cam.focal_length_x if hasattr(cam, "focal_length_x") else cam.params[0]))
+
+
+def evaluate_pair(k0: np.ndarray, k1: np.ndarray, pair: RealPair, thresh_px: float = 0.5) -> Dict[str, Any]:
+    """Pose error (deg, ∞ on failure) and epipolar distances (px) of one pair's matches."""
+    k0, k1 = np.asarray(k0, np.float64).reshape(-1, 2), np.asarray(k1, np.float64).reshape(-1, 2)
+    rec: Dict[str, Any] = {"pair": pair.name, "matches": len(k0), "err": float("inf"), "epi": np.zeros(0)}
+    if len(k0) == 0:
+        return rec
+    n0, n1 = unproject(pair.cams[0], k0), unproject(pair.cams[1], k1)
+    f0, f1 = _focal(pair.cams[0]), _focal(pair.cams[1])
+    rec["epi"] = _epipolar_px(n0, n1, pair.T_0to1, f0, f1)
+    if len(k0) < 5:
+        return rec
+    try:
+        E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), threshold=thresh_px / np.mean([f0, f1]), prob=0.99999,
+                                       method=cv2.RANSAC)
+        if E is None or E.size == 0:
+            return rec
+        best = 0
+        for _E in np.split(E, len(E) // 3):
+            n, R, t, _ = cv2.recoverPose(_E, n0, n1, np.eye(3), 1e9, mask=mask)
+            if n > best:
+                best = n
+                t_err, R_err = relative_pose_error(pair.T_0to1, R, t[:, 0])
+                rec["err"] = max(t_err, R_err)
+    except cv2.error:
+        pass
+    return rec
+
+
+def summarize(records: List[Dict[str, Any]], seconds: float) -> Dict[str, float]:
+    auc = pose_auc([r["err"] for r in records], (5, 10, 20))
+    epi = np.concatenate([r["epi"] for r in records]) if records else np.zeros(0)
+    n = max(1, len(records))
+    return {"real_auc@5": 100 * auc["auc@5"], "real_auc@10": 100 * auc["auc@10"], "real_auc@20": 100 * auc["auc@20"],
+            "real_epi@1px": float((epi < 1).mean()) if epi.size else 0.0,
+            "real_epi@3px": float((epi < 3).mean()) if epi.size else 0.0,
+            "real_matches_per_pair": float(epi.size / n), "real_pairs": len(records), "real_s_per_pair": seconds / n}
+
+
+def validate_real(match: MatchFn, pairs: Sequence[RealPair], grayscale: bool = False,
+                  progress: Optional[Callable] = None) -> Tuple[Dict[str, float], List[Dict[str, Any]]]:
+    """Run ``match(image0, image1) → (kpts0, kpts1)`` (stored-image pixels, pixel-centre
+    convention) on every pair; returns (summary, per-pair records)."""
+    records = []
+    t0 = time.perf_counter()
+    it = progress(pairs) if progress else pairs
+    for p in it:
+        im0, im1 = p.images(grayscale)
+        k0, k1 = match(im0, im1)
+        records.append(evaluate_pair(k0, k1, p))
+    return summarize(records, time.perf_counter() - t0), records
+
+
+def fmrt_match_fn(model, resize: int = 640) -> MatchFn:
+    """``match`` for an FMRT model through the shipped matcher plugin (its preprocessing)."""
+    from ..matchers.fmrt import FMRTMatcher
+
+    m = FMRTMatcher.from_model(model, {"preprocessing": {"resize_max": resize}})
+
+    def match(im0, im1):
+        r = m.match(m.extract(m.prepare(im0)), m.extract(m.prepare(im1)))
+        return r["keypoints0"], r["keypoints1"]
+
+    return match

@@ -1,0 +1,265 @@
+"""SfM labels for real photos (issue #14): the label command on a rendered scene with exact cameras
+(known answer), the ground-truth readers, the real-pair training source and its supervision, the
+real-photo validation, and the trunk-only matcher."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+import torch
+
+from fmrt_sfm.datasets.sfm_labels import (SceneLabels, compare_with_gt, gt_cameras, label_scenes, read_index)
+from fmrt_sfm.errors import UserError
+
+PHOTOS = Path(__file__).parent / "data" / "photos"
+
+
+@pytest.fixture(scope="module")
+def mv_root(tmp_path_factory):
+    """A multi-view root in the train_multiview layout: one rendered room (10 views, 640×480) with
+    its true cameras written as Strecha ``.camera`` files in gt/, and a folder without images."""
+    from fmrt_sfm.synthetic.generate import generate_colmap
+
+    tmp = tmp_path_factory.mktemp("mv")
+    generate_colmap(tmp / "render", seed=1, scene="room", n_views=10, size=(640, 480), photos=str(PHOTOS),
+                    n_points=500)
+    root = tmp / "root"
+    scene = root / "room"
+    shutil.copytree(tmp / "render" / "images", scene / "images")
+    (root / "not_a_scene").mkdir()
+    ref = pycolmap.Reconstruction(str(tmp / "render" / "sparse" / "0"))
+    cams = scene / "gt" / "gt_dense_cameras"
+    cams.mkdir(parents=True)
+    true = {}
+    for im in ref.images.values():
+        T = np.vstack([np.asarray(im.cam_from_world().matrix()), [0, 0, 0, 1]])
+        true[im.name] = T
+        K = ref.cameras[im.camera_id].calibration_matrix()
+        R, C = T[:3, :3].T, -T[:3, :3].T @ T[:3, 3]  # Strecha stores R = world-from-camera rotation
+        rows = [" ".join(f"{v:.10g}" for v in r) for r in K] + ["0 0 0"] + \
+               [" ".join(f"{v:.12g}" for v in r) for r in R] + [" ".join(f"{v:.12g}" for v in C), "640 480"]
+        (cams / f"{im.name}.camera").write_text("\n".join(rows) + "\n")
+    return root, true
+
+
+@pytest.fixture(scope="module")
+def labels(mv_root, tmp_path_factory):
+    root, _ = mv_root
+    out = tmp_path_factory.mktemp("labels") / "set"
+    index = label_scenes(root, out, matcher="sift", progress=False)
+    return out, index
+
+
+def test_gt_readers_read_back_known_cameras(mv_root, tmp_path):
+    root, true = mv_root
+    gt, kind = gt_cameras(root / "room")
+    assert kind == "strecha" and set(gt) == set(true)
+    for n in true:
+        np.testing.assert_allclose(gt[n], true[n], atol=1e-8)
+    # the same cameras as Middlebury *_par.txt (P = K[R|t]) and AliceVision <id>_P.txt (3×4 P)
+    for fmt in ("middlebury", "alicevision"):
+        scene = tmp_path / fmt
+        (scene / "gt").mkdir(parents=True)
+        (scene / "images").mkdir()
+        K = np.array([[400.0, 0, 240], [0, 400, 180], [0, 0, 1]])
+        lines = [str(len(true))]
+        for n, T in true.items():
+            stem = Path(n).stem
+            (scene / "images" / (stem + "._c.jpg" if fmt == "alicevision" else stem + ".jpg")).write_bytes(b"")
+            if fmt == "middlebury":
+                lines.append(" ".join([stem + ".png"] + [f"{v:.12g}" for v in
+                                                         (*K.ravel(), *T[:3, :3].ravel(), *T[:3, 3])]))
+            else:
+                P = -2.0 * K @ T[:3]  # any scale, even negative
+                (scene / "gt" / f"{stem}_P.txt").write_text("\n".join(" ".join(f"{v:.12g}" for v in r) for r in P))
+        if fmt == "middlebury":
+            (scene / "gt" / "x_par.txt").write_text("\n".join(lines) + "\n")
+        gt2, kind2 = gt_cameras(scene)
+        assert kind2 == fmt and len(gt2) == len(true)
+        for n, T in true.items():
+            key = Path(n).stem + ("._c.jpg" if fmt == "alicevision" else ".jpg")
+            np.testing.assert_allclose(gt2[key][:3, :3], T[:3, :3], atol=1e-6)
+            np.testing.assert_allclose(gt2[key][:3, 3], T[:3, 3], atol=1e-6)
+
+
+def test_compare_with_gt_is_zero_for_a_similar_copy_and_sees_a_wrong_camera():
+    rng = np.random.default_rng(0)
+    gt = {}
+    for i in range(6):
+        R = pycolmap.Rotation3d(rng.normal(size=3) * 0.3).matrix()
+        gt[f"{i}.jpg"] = np.vstack([np.c_[R, rng.normal(size=3)], [0, 0, 0, 1]])
+    S = np.eye(4)
+    S[:3, :3] = 2.0 * pycolmap.Rotation3d(np.array([0.1, 0.2, 0.3])).matrix()
+    S[:3, 3] = [1, 2, 3]  # world similarity: cam_from_world' = cam_from_world · S⁻¹ (scaled back)
+    moved = {}
+    for n, T in gt.items():
+        M = T @ np.linalg.inv(S)
+        M[:3, :3] *= 2.0
+        moved[n] = M
+    r = compare_with_gt(moved, gt)
+    assert r["centre_err_max_pct"] < 1e-6 and r["rel_pose_auc"] == [100.0, 100.0, 100.0]
+    bad = dict(moved)
+    bad["0.jpg"] = bad["0.jpg"].copy()
+    bad["0.jpg"][:3, :3] = pycolmap.Rotation3d(np.array([0.0, 0.0, 1.0])).matrix() @ bad["0.jpg"][:3, :3]
+    assert compare_with_gt(bad, gt)["rel_pose_auc"][0] < 70
+
+
+def test_label_command_writes_a_checked_label_set(labels, mv_root):
+    out, index = labels
+    root, true = mv_root
+    assert index["format"] == "fmrt-sfm-sfm-labels/1" and index["teacher"] == "sift"
+    assert list(index["scenes"]) == ["room"]  # the folder without images/ is not a scene
+    s = index["scenes"]["room"]
+    assert s["images"] == s["images_given"] == 10 and s["pairs"] > 10
+    gtc = s["gt_check"]  # SfM vs the true cameras
+    assert gtc["kind"] == "strecha" and gtc["centre_err_median_pct"] < 2 and gtc["rel_pose_err_median_deg"] < 3
+    assert s["camera_mode"] == "auto"  # the rendered views have different focal lengths: GT picks per-image cameras
+    assert read_index(out) == json.loads((out / "index.json").read_text())
+    lab = SceneLabels(out / "room.h5")
+    assert len(lab.images) == 10 and len(lab.pairs) == s["pairs"]
+    assert np.all(np.isfinite(lab.gt_rel_err)) and np.median(lab.gt_rel_err) < 2
+    # every labelled correspondence is one 3D point seen in both images, close to its reprojection
+    for m in range(len(lab.pairs)):
+        a, b = lab.pairs[m]
+        i0, i1 = lab.correspondences(m)
+        assert len(i0) == lab.shared[m] >= 16
+        np.testing.assert_array_equal(lab.images[a].point3D[i0], lab.images[b].point3D[i1])
+        assert np.median(np.linalg.norm(lab.images[a].xy[i0] - lab.images[a].reprojection[i0], axis=1)) < 1.5
+    # a re-run reuses everything
+    again = label_scenes(root, out, matcher="sift", progress=False)
+    assert again["scenes"]["room"]["sha256"] == s["sha256"]
+
+
+def test_label_command_refuses_a_root_without_scenes(tmp_path):
+    (tmp_path / "x").mkdir()
+    with pytest.raises(UserError, match="no scenes"):
+        label_scenes(tmp_path, tmp_path / "out", matcher="sift", progress=False)
+
+
+def test_real_pairs_carry_label_warps_that_agree_with_the_true_geometry(labels, mv_root):
+    from fmrt_sfm.training.real_pairs import SfMLabelPairs
+    from fmrt_sfm.training.supervision import coarse_supervision
+    from fmrt_sfm.training.train import collate
+
+    out, _ = labels
+    ds = SfMLabelPairs(out, mv_root[0], size=(320, 240), length=16, split="all", min_shared=16, max_angle=30)
+    n_gt = 0
+    for k in range(6):
+        it = ds[k]
+        assert it["image0"].shape == (1, 240, 320) and it["w_pt0"].shape == (40 * 30, 2)
+        assert it["valid0"].dtype == torch.bool and it["source"] == "sfm_labels"
+        lab0 = torch.isfinite(it["w_pt0"]).all(-1)
+        assert lab0.any() and not lab0.all()  # sparse: some cells labelled, not all
+        spv = coarse_supervision(collate([it]))
+        n_gt += int(spv["spv_num_gt"].sum())
+        known0 = spv["spv_known0"][0]
+        assert known0[spv["spv_i_ids"]].all() and int(known0.sum()) == len(spv["spv_i_ids"])
+        assert lab0[spv["spv_i_ids"]].all()  # positives only where a label is
+        w = spv["spv_w_pt0"][0, spv["spv_i_ids"]]
+        assert torch.isfinite(w).all()
+    assert n_gt > 50
+    # deterministic in (seed, epoch, index)
+    a, b = ds[3], ds[3]
+    assert torch.equal(a["image1"], b["image1"]) and torch.allclose(a["w_pt1"], b["w_pt1"], equal_nan=True)
+
+
+def test_label_warps_match_the_exact_depth_warp(labels, mv_root, tmp_path):
+    """On the rendered room the label warp of a cell centre (label depth, SfM cameras) and the
+    exact warp (true depth, true cameras) land within about a pixel of each other."""
+    from fmrt_sfm.training.real_pairs import labelled_cell_warps, similarity
+
+    out, _ = labels
+    lab = SceneLabels(out / "room.h5")
+    m = int(np.argmax(lab.shared))
+    a, b = (int(x) for x in lab.pairs[m])
+    i0, i1 = lab.correspondences(m)
+    ca = lab.images[a].camera
+    s = 320 / ca.width
+    A = similarity(np.zeros(2), np.zeros(2), s, 0.0)
+    w = labelled_cell_warps(lab, a, b, i0, A, A, (320, 240))
+    ok = np.isfinite(w).all(1)
+    assert ok.sum() > 20
+    # each labelled cell centre should map near the matching observation moved by the same offset
+    from fmrt_sfm.model.fmb import coarse_grid
+
+    g = coarse_grid(30, 40).numpy()
+    xa = lab.images[a].xy[i0] * s
+    xb = lab.images[b].xy[i1] * s
+    errs = []
+    for c in np.nonzero(ok)[0]:
+        k = np.argmin(np.linalg.norm(xa - g[c], axis=1))
+        if np.linalg.norm(xa[k] - g[c]) < 1.0:  # the label sits on the centre: the warp is its match
+            errs.append(np.linalg.norm(w[c] - xb[k]))
+    assert len(errs) >= 3 and np.median(errs) < 1.0
+
+
+def test_coarse_loss_counts_negatives_only_where_labels_are():
+    from fmrt_sfm import get_config
+    from fmrt_sfm.training.losses import coarse_loss
+
+    cfg = get_config("tiny")
+    n = 6
+    log_conf = torch.full((1, n, n), -5.0)
+    log_conf[0, 0, 0] = -0.01  # the labelled match, confident
+    spv = {"spv_b_ids": torch.tensor([0]), "spv_i_ids": torch.tensor([0]), "spv_j_ids": torch.tensor([0]),
+           "spv_known0": torch.zeros(1, n, dtype=torch.bool), "spv_known1": torch.zeros(1, n, dtype=torch.bool)}
+    spv["spv_known0"][0, 0] = spv["spv_known1"][0, 0] = True
+    mask = torch.ones(1, 2, 3, dtype=torch.bool)
+    base = coarse_loss(log_conf, spv, mask, mask, cfg)
+    log_conf2 = log_conf.clone()
+    log_conf2[0, 3, 4] = -0.01  # a confident match between two unlabelled cells: not penalised
+    assert torch.allclose(coarse_loss(log_conf2, spv, mask, mask, cfg), base)
+    log_conf3 = log_conf.clone()
+    log_conf3[0, 0, 4] = -0.01  # a confident wrong match in a labelled row: penalised
+    assert coarse_loss(log_conf3, spv, mask, mask, cfg) > base + 0.3
+
+
+def test_real_validation_scores_exact_matches_perfectly(labels, mv_root):
+    from fmrt_sfm.training.validation import evaluate_pair, summarize, validation_pairs
+
+    out, _ = labels
+    pairs = validation_pairs(out, mv_root[0], num_pairs=4, split="all", min_shared=16)
+    assert len(pairs) == 4
+    recs = []
+    for p in pairs:
+        i0, i1 = p.labels.correspondences(p.m)
+        k0 = p.labels.images[p.a].reprojection[i0]
+        k1 = p.labels.images[p.b].reprojection[i1]
+        recs.append(evaluate_pair(k0, k1, p))
+        assert recs[-1]["err"] < 1.0 and np.median(recs[-1]["epi"]) < 0.05
+        shuffled = evaluate_pair(k0, np.random.default_rng(0).permutation(k1), p)
+        assert np.median(shuffled["epi"]) > 5
+    s = summarize(recs, 1.0)
+    assert s["real_auc@5"] > 80 and s["real_epi@1px"] > 0.95 and s["real_pairs"] == 4
+
+
+def test_trunk_mnn_matches_are_mutual_cell_centres(tmp_path):
+    from fmrt_sfm import FMRT, get_config, save_weights
+    from fmrt_sfm.matchers.registry import get_conf, load_matcher
+
+    torch.manual_seed(0)
+    w = save_weights(FMRT(get_config("cpu")), tmp_path / "cpu.pt")
+    conf = get_conf("trunk-mnn")
+    conf["model"]["weights"] = str(w)
+    conf["preprocessing"]["resize_max"] = 320
+    m = load_matcher(conf)
+    assert m.detector_free
+    im = (np.random.default_rng(0).random((240, 320)) * 255).astype(np.uint8)
+    f0, f1 = m.extract(m.prepare(im)), m.extract(m.prepare(np.roll(im, 16, axis=1)))
+    r = m.match(f0, f1)
+    assert r["keypoints0"].shape == r["keypoints1"].shape and len(r["scores"]) == len(r["keypoints0"]) > 100
+    assert len(np.unique(r["keypoints0"], axis=0)) == len(r["keypoints0"])  # mutual: one match per cell
+    assert len(np.unique(r["keypoints1"], axis=0)) == len(r["keypoints1"])
+    assert np.allclose((r["keypoints0"] - 4.5) % 8, 0)  # cell centres (network = original size here)
+    shift = r["keypoints1"][:, 0] - r["keypoints0"][:, 0]
+    assert np.mean(np.abs(shift - 16) < 1) > 0.5  # the texture moved 16 px: most matches see it
+    torch.manual_seed(0)
+    tiny = save_weights(FMRT(get_config("tiny")), tmp_path / "tiny.pt")
+    if not hasattr(FMRT(get_config("tiny")).backbone, "trunk"):
+        conf["model"]["weights"] = str(tiny)
+        with pytest.raises(UserError, match="no frozen trunk"):
+            load_matcher(conf)
