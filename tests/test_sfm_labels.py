@@ -263,3 +263,26 @@ def test_trunk_mnn_matches_are_mutual_cell_centres(tmp_path):
         conf["model"]["weights"] = str(tiny)
         with pytest.raises(UserError, match="no frozen trunk"):
             load_matcher(conf)
+
+
+def test_label_set_and_multiview_folder_readers_and_specs(labels, mv_root):
+    from fmrt_sfm.datasets.registry import open_dataset
+    from fmrt_sfm.datasets.spec import check
+
+    out, _ = labels
+    root, _ = mv_root
+    assert check("sfm_labels", out, split="all", min_shared=16) == []
+    assert check("multiview_folder", root, scenes="room") == []
+    ds = open_dataset("sfm_labels", out, images=str(root), split="all", min_shared=16)
+    assert len(ds) > 5
+    x = ds[0]
+    assert x["name0"].startswith("room/images/") and x["image0"].ndim == 3
+    # the labelled keypoints satisfy the epipolar geometry of K and T_0to1 (SfM, small distortion)
+    from fmrt_sfm.eval.metrics import symmetric_epipolar_distance
+
+    d = symmetric_epipolar_distance(x["meta"]["keypoints0"], x["meta"]["keypoints1"], x["T_0to1"], x["K0"], x["K1"])
+    assert np.median(d) < 1e-4
+    mv = open_dataset("multiview_folder", root, scenes="room")
+    assert len(mv) == 45 and mv.names()[0][0].startswith("room/images/")
+    with pytest.raises(UserError, match="split must be"):
+        open_dataset("sfm_labels", out, split="test")

@@ -24,6 +24,8 @@ READERS: Dict[str, str] = {
     "folder": "fmrt_sfm.datasets.folder:FolderDataset",
     "7scenes": "fmrt_sfm.datasets.rgbd7scenes:SevenScenesDataset",
     "multiview": "fmrt_sfm.datasets.multiview:MultiViewDataset",
+    "multiview_folder": "fmrt_sfm.datasets.sfm_labels:MultiViewFolderDataset",
+    "sfm_labels": "fmrt_sfm.datasets.sfm_labels:SfMLabelsDataset",
 }
 
 

@@ -450,3 +450,126 @@ def read_index(labels: Path) -> Dict[str, Any]:
     if not p.is_file():
         raise UserError(f"{labels}: no {INDEX_FILE}; write the label set with `fmrt-sfm datasets label`")
     return json.loads(p.read_text())
+
+
+# -- readers (fmrt_sfm.datasets.registry: formats "multiview_folder" and "sfm_labels") -----------
+from .common import PairDataset, Problem, load_image  # noqa: E402 - readers below use the base
+
+
+class MultiViewFolderDataset(PairDataset):
+    """A folder of multi-view scenes (``<scene>/images/``; the ``train_multiview`` layout): every
+    pair of images within a scene (no geometry; label it with ``fmrt-sfm datasets label``).
+    ``scenes``: comma-separated subset."""
+
+    format = "multiview_folder"
+
+    def __init__(self, root, scenes: Optional[str] = None, grayscale: bool = False,
+                 resize_max: Optional[int] = None):
+        super().__init__(root, resize_max)
+        from ..pairs import list_images
+
+        self.grayscale = grayscale
+        want = [s.strip() for s in scenes.split(",")] if scenes else list_scenes(self.root)
+        for s in want:
+            names = sorted(list_images(self.root / s / "images"))
+            self.items += [(s, a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+
+    def _names(self, item):
+        s, a, b = item
+        return f"{s}/images/{a}", f"{s}/images/{b}"
+
+    def _load(self, item):
+        s, a, b = item
+        d = self.root / s / "images"
+        return {"name0": f"{s}/images/{a}", "name1": f"{s}/images/{b}", "image0": load_image(d / a, self.grayscale),
+                "image1": load_image(d / b, self.grayscale), "meta": {"scene": s}}
+
+
+def pinhole_K(camera) -> np.ndarray:
+    """The pinhole part of a COLMAP camera in the pixel-centre convention (its distortion is not in K)."""
+    K = np.asarray(camera.calibration_matrix(), np.float64).copy()
+    K[0, 2] -= 0.5
+    K[1, 2] -= 0.5
+    return K
+
+
+class SfMLabelsDataset(PairDataset):
+    """Pairs of a label set written by ``fmrt-sfm datasets label``: images, K (pinhole part of the
+    SfM camera; ``meta.camera0/1`` hold the full COLMAP camera with its distortion), ``T_0to1``
+    (SfM relative pose, SfM units), and the labelled correspondences (``meta.keypoints0/1``:
+    observed keypoints of the shared 3D points). ``split``: the declared train / val split of
+    docs/training.md (``val`` by default; ``all``)."""
+
+    format = "sfm_labels"
+
+    def __init__(self, root, images: Optional[str] = None, split: str = "val", min_overlap: float = 0.1,
+                 max_overlap: float = 0.7, min_shared: int = 50, grayscale: bool = False,
+                 resize_max: Optional[int] = None):
+        super().__init__(root, resize_max)
+        from ..training.real_pairs import split_scenes
+
+        index = read_index(self.root)
+        self.images_root = Path(images) if images else Path(index.get("root", ""))
+        self.grayscale = grayscale
+        self.scenes = {s: SceneLabels(self.root / f"{s}.h5") for s in split_scenes(index, split)}
+        for s, lab in self.scenes.items():
+            ok = np.nonzero((lab.overlap >= min_overlap) & (lab.overlap <= max_overlap) & (lab.shared >= min_shared)
+                            & ~(lab.gt_rel_err > GT_AGREEMENT_DEG))[0]
+            self.items += [(s, int(m)) for m in ok]
+
+    def _names(self, item):
+        s, m = item
+        lab = self.scenes[s]
+        a, b = lab.pairs[m]
+        return f"{lab.images_root}/{lab.images[a].name}", f"{lab.images_root}/{lab.images[b].name}"
+
+    def _load(self, item):
+        s, m = item
+        lab = self.scenes[s]
+        a, b = (int(x) for x in lab.pairs[m])
+        n0, n1 = self._names(item)
+        ia, ib = lab.images[a], lab.images[b]
+        i0, i1 = lab.correspondences(m)
+        cam = lambda c: {"model": c.model.name, "width": int(c.width), "height": int(c.height),  # noqa: E731
+                         "params": [float(p) for p in c.params]}
+        return {"name0": n0, "name1": n1, "image0": load_image(self.images_root / n0, self.grayscale),
+                "image1": load_image(self.images_root / n1, self.grayscale), "K0": pinhole_K(ia.camera),
+                "K1": pinhole_K(ib.camera), "T_0to1": lab.relative_pose(m),
+                "meta": {"scene": s, "overlap": float(lab.overlap[m]), "shared": int(lab.shared[m]),
+                         "camera0": cam(ia.camera), "camera1": cam(ib.camera),
+                         "keypoints0": ia.xy[i0], "keypoints1": ib.xy[i1]}}
+
+
+def _rule_scenes(root: Path, rep, max_decode=None, scenes: Optional[str] = None, **opts) -> List[Problem]:
+    try:
+        names = [s.strip() for s in scenes.split(",")] if scenes else list_scenes(root)
+    except UserError as e:
+        return [Problem(str(root), str(e).split(": ", 1)[-1])]
+    from ..image import walk_images
+
+    return [Problem(str(root / s / "images"), "fewer than 2 images") for s in names
+            if len(walk_images(root / s / "images")[0]) < 2]
+
+
+def _rule_labels(root: Path, rep, max_decode=None, **opts) -> List[Problem]:
+    out = []
+    try:
+        index = read_index(root)
+    except (UserError, json.JSONDecodeError) as e:
+        return [Problem(str(root / INDEX_FILE), str(e).split(": ", 1)[-1])]
+    if index.get("format") != LABEL_FORMAT:
+        out.append(Problem(str(root / INDEX_FILE), f"format is {index.get('format')!r}, expected {LABEL_FORMAT!r}"))
+    from ..matchers.base import file_sha256
+
+    for s, v in index.get("scenes", {}).items():
+        if "error" in v:
+            continue
+        p = root / f"{s}.h5"
+        if not p.is_file():
+            out.append(Problem(str(p), "label file listed in index.json is missing"))
+        elif v.get("sha256") and file_sha256(p) != v["sha256"]:
+            out.append(Problem(str(p), "sha256 differs from index.json (changed after labelling)"))
+    return out
+
+
+RULES = {"multiview_scenes": _rule_scenes, "sfm_labels_index": _rule_labels}

@@ -133,7 +133,7 @@ class SfMLabelPairs(torch.utils.data.Dataset):
     def __init__(self, labels: Path, images: Path, size: Tuple[int, int] = (320, 240), length: int = 100000,
                  seed: int = 0, split: str = "train", scenes: Optional[Sequence[str]] = None,
                  min_overlap: float = 0.1, max_overlap: float = 1.0, max_angle: float = 30.0,
-                 scale_range: Tuple[float, float] = (0.7, 1.4), zoom_range: Tuple[float, float] = (1.0, 1.6),
+                 scale_range: Tuple[float, float] = (0.7, 1.4), zoom_range: Tuple[float, float] = (1.0, 2.4),
                  photometric_strength: float = 1.0, min_shared: int = 50):
         self.labels_dir, self.images_root = Path(labels), Path(images)
         index = read_index(self.labels_dir)
@@ -184,10 +184,10 @@ class SfMLabelPairs(torch.utils.data.Dataset):
         W, H = self.size
         dst = np.array([W / 2, H / 2]) + rng.uniform(-0.2, 0.2, 2) * [W, H]
         mats = []
+        zoom = math.exp(rng.uniform(*np.log(self.zoom_range)))  # one zoom for both views
         for v, (img, p) in enumerate(((img_a, pa), (img_b, pb))):
             h, w = img.shape
             base = max(W / w, H / h)
-            zoom = math.exp(rng.uniform(*np.log(self.zoom_range)))
             if v == 0:
                 angle, rel = math.radians(rng.uniform(-10, 10)), 1.0
             else:

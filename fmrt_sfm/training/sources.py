@@ -36,7 +36,7 @@ def _sfm_labels(spec: Dict[str, Any], cfg, seed: int):
                          scenes=spec.get("scenes"), min_overlap=spec.get("min_overlap", 0.1),
                          max_overlap=spec.get("max_overlap", 1.0), max_angle=spec.get("max_angle", 30.0),
                          scale_range=tuple(spec.get("scale_range", (0.7, 1.4))),
-                         zoom_range=tuple(spec.get("zoom_range", (1.0, 1.6))),
+                         zoom_range=tuple(spec.get("zoom_range", (1.0, 2.4))),
                          photometric_strength=spec.get("photometric", 1.0))
 
 
