@@ -328,7 +328,10 @@ def label_scenes(root: Path, out: Path, work: Optional[Path] = None, matcher: st
                                       matches=str((work / s / "matches").resolve()))
             logger.info("%s: reconstructing with %s (camera mode %s)", s, matcher, md)
             try:
-                summ = reconstruct(root / s / "images", work / s / f"sfm-{md}", opts, overwrite=overwrite,
+                # work/<scene>/sfm-<mode> is this command's own scratch: a model made with other
+                # teacher options is replaced (the teacher's matches, the expensive part, are reused
+                # or refused by the match stage's own fingerprint)
+                summ = reconstruct(root / s / "images", work / s / f"sfm-{md}", opts, overwrite=True,
                                    progress=progress)
             except StageFailed as e:
                 tried[md] = {"error": str(e)}
