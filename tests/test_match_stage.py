@@ -263,3 +263,11 @@ def test_missing_weights_and_bad_spec(images, tmp_path, capsys):
     with pytest.raises(UserError, match="no pairs"):
         match_images_dir(images, [], "sift", out, progress=False)
     assert not out.exists()
+
+
+@pytest.mark.parametrize("name", ["sift", "sift-opencv"])
+def test_the_documented_call_works_with_a_detector_based_conf_name(images, tmp_path, name):
+    """README's `match_images_dir(DIR, "sequential:5", NAME, OUT)` for a detector-based matcher
+    (its conf has no quantization keys: the defaults are filled in one place, get_conf)."""
+    f, m = match_images_dir(images, "sequential:1", name, tmp_path / "out", progress=False)
+    assert len(h5io.list_pairs(m)) == 5 and len(h5io.list_images(f)) == 6

@@ -144,8 +144,11 @@ def get_conf(name_or_conf: Union[str, Mapping[str, Any]]) -> Dict[str, Any]:
     """
     if isinstance(name_or_conf, str):
         name = name_or_conf
-        if name in _CONFS:
-            return copy.deepcopy(_CONFS[name])
+        if name in _CONFS:  # the one place a conf's missing top-level keys get their defaults
+            conf = copy.deepcopy(_CONFS[name])
+            for k, v in _TOP_LEVEL_DEFAULTS.items():
+                conf.setdefault(k, copy.deepcopy(v))
+            return conf
         if name in available_matchers():
             return {"output": f"matches-{name}", "model": {"name": name}, "preprocessing": {},
                     "cell_size": DEFAULT_CELL_SIZE, "max_error": DEFAULT_MAX_ERROR}
