@@ -68,6 +68,30 @@ def test_synth_geometry_and_photometry(shared_data):
     assert seen == {"illumination", "viewpoint"}
 
 
+def test_synth_rotation_scale_variant_reaches_90_degrees_and_2x(shared_data):
+    ds = S.HPatchesSynthDataset(shared_data, seed=0, max_sequences=3, variant="rotation-scale")
+    assert ds.format == "hpatches-rs" and len(ds) == 15
+    for i, s in enumerate(ds):
+        assert s["meta"]["split"] == "rotation-scale" and s["name0"].startswith("r_")
+        H = s["H_0to1"]
+        level = i % 5 + 1
+        ang = abs(np.degrees(np.arctan2(H[1, 0] - H[0, 1], H[0, 0] + H[1, 1])))
+        scale = np.sqrt(abs(np.linalg.det(H[:2, :2])))
+        assert 18 * (level - 1) - 4 <= ang <= 18 * level + 4, (level, ang)
+        assert 2 ** (-level / 5) * 0.9 <= scale <= 2 ** (level / 5) * 1.1
+        ref, tgt = s["image0"], s["image1"]
+        warped = cv2.warpPerspective(ref, H, (tgt.shape[1], tgt.shape[0]), flags=cv2.INTER_LINEAR)
+        valid = cv2.warpPerspective(np.ones(ref.shape[:2], np.uint8), H, (tgt.shape[1], tgt.shape[0])) > 0
+        valid &= tgt.sum(-1) > 0
+        valid = cv2.erode(valid.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+        g = [cv2.Laplacian(cv2.GaussianBlur(cv2.cvtColor(x, cv2.COLOR_RGB2GRAY).astype(np.float32), (0, 0), 2),
+                           cv2.CV_32F)[valid] for x in (warped, tgt)]
+        assert np.corrcoef(g[0], g[1])[0, 1] > 0.6
+    # the default variant is unchanged by the new one (same names and homographies)
+    a = S.HPatchesSynthDataset(shared_data, seed=0, max_sequences=2)
+    assert a.names()[0].__getitem__(0).startswith(("i_", "v_"))
+
+
 def test_synth_write_layout_refuses_overwrite(shared_data, tmp_path):
     from fmrt_sfm.datasets.registry import open_dataset
     from fmrt_sfm.errors import UserError

@@ -23,6 +23,8 @@ from ..errors import UserError
 
 DEFAULT_MATCHERS = "fmrt,sift,disk+lightglue"
 SYNTH = "hpatches-synth"
+SYNTH_RS = "hpatches-rs"  # the rotation-scale variant (rotations up to ±90°, scale 0.5–2×)
+SYNTHS = {SYNTH: "hpatches", SYNTH_RS: "rotation-scale"}
 
 
 def add_parser(sub):
@@ -35,7 +37,8 @@ def add_parser(sub):
     p.add_argument("--dataset", action="append", required=True, metavar="FORMAT:ROOT",
                    help="dataset reader and root, e.g. scannet:ROOT, megadepth:ROOT, hpatches:ROOT, oxford:ROOT, "
                         f"evd:ROOT, or {SYNTH}:SHARED_DATA_ROOT (the fixed-seed warped set built from eval/ "
-                        "photos); repeat to evaluate several datasets, each reported separately")
+                        f"photos) or {SYNTH_RS}:SHARED_DATA_ROOT (its rotation-scale variant: up to ±90°, "
+                        "0.5–2×); repeat to evaluate several datasets, each reported separately")
     p.add_argument("--reader-opt", action="append", default=[], metavar="KEY=VALUE",
                    help="option for the dataset reader(s), value parsed as JSON when it can be; KEY=VALUE applies "
                         "to every --dataset, FORMAT.KEY=VALUE only to that format (e.g. multiview.pairs=sequential); "
@@ -97,18 +100,18 @@ def parse_options(items: List[str], fmt: str) -> Dict[str, Any]:
 def open_dataset(fmt: str, root: Path, synth_seed: int = 0, synth_sequences: Optional[int] = None,
                  options: Optional[Dict[str, Any]] = None):
     """A random-access reader (len, [i]) for FORMAT:ROOT."""
-    if fmt == SYNTH:
+    if fmt in SYNTHS:
         from ..eval.hpatches_synth import HPatchesSynthDataset
 
         if options:
-            raise UserError(f"--reader-opt {sorted(options)}: {SYNTH} takes no reader options "
+            raise UserError(f"--reader-opt {sorted(options)}: {fmt} takes no reader options "
                             "(use --synth-seed / --synth-sequences)")
-        return HPatchesSynthDataset(root, seed=synth_seed, max_sequences=synth_sequences)
+        return HPatchesSynthDataset(root, seed=synth_seed, max_sequences=synth_sequences, variant=SYNTHS[fmt])
     try:
         from ..datasets.registry import READERS, open_dataset as _open
     except ImportError as e:  # pragma: no cover - the readers ship with the package
         raise UserError(f"dataset readers unavailable ({e})") from e
-    known = list(READERS) + [SYNTH]
+    known = list(READERS) + list(SYNTHS)
     if fmt not in known:
         raise UserError(f"--dataset {fmt}:{root}: unknown format {fmt!r}; known: {', '.join(sorted(known))}")
     return _open(fmt, root, **(options or {}))
@@ -281,10 +284,11 @@ def run(args) -> int:
         extra = {"dataset_format": fmt, "dataset_root": str(root), "num_pairs": n, "reader_options": reader_opts,
                  "notes": list(notes.values()),
                  "confs": confs, "command": "fmrt-sfm evaluate " + " ".join(_argv(args))}
-        if fmt == SYNTH:
+        if fmt in SYNTHS:
             from ..eval.hpatches_synth import GENERATOR_VERSION
 
-            extra["synth"] = {"seed": args.synth_seed, "sequences": args.synth_sequences, "version": GENERATOR_VERSION}
+            extra["synth"] = {"seed": args.synth_seed, "sequences": args.synth_sequences, "version": GENERATOR_VERSION,
+                              "variant": SYNTHS[fmt]}
         js = report.write_json(args.out / f"{tag}.json",
                                report.results_dict(args.task, f"{fmt}:{root}", config, results, fingerprints, extra))
         png = report.write_png(args.out / f"{tag}.png", args.task, results, title)

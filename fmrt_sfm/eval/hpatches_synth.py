@@ -10,6 +10,12 @@ reference image and five targets of increasing difficulty, split into
 * ``v_*`` **viewpoint** sequences — a random homography (rotation, anisotropic scale, perspective
   corner jitter growing with the index 2..6) with only mild photometric jitter.
 
+The ``rotation-scale`` variant (evaluate's ``hpatches-rs`` dataset) makes every sequence an
+``r_*`` sequence of strong in-plane rotation and scale change: target k = 2..6 is rotated by
+±(18·(k−2) … 18·(k−1))° (up to ±90°) and scaled by up to 2^(±(k−1)/5) (0.5–2×), with light
+perspective jitter and mild photometric change — the changes real photo pairs have and that
+HPatches' viewpoint sequences rarely reach.
+
 Sources are the eval/ photographs only (never the training pool ``photos/``): eval/scannet/images,
 eval/multiview/sceaux, eval/rgbd/7scenes_stairs colour frames. Each source photo becomes one
 sequence; the reference is the central 80 % crop of the source (resized to a longer side of at
@@ -83,17 +89,27 @@ def _int_seed(*parts) -> int:
     return int.from_bytes(h[:8], "little")
 
 
-def plan(root: Path, seed: int = DEFAULT_SEED, max_sequences: Optional[int] = None) -> List[Sequence]:
+VARIANTS = ("hpatches", "rotation-scale")
+
+
+def plan(root: Path, seed: int = DEFAULT_SEED, max_sequences: Optional[int] = None,
+         variant: str = "hpatches") -> List[Sequence]:
     """The sequence list: sources shuffled by ``seed``, splits alternating illumination /
-    viewpoint in that order (so any prefix is balanced), truncated to ``max_sequences``."""
+    viewpoint in that order (so any prefix is balanced), truncated to ``max_sequences``; the
+    ``rotation-scale`` variant has only rotation-scale sequences."""
+    if variant not in VARIANTS:
+        raise UserError(f"hpatches-synth variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
     sources = find_sources(root)
     order = np.random.default_rng(_int_seed("order", seed, GENERATOR_VERSION)).permutation(len(sources))
     seqs = []
     for rank, i in enumerate(order):
         split = "illumination" if rank % 2 == 0 else "viewpoint"
+        if variant == "rotation-scale":
+            split = "rotation-scale"
         rel = sources[i]
         seqs.append(Sequence(f"{split[0]}_{_short_name(rel)}", split, rel,
-                             _int_seed("seq", seed, GENERATOR_VERSION, rel)))
+                             _int_seed("seq", seed, GENERATOR_VERSION, rel, *([variant] if variant != "hpatches"
+                                                                               else []))))
     return seqs[:max_sequences] if max_sequences else seqs
 
 
@@ -127,6 +143,20 @@ def random_viewpoint_homography(rng: np.random.Generator, size: Tuple[int, int],
         if all(x > 0 for x in cross) and np.all(den > 0.3):
             return H / H[2, 2]
     raise RuntimeError("could not draw a valid homography")  # pragma: no cover - 100 draws always suffice
+
+
+def rotation_scale_homography(rng: np.random.Generator, size: Tuple[int, int], level: int) -> np.ndarray:
+    """H for rotation-scale level 1..5 about the image centre: |rotation| in [18·(level−1), 18·level]°
+    (random sign), scale 2^(±u·level/5) with u ∈ [0.5, 1], corner jitter ≤ 2 % of the shorter side."""
+    w, h = size
+    c = np.array([(w - 1) / 2, (h - 1) / 2])
+    corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
+    ang = np.deg2rad(rng.choice([-1, 1]) * rng.uniform(18 * (level - 1), 18 * level))
+    s = 2.0 ** (rng.choice([-1, 1]) * rng.uniform(0.5, 1.0) * level / 5)
+    A = s * np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
+    dst = (corners - c) @ A.T + c + rng.uniform(-1, 1, (4, 2)) * 0.02 * min(w, h)
+    H = cv2.getPerspectiveTransform(corners.astype(np.float32), dst.astype(np.float32)).astype(np.float64)
+    return H / H[2, 2]
 
 
 def photometric(img: np.ndarray, rng: np.random.Generator, strength: float) -> np.ndarray:
@@ -174,7 +204,8 @@ def render_sequence(root: Path, seq: Sequence) -> Tuple[np.ndarray, List[Tuple[n
             H = np.eye(3)
             tgt = photometric(ref, rng, strength=0.2 * level)
         else:
-            H = random_viewpoint_homography(rng, (w, h), level)
+            H = (rotation_scale_homography if seq.split == "rotation-scale" else random_viewpoint_homography)(
+                rng, (w, h), level)
             # target pixel q shows source pixel offset + H⁻¹ q
             M = _translation(ox, oy) @ np.linalg.inv(H)
             tgt = cv2.warpPerspective(src, M, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
@@ -203,13 +234,17 @@ class HPatchesSynthDataset:
 
     format = "hpatches-synth"
 
-    def __init__(self, root, seed: int = DEFAULT_SEED, max_sequences: Optional[int] = None):
+    def __init__(self, root, seed: int = DEFAULT_SEED, max_sequences: Optional[int] = None,
+                 variant: str = "hpatches"):
         self.root = Path(root)
         if not self.root.is_dir():
             raise UserError(f"{self.root}: hpatches-synth root is not a directory; pass the shared data "
                             "root that holds eval/ (e.g. ../shared/data)")
         self.seed = seed
-        self.sequences = plan(self.root, seed, max_sequences)
+        self.variant = variant
+        if variant == "rotation-scale":
+            self.format = "hpatches-rs"
+        self.sequences = plan(self.root, seed, max_sequences, variant)
         self.items = [(s, k) for s in self.sequences for k in TARGETS]
         self._cache: Tuple[Optional[str], object] = (None, None)
 
@@ -230,7 +265,7 @@ class HPatchesSynthDataset:
         return {"name0": f"{seq.name}/1.png", "name1": f"{seq.name}/{k}.png", "image0": ref, "image1": tgt,
                 "H_0to1": H.copy(),
                 "meta": {"format": self.format, "scene": seq.name, "split": seq.split, "source": seq.source,
-                         "seed": self.seed, "version": GENERATOR_VERSION}}
+                         "seed": self.seed, "version": GENERATOR_VERSION, "variant": self.variant}}
 
     def __iter__(self) -> Iterator[Dict]:
         for i in range(len(self)):
