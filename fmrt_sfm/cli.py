@@ -71,8 +71,14 @@ def _install_signal_handlers() -> None:
         pass
 
 
+GLOBAL_FLAGS = ("-v", "--verbose", "-q", "--quiet")
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # -v/-q mean the same before or after the command (`fmrt-sfm match ... -q`)
+    argv = [a for a in argv if a in GLOBAL_FLAGS] + [a for a in argv if a not in GLOBAL_FLAGS]
     args = parser.parse_args(argv)
     if args.verbose:
         logger.setLevel(logging.DEBUG)

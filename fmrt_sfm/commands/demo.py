@@ -15,13 +15,15 @@ def add_parser(sub):
     p.add_argument("--matcher", default="fmrt", help="matcher to use (default fmrt)")
     p.add_argument("--overwrite", action="store_true", help="start over instead of reusing a previous demo run")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--device", help="torch device for the matcher (default: cpu)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     from ..sfm.reconstruct import ReconstructOptions, format_summary, reconstruct
 
-    opts = ReconstructOptions(matcher=args.matcher, pairs=DEMO_PAIRS, camera_mode="single", plots=2)
+    opts = ReconstructOptions(matcher=args.matcher, pairs=DEMO_PAIRS, camera_mode="single", plots=2,
+                              device=args.device)
     s = reconstruct(DEMO_DIR / "images", args.out, opts, overwrite=args.overwrite, progress=not args.no_progress)
     print(format_summary(s))
     print(f"COLMAP model: {args.out / 'model'} (open it in the COLMAP GUI: File > Import model), "
