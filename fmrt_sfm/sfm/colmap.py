@@ -135,12 +135,21 @@ def import_matches(db_path: Path, image_ids: Dict[str, int], pairs: Iterable[Tup
     return n
 
 
+# Two-view verification as hloc runs it (reconstruction.estimation_and_geometric_verification):
+# COLMAP's defaults but RANSAC's minimum inlier ratio 0.25 → 0.1 and 10 000 → 20 000 trials, so
+# that pairs of dense matches with many outliers (wide baselines) are not dropped.
+VERIFY_OPTIONS = {"min_inlier_ratio": 0.1, "max_num_trials": 20000}
+
+
 def verify(db_path: Path, pairs: Sequence[Tuple[str, str]], min_num_inliers: int = 15,
-           max_error: float = 4.0) -> int:
-    """pycolmap geometric verification of the given pairs; returns the number of verified pairs."""
+           max_error: float = 4.0, ransac: Optional[Dict[str, float]] = None) -> int:
+    """pycolmap geometric verification of the given pairs; returns the number of verified pairs.
+    ``ransac``: RANSAC options (default :data:`VERIFY_OPTIONS`, hloc's)."""
     opts = pycolmap.TwoViewGeometryOptions()
     opts.min_num_inliers = min_num_inliers
     opts.ransac.max_error = max_error
+    for k, v in (VERIFY_OPTIONS if ransac is None else ransac).items():
+        setattr(opts.ransac, k, v)
     # a fixed name in the stage's folder (listed among its outputs), not a random temporary file
     # that a killed run would leave behind
     pairs_txt = db_path.parent / VERIFY_PAIRS_FILE

@@ -59,6 +59,9 @@ class ReconstructOptions:
     weights: Optional[str] = None  # FMRT weight file (fmrt matcher)
     resize: Optional[int] = None  # longer side at the matcher (None: the conf's)
     min_num_inliers: int = 15
+    # two-view verification RANSAC (hloc's values; COLMAP's defaults are 0.25 and 10000)
+    verify_min_inlier_ratio: float = C.VERIFY_OPTIONS["min_inlier_ratio"]
+    verify_max_num_trials: int = C.VERIFY_OPTIONS["max_num_trials"]
     plots: int = 0  # match plots of this many pairs
     device: Optional[str] = None
     auto_exhaustive_max: int = 40  # "auto" pairs: exhaustive up to this many images, else retrieval:20
@@ -244,7 +247,9 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
             C.import_features(db_path, ids, lambda n: h5io.read_keypoints(feats, n))
 
             C.import_matches(db_path, ids, pairs, lambda a, b: h5io.read_matches(matches, a, b)[0])
-            n_verified = C.verify(db_path, pairs, min_num_inliers=opts.min_num_inliers)
+            n_verified = C.verify(db_path, pairs, min_num_inliers=opts.min_num_inliers,
+                                  ransac={"min_inlier_ratio": opts.verify_min_inlier_ratio,
+                                          "max_num_trials": opts.verify_max_num_trials})
             stages["database"] = {"fp": db_fp, "ids": ids, "verified_pairs": n_verified}
             stages.pop("mapping", None)
             run.save(stages=stages)
