@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 from typing import List, Optional
 
-from . import __version__, logger
+from .log import __version__, logger
 from .errors import UserError
 
 # name → module; modules are imported lazily so `fmrt-sfm --help` stays fast

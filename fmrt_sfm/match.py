@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import logger
+from .log import logger
 from .device import resolve_device
 from .errors import UserError
 from .io import h5 as h5io

@@ -26,7 +26,7 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple, Union
 import cv2
 import numpy as np
 
-from . import logger
+from .log import logger
 from .errors import UserError
 from .image import IMAGE_EXTENSIONS, natural_key, walk_images
 from .io.atomic import write_text_atomic

@@ -25,7 +25,7 @@ from typing import Dict, List
 import numpy as np
 import torch
 
-from fmrt_sfm.commands.evaluate import matcher_conf
+from fmrt_sfm.matchers.registry import conf_for
 from fmrt_sfm.datasets.multiview import MultiViewDataset
 from fmrt_sfm.eval import metrics as M
 from fmrt_sfm.eval.runner import resized_hw
@@ -63,7 +63,7 @@ def epipolar_px(k0, k1, sample, resize) -> np.ndarray:
 def measure(scene: Path, pairs: str, weights, resize: int) -> Dict[str, object]:
     torch.set_num_threads(1)
     ds = MultiViewDataset(scene, pairs=pairs)
-    m = load_matcher(matcher_conf("fmrt", resize, weights))
+    m = load_matcher(conf_for("fmrt", weights, resize or 0))
     fmb = m.model.fmb
     fmb.return_heatmap = True
     errs: Dict[str, List[np.ndarray]] = {}

@@ -95,7 +95,7 @@ def main(argv=None):
     ap.add_argument("--sceaux-side", type=int, default=1024)
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
-    from fmrt_sfm.commands.demo import DEMO_DIR, DEMO_PAIRS
+    from fmrt_sfm.sfm.demo import DEMO_DIR, DEMO_PAIRS
 
     scenes = [("demo: Lund street, 12 frames at 640 px (sequential:4; no ground truth)", DEMO_DIR / "images",
                DEMO_PAIRS, None)]

@@ -321,8 +321,7 @@ def test_megadepth_malformed_roots_name_the_file(tmp_path):
 
 
 def test_megadepth_training_source_feeds_supervision(tmp_path):
-    import fmrt_sfm.datasets.megadepth  # noqa: F401  (importing it registers the source)
-    from fmrt_sfm.training.sources import SOURCES
+    from fmrt_sfm.training.sources import SOURCES  # every source is registered there, explicitly
     from fmrt_sfm.training.supervision import coarse_supervision
     from fmrt_sfm.training.train import TrainConfig, collate
 

@@ -12,7 +12,8 @@ import pycolmap
 import pytest
 import torch
 
-from fmrt_sfm.datasets.sfm_labels import (SceneLabels, compare_with_gt, gt_cameras, label_scenes, read_index)
+from fmrt_sfm.datasets.sfm_labels import SceneLabels, gt_cameras, read_index
+from fmrt_sfm.sfm.labels import compare_with_gt, label_scenes
 from fmrt_sfm.errors import UserError
 
 PHOTOS = Path(__file__).parent / "data" / "photos"

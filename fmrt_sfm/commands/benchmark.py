@@ -344,7 +344,7 @@ def _fmt_table(results: List[Dict[str, Any]], k: int) -> str:
 
 
 def _run_model(args) -> int:
-    from .. import logger
+    from ..log import logger
 
     sizes = _parse_sizes(args.sizes)
     models = [m.strip() for m in args.models.split(",") if m.strip()]
@@ -420,13 +420,13 @@ def run(args) -> int:  # the CLI contract (module-level run); dispatch happens t
 
 
 def _main(argv: Optional[List[str]] = None) -> int:
+    """The measuring subprocess (``--worker SPEC``); users run ``fmrt-sfm benchmark``."""
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) == 2 and argv[0] == "--worker":
         print(json.dumps(_worker(json.loads(argv[1]))))
         return 0
-    from ..cli import main
-
-    return main(["benchmark", *argv])
+    print("usage: fmrt-sfm benchmark ... (this module's entry point only runs measuring workers)", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":

@@ -121,7 +121,7 @@ def _add_label(dsub) -> None:
 
 
 def _run_label(args) -> int:
-    from ..datasets.sfm_labels import label_scenes
+    from ..sfm.labels import label_scenes
 
     scenes = [s.strip() for s in args.scenes.split(",") if s.strip()] if args.scenes else None
     index = label_scenes(args.root, args.out, args.work, args.matcher, scenes, overwrite=args.overwrite,

@@ -3,8 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-DEMO_DIR = Path(__file__).resolve().parents[1] / "demo" / "lund"
-DEMO_PAIRS = "sequential:4"
+from ..sfm.demo import DEMO_CAMERA_MODE, DEMO_DIR, DEMO_PAIRS
 
 
 def add_parser(sub):
@@ -22,7 +21,7 @@ def add_parser(sub):
 def run(args) -> int:
     from ..sfm.reconstruct import ReconstructOptions, format_summary, reconstruct
 
-    opts = ReconstructOptions(matcher=args.matcher, pairs=DEMO_PAIRS, camera_mode="single", plots=2,
+    opts = ReconstructOptions(matcher=args.matcher, pairs=DEMO_PAIRS, camera_mode=DEMO_CAMERA_MODE, plots=2,
                               device=args.device)
     s = reconstruct(DEMO_DIR / "images", args.out, opts, overwrite=args.overwrite, progress=not args.no_progress)
     print(format_summary(s))

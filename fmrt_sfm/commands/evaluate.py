@@ -18,7 +18,7 @@ import json
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
 
-from .. import logger
+from ..log import logger
 from ..errors import UserError
 
 DEFAULT_MATCHERS = "fmrt,sift,disk+lightglue"
@@ -118,17 +118,10 @@ def open_dataset(fmt: str, root: Path, synth_seed: int = 0, synth_sequences: Opt
 
 
 def matcher_conf(name: str, resize: Optional[int], weights: Optional[Path]) -> Dict[str, Any]:
-    from ..matchers.registry import get_conf
+    """Every matcher at the same --resize (0: original size); --weights only where it applies."""
+    from ..matchers.registry import conf_for
 
-    conf = get_conf(name)
-    conf.setdefault("preprocessing", {})["resize_max"] = resize or None
-    if weights is not None:
-        if conf["model"].get("name") != "fmrt":
-            return conf
-        if not Path(weights).is_file():
-            raise UserError(f"{weights}: FMRT weights file not found (--weights)")
-        conf["model"]["weights"] = str(weights)
-    return conf
+    return conf_for(name, weights, resize or 0, weights_only_where_used=True)
 
 
 def _factory(conf: Dict[str, Any], device: str, fingerprints: Dict[str, Any], name: str,

@@ -58,20 +58,10 @@ def _formatter():
 
 def run(args) -> int:
     from ..match import DEFAULT_CACHE_MB, run_match_stage
-    from ..matchers.registry import get_conf
+    from ..matchers.registry import conf_for
     from ..pairs import list_images
 
-    conf = get_conf(args.matcher)
-    if args.weights is not None:
-        if conf["model"]["name"] != "fmrt":
-            raise UserError(f"--weights applies to the fmrt matcher, not {args.matcher!r}")
-        if not args.weights.is_file():
-            raise UserError(f"{args.weights}: weights file not found (--weights)")
-        conf["model"]["weights"] = str(args.weights)
-    if args.resize is not None:
-        if args.resize < 0:
-            raise UserError(f"--resize {args.resize}: must be ≥ 0")
-        conf["preprocessing"] = {**conf.get("preprocessing", {}), "resize_max": args.resize or None}
+    conf = conf_for(args.matcher, args.weights, args.resize)
     unquantized = []
     if args.unquantized:
         names = list_images(args.images)

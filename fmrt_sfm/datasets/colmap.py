@@ -16,7 +16,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from .. import logger
+from ..log import logger
 from .common import DatasetError, PairDataset, PathLike, Problem, load_image, problem_of, read_pairs_file
 
 MODEL_DIRS = ("sparse/0", "sparse", ".")

@@ -5,10 +5,22 @@ ROOT holds images (recursively; names are POSIX paths relative to ROOT, as in hl
 """
 from __future__ import annotations
 
+import zlib
 from pathlib import Path
-from typing import List, Optional
+from typing import List, Optional, Tuple
 
 from .common import DatasetError, PairDataset, PathLike, Problem, list_images, load_image, pair_indices, read_pairs_file
+
+
+def split_photos(root: PathLike, val_fraction: float = 0.1) -> Tuple[List[Path], List[Path]]:
+    """Deterministic (train, validation) split of a photo pool by a hash of the file name (the
+    homographic and rendered training sources share it, so validation photos stay unseen)."""
+    photos = list_images(root)
+    if not photos:
+        raise DatasetError(f"{root}: no photos found for the training sources")
+    val = [p for p in photos if zlib.crc32(p.name.encode()) % 1000 < val_fraction * 1000]
+    train = [p for p in photos if p not in val]
+    return train, val
 
 
 class FolderDataset(PairDataset):

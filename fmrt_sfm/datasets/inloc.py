@@ -327,3 +327,24 @@ def _rule_cutouts(root: Path, rep, max_decode=None, pairs=None, **opts) -> List[
 
 
 RULES = {"inloc_cutouts_complete": _rule_cutouts}
+
+
+# -- writing (the layout read above; the renderer and the RGB-D-as-InLoc adapter use it) -------------
+def inloc_cutout_name(scan: str, yaw: int, pitch: int) -> str:
+    return f"DUC_cutout_{scan}_{yaw}_{pitch}.jpg"
+
+
+def format_matrix(M: np.ndarray) -> str:
+    return "".join(" ".join(f"{v:.17g}" for v in row) + "\n" for row in np.asarray(M, np.float64))
+
+
+def write_inloc_alignment(root: Path, floor: str, scan: str, P_after: np.ndarray, P_before: np.ndarray) -> str:
+    """``database/alignments/<floor>/transformations/DUC_trans_<scan>.txt``: P_before_GICP on
+    lines 1–4 and P_after_GICP (scan → floor, the one to use) on lines 7–10 (0-based)."""
+    rel = f"database/alignments/{floor}/transformations/DUC_trans_{scan}.txt"
+    text = (f"{floor} scan {scan} -> {floor} floor frame, P_before_GICP\n" + format_matrix(P_before) + "\n"
+            + "P_after_GICP\n" + format_matrix(P_after))
+    p = Path(root) / rel
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(text)
+    return rel

@@ -21,7 +21,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 
-from .. import logger
+from ..log import logger
 from .base import to_network_sample
 from .common import (DatasetError, PairDataset, PathLike, Problem, check_K, check_rigid, load_image, problem_of,
                      validate_depth)
@@ -303,15 +303,6 @@ def training_source(spec: Dict[str, Any], cfg, seed: int) -> MegaDepthTraining:
                                  "max_pairs_per_scene") if k in spec}
     pairs = MegaDepthDataset(spec["root"], seed=seed, **opts)
     return MegaDepthTraining(pairs, tuple(cfg.size), keep_aspect=spec.get("keep_aspect", True))
-
-
-def _register():
-    from ..training.sources import register_source
-
-    register_source("megadepth", training_source)
-
-
-_register()
 
 
 # --------------------------------------------------------------------------- check rules

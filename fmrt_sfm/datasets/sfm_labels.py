@@ -1,4 +1,5 @@
-"""Correspondence labels for real photos, made by SfM (no ground truth needed).
+"""Correspondence labels for real photos, made by SfM (no ground truth needed): the format, its
+readers and the ground-truth camera readers. The labelling pipeline is fmrt_sfm.sfm.labels.
 
 ``fmrt-sfm datasets label`` reconstructs every scene of a multi-view folder (the layout of
 ``train_multiview``: ``<scene>/images/`` plus optional ``SOURCE.txt``, ``filelist.txt`` and ``gt/``;
@@ -34,9 +35,9 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import h5py
 import numpy as np
 
-from .. import __version__, logger
+from ..log import __version__
 from ..errors import UserError
-from ..io.atomic import atomic_path, write_json_atomic
+from ..io.atomic import atomic_path, file_sha256
 
 LABEL_FORMAT = "fmrt-sfm-sfm-labels/1"
 INDEX_FILE = "index.json"
@@ -151,39 +152,6 @@ def relative_pose_errors(poses: Dict[str, np.ndarray], gt: Dict[str, np.ndarray]
     return out
 
 
-def compare_with_gt(poses: Dict[str, np.ndarray], gt: Dict[str, np.ndarray]) -> Dict[str, Any]:
-    """How close SfM cameras are to ground truth: camera-centre error after a similarity
-    alignment (% of the GT centres' spread) and the pairwise relative-pose error (max of rotation
-    and translation-direction angles, deg) with its AUC@5/10/20 (%)."""
-    import pycolmap
-
-    from ..eval.metrics import pose_auc
-
-    names = sorted(set(poses) & set(gt))
-    res: Dict[str, Any] = {"images_compared": len(names)}
-    if len(names) < 3:
-        return res
-
-    def centre(T):
-        return -T[:3, :3].T @ T[:3, 3]
-
-    src = np.stack([centre(poses[n]) for n in names])
-    tgt = np.stack([centre(gt[n]) for n in names])
-    sim = pycolmap.estimate_sim3d(src, tgt)
-    if sim is not None:
-        M = np.asarray(sim.matrix())
-        err = np.linalg.norm(src @ M[:, :3].T + M[:, 3] - tgt, axis=1)
-        spread = float(np.linalg.norm(tgt - tgt.mean(0), axis=1).max())
-        res.update(centre_err_median_pct=round(100 * float(np.median(err)) / spread, 3),
-                   centre_err_max_pct=round(100 * float(err.max()) / spread, 3))
-    pair_err = relative_pose_errors(poses, gt)
-    errs = [pair_err[(a, b)] for i, a in enumerate(names) for b in names[i + 1:]]
-    auc = pose_auc(errs, (5, 10, 20))
-    res.update(pairs_compared=len(errs), rel_pose_err_median_deg=round(float(np.median(errs)), 3),
-               rel_pose_auc=[round(100 * auc[f"auc@{t}"], 2) for t in (5, 10, 20)])
-    return res
-
-
 # -- writing the labels ---------------------------------------------------------------------------
 def write_scene_labels(rec, path: Path, scene: str, teacher: Dict[str, Any], images_root: str,
                        min_shared: int = MIN_SHARED, gt: Optional[Dict[str, np.ndarray]] = None) -> Dict[str, Any]:
@@ -253,128 +221,6 @@ def write_scene_labels(rec, path: Path, scene: str, teacher: Dict[str, Any], ima
     return {"images": len(ims), "pairs_off_gt": bad, "points3D": len(pid_list), "observations": int(sum(len(o) for o in obs)),
             "pairs": len(rows), "pairs_overlap_0.1_0.7": int(((ov >= 0.1) & (ov <= 0.7)).sum()),
             "mean_reprojection_error": round(float(rec.compute_mean_reprojection_error()), 3)}
-
-
-def choose_camera_mode(scene: Path) -> str:
-    """``single`` when every image has the same size and none carries EXIF (one camera moved
-    around: turntables, video, the Strecha and Middlebury sets), else COLMAP's ``auto``."""
-    import cv2
-
-    from ..image import walk_images
-
-    sizes, exif = set(), False
-    for n in walk_images(scene / "images")[0]:
-        data = (scene / "images" / n).read_bytes()
-        exif |= b"Exif\x00\x00" in data[:65536]
-        im = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8)
-        sizes.add(None if im is None else im.shape)
-    return "single" if len(sizes) == 1 and not exif else "auto"
-
-
-def label_scenes(root: Path, out: Path, work: Optional[Path] = None, matcher: str = DEFAULT_TEACHER,
-                 scenes: Optional[Sequence[str]] = None, overwrite: bool = False, progress: bool = True,
-                 min_shared: int = MIN_SHARED) -> Dict[str, Any]:
-    """Label every scene of ``root`` into ``out`` (see the module doc); the teacher's matches and
-    models stay in ``work`` (default ``out/work``), so a re-run resumes and an interrupted run loses
-    at most the scene in progress. Returns the index written to ``out/index.json``."""
-    import pycolmap
-
-    from ..sfm.reconstruct import ReconstructOptions, StageFailed, reconstruct
-
-    root, out = Path(root), Path(out)
-    work = Path(work) if work else out / "work"
-    names = list(scenes) if scenes else list_scenes(root)
-    unknown = [s for s in names if not (root / s / "images").is_dir()]
-    if unknown:
-        raise UserError(f"{root}: no scene {unknown[0]!r} (a folder with images/)")
-    out.mkdir(parents=True, exist_ok=True)
-    index_path = out / INDEX_FILE
-    index: Dict[str, Any] = {}
-    if index_path.is_file():
-        try:
-            index = json.loads(index_path.read_text())
-        except json.JSONDecodeError:
-            index = {}
-    if index.get("format") not in (None, LABEL_FORMAT):
-        raise UserError(f"{index_path}: a label set of another format ({index.get('format')}); use another --out")
-    index.update(format=LABEL_FORMAT, teacher=matcher, fmrt_sfm=__version__, pycolmap=pycolmap.__version__,
-                 min_shared=min_shared, root=str(root.resolve()))
-    index.setdefault("scenes", {})
-    for s in names:
-        label_path = out / f"{s}.h5"
-        if label_path.is_file() and not overwrite and s in index["scenes"]:
-            logger.info("%s: labelled already (%s)", s, label_path)
-            continue
-        mode = choose_camera_mode(root / s)
-        # every pair of images, in sorted-name order (a pairs file, so that the teacher's matches
-        # do not depend on how a later version orders folder listings)
-        from ..pairs import list_images, pairs_exhaustive, write_pairs_file
-
-        names_s = sorted(list_images(root / s / "images"))
-        pairs_file = work / s / "pairs-teacher.txt"
-        if len(names_s) <= MAX_EXHAUSTIVE:
-            write_pairs_file(pairs_file, pairs_exhaustive(names_s))
-        else:  # rings and sequences: neighbours in name order, the ring closed
-            n = len(names_s)
-            write_pairs_file(pairs_file, [(names_s[i], names_s[(i + d) % n]) for i in range(n)
-                                          for d in range(1, WINDOW + 1) if i < (i + d) % n or i + d >= n])
-        gt, kind = gt_cameras(root / s)
-        # with ground truth, both camera modes are tried and the one that agrees better is kept
-        modes = [mode] + ([m for m in ("single", "auto") if m != mode] if gt is not None else [])
-        tried: Dict[str, Any] = {}
-        best = None
-        for md in modes:
-            opts = ReconstructOptions(matcher=matcher, pairs=f"file:{Path(pairs_file).resolve()}", camera_mode=md,
-                                      matches=str((work / s / "matches").resolve()))
-            logger.info("%s: reconstructing with %s (camera mode %s)", s, matcher, md)
-            try:
-                # work/<scene>/sfm-<mode> is this command's own scratch: a model made with other
-                # teacher options is replaced (the teacher's matches, the expensive part, are reused
-                # or refused by the match stage's own fingerprint)
-                summ = reconstruct(root / s / "images", work / s / f"sfm-{md}", opts, overwrite=True,
-                                   progress=progress)
-            except StageFailed as e:
-                tried[md] = {"error": str(e)}
-                continue
-            err = 0.0
-            if gt is not None:
-                r = pycolmap.Reconstruction(summ["model"])
-                ps = {im.name: np.vstack([np.asarray(im.cam_from_world().matrix()), [0, 0, 0, 1]])
-                      for im in r.images.values() if im.has_pose}
-                chk = compare_with_gt(ps, gt)
-                err = chk.get("rel_pose_err_median_deg", float("inf"))
-                tried[md] = {"registered": summ["images_registered"], "rel_pose_err_median_deg": err}
-            if best is None or err < best[0]:
-                best = (err, md, summ)
-        if best is None:
-            logger.warning("%s: no model (%s); no labels", s, tried)
-            index["scenes"][s] = {"error": "; ".join(f"{k}: {v['error']}" for k, v in tried.items())}
-            write_json_atomic(index_path, index, indent=1, sort_keys=True)
-            continue
-        _, mode, summ = best
-        rec = pycolmap.Reconstruction(summ["model"])
-        teacher = {"matcher": matcher, "matcher_conf": summ["matcher_conf"],
-                   "pairs": "exhaustive" if len(names_s) <= MAX_EXHAUSTIVE else f"name-order window {WINDOW}, ring",
-                   "camera_mode": mode, "camera_modes_tried": tried or None,
-                   "mapping_attempts": summ.get("mapping_attempts")}
-        info = write_scene_labels(rec, label_path, s, teacher, images_root=f"{s}/images", min_shared=min_shared,
-                                  gt=gt)
-        info.update(images_given=summ["images_given"], camera_mode=mode, unregistered=summ.get("unregistered", []))
-        if gt is not None:
-            poses = {im.name: np.asarray(im.cam_from_world().matrix()) for im in rec.images.values() if im.has_pose}
-            poses = {n: np.vstack([T, [0, 0, 0, 1]]) for n, T in poses.items()}
-            info["gt_check"] = {"kind": kind, **compare_with_gt(poses, gt)}
-        else:
-            info["gt_check"] = {"kind": kind}
-        from ..matchers.base import file_sha256
-
-        info["sha256"] = file_sha256(label_path)
-        index["scenes"][s] = info
-        write_json_atomic(index_path, index, indent=1, sort_keys=True)
-        logger.info("%s: %d/%d images, %d points, %d pairs%s", s, info["images"], info["images_given"],
-                    info["points3D"], info["pairs"],
-                    f"; vs GT: {info['gt_check']}" if "rel_pose_auc" in info["gt_check"] else "")
-    return index
 
 
 # -- reading --------------------------------------------------------------------------------------
@@ -455,6 +301,29 @@ def read_index(labels: Path) -> Dict[str, Any]:
     return json.loads(p.read_text())
 
 
+# The declared split of ../shared/data/train_multiview (docs/training.md). Same-place scenes stay
+# together (the two Herz-Jesu captures; the two castle captures).
+VALIDATION_SCENES = ("strecha_herz_jesus_p8", "strecha_herz_jesus_p25", "alicevision_buddha",
+                     "vggsfm_british_museum", "mast3r_nle_tower")
+
+
+def split_scenes(index: Dict[str, Any], split: str, scenes: Optional[Sequence[str]] = None) -> List[str]:
+    """Scenes of a label set in ``split`` ("train", "val" or "all"), or exactly ``scenes``."""
+    have = sorted(s for s, v in index.get("scenes", {}).items() if "error" not in v)
+    if scenes:
+        missing = [s for s in scenes if s not in have]
+        if missing:
+            raise UserError(f"label set has no scene {missing[0]!r}; it has {', '.join(have)}")
+        return list(scenes)
+    if split == "all":
+        return have
+    if split == "val":
+        return [s for s in have if s in VALIDATION_SCENES]
+    if split == "train":
+        return [s for s in have if s not in VALIDATION_SCENES]
+    raise UserError(f"sfm_labels split must be train, val or all, got {split!r}")
+
+
 # -- readers (fmrt_sfm.datasets.registry: formats "multiview_folder" and "sfm_labels") -----------
 from .common import PairDataset, Problem, load_image  # noqa: E402 - readers below use the base
 
@@ -509,8 +378,6 @@ class SfMLabelsDataset(PairDataset):
                  max_overlap: float = 0.7, min_shared: int = 50, grayscale: bool = False,
                  resize_max: Optional[int] = None):
         super().__init__(root, resize_max)
-        from ..training.real_pairs import split_scenes
-
         index = read_index(self.root)
         self.images_root = Path(images) if images else Path(index.get("root", ""))
         self.grayscale = grayscale
@@ -562,8 +429,6 @@ def _rule_labels(root: Path, rep, max_decode=None, **opts) -> List[Problem]:
         return [Problem(str(root / INDEX_FILE), str(e).split(": ", 1)[-1])]
     if index.get("format") != LABEL_FORMAT:
         out.append(Problem(str(root / INDEX_FILE), f"format is {index.get('format')!r}, expected {LABEL_FORMAT!r}"))
-    from ..matchers.base import file_sha256
-
     for s, v in index.get("scenes", {}).items():
         if "error" in v:
             continue

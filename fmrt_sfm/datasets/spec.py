@@ -23,7 +23,7 @@ from typing import Any, Callable, Dict, List, Optional
 import cv2
 import numpy as np
 
-from .. import logger
+from ..log import logger
 from .common import DatasetError, Problem, as_str_list, check_homography, check_rigid, read_matrix_text
 
 DEFAULT_MAX_DECODE = 50  # per entry: how many heavy files (images, depth, .mat) are decoded by default

@@ -20,6 +20,8 @@ from typing import Dict, Iterable, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
+from ..geometry import angle_error_mat, angle_error_vec  # noqa: F401 (one home: fmrt_sfm.geometry)
+
 POSE_THRESHOLDS = (5, 10, 20)  # degrees, AUC@5/10/20
 EPI_THRESHOLDS = (5e-4, 1e-4)  # symmetric epipolar distance (normalized coordinates, squared form)
 CORNER_THRESHOLDS = (1, 3, 5)  # px, HPatches corner accuracy
@@ -37,21 +39,6 @@ __all__ = [
 # ----------------------------------------------------------------------------------------------
 # relative pose
 # ----------------------------------------------------------------------------------------------
-def angle_error_mat(R1: np.ndarray, R2: np.ndarray) -> float:
-    """Angle (degrees) of the rotation R1ᵀ·R2: arccos((trace − 1) / 2), clipped for round-off."""
-    cos = (np.trace(np.asarray(R1, np.float64).T @ np.asarray(R2, np.float64)) - 1.0) / 2.0
-    return float(np.rad2deg(np.abs(np.arccos(np.clip(cos, -1.0, 1.0)))))
-
-
-def angle_error_vec(v1: np.ndarray, v2: np.ndarray) -> float:
-    """Angle (degrees) between two vectors (0–180). ∞ if either is zero-length."""
-    v1, v2 = np.asarray(v1, np.float64).ravel(), np.asarray(v2, np.float64).ravel()
-    n = np.linalg.norm(v1) * np.linalg.norm(v2)
-    if n == 0:
-        return float("inf")
-    return float(np.rad2deg(np.arccos(np.clip(np.dot(v1, v2) / n, -1.0, 1.0))))
-
-
 def relative_pose_error(T_0to1: np.ndarray, R: np.ndarray, t: np.ndarray,
                         ignore_gt_t_thr: float = 0.0) -> Tuple[float, float]:
     """(t_err, R_err) in degrees, as LoFTR's ``relative_pose_error``.

@@ -45,7 +45,7 @@ from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Seque
 
 import numpy as np
 
-from .. import logger
+from ..log import logger
 from ..errors import UserError
 from . import metrics as M
 

@@ -43,7 +43,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Union
 
-from .. import logger
+from ..log import logger
 from ..errors import UserError
 from .atomic import read_json_or_none, write_json_atomic
 

@@ -31,7 +31,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .. import logger
+from ..log import logger
 from ..datasets import inloc as D
 from ..errors import UserError
 from ..io import h5 as h5io

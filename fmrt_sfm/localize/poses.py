@@ -27,10 +27,10 @@ from typing import Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Uni
 
 import numpy as np
 
-from .. import logger
+from ..log import logger
 from ..errors import UserError
 from ..io.atomic import write_text_atomic
-from ..eval.metrics import angle_error_mat
+from ..geometry import angle_error_mat, qvec_to_rotmat, rotmat_to_qvec  # noqa: F401 (re-exported)
 
 PathLike = Union[str, Path]
 DEFAULT_THRESHOLDS: Tuple[Tuple[float, float], ...] = ((0.25, 10.0), (0.5, 10.0), (1.0, 10.0))
@@ -41,27 +41,7 @@ class PosesFileError(UserError, ValueError):
     """A poses file that cannot be read as ``name qw qx qy qz tx ty tz [label]`` lines."""
 
 
-# -- rotations ---------------------------------------------------------------------------------
-def qvec_to_rotmat(q: Sequence[float]) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) → 3×3 rotation matrix (COLMAP/hloc convention)."""
-    w, x, y, z = (float(v) for v in q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
-def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
-    """3×3 rotation matrix → unit quaternion (w, x, y, z) with w ≥ 0 (COLMAP's eigenvector method)."""
-    Rxx, Ryx, Rzx, Rxy, Ryy, Rzy, Rxz, Ryz, Rzz = np.asarray(R, np.float64).flat
-    K = np.array([[Rxx - Ryy - Rzz, 0, 0, 0],
-                  [Ryx + Rxy, Ryy - Rxx - Rzz, 0, 0],
-                  [Rzx + Rxz, Rzy + Ryz, Rzz - Rxx - Ryy, 0],
-                  [Ryz - Rzy, Rzx - Rxz, Rxy - Ryx, Rxx + Ryy + Rzz]]) / 3.0
-    vals, vecs = np.linalg.eigh(K)
-    q = vecs[[3, 0, 1, 2], np.argmax(vals)]
-    if q[0] < 0:
-        q = -q
-    return q / np.linalg.norm(q)
+# rotations: one home, fmrt_sfm.geometry (pycolmap's Rotation3d)
 
 
 @dataclass

@@ -54,7 +54,8 @@ def write_rgbd_database(root: Path, frames: Iterable[Tuple[str, Path, np.ndarray
     """
     from ..datasets.inloc import parse_cutout
     from ..image import read_image
-    from ..synthetic.writers import inloc_cutout_name, write_inloc_alignment, write_mat
+    from ..datasets.inloc import inloc_cutout_name, write_inloc_alignment
+    from ..datasets.matfile import write_mat
 
     root = Path(root)
     if "_" in floor or "/" in floor:

@@ -34,7 +34,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 from tqdm import tqdm
 
-from .. import __version__, logger
+from ..log import __version__, logger
 from ..errors import UserError
 from ..io.atomic import write_json_atomic as _write_json_atomic
 from .pnp import camera_from_string, camera_to_dict

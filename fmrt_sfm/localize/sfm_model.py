@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 import pycolmap
 
-from .. import logger
+from ..log import logger
 from ..errors import UserError
 from ..io import h5 as h5io
 from . import run as R

@@ -44,6 +44,7 @@ import torch
 from torch import nn
 
 from ..errors import UserError
+from ..io.atomic import file_sha256  # noqa: F401 (re-exported: matchers hash their weight files)
 
 
 class ConfError(UserError, KeyError):
@@ -168,14 +169,6 @@ class BaseMatcher(nn.Module):
             b = next(self.buffers(), None)
             return b.device if b is not None else torch.device("cpu")
         return p.device
-
-
-def file_sha256(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(chunk), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def state_dict_sha256(module: nn.Module) -> str:

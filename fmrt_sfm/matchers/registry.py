@@ -170,18 +170,28 @@ def get_conf(name_or_conf: Union[str, Mapping[str, Any]]) -> Dict[str, Any]:
     return base
 
 
-def conf_for(name: str, weights: Union[str, Path, None] = None, resize: Optional[int] = None) -> Dict[str, Any]:
-    """The named conf with a user's ``--weights`` file and ``--resize`` longer side applied.
+def conf_for(name: str, weights: Union[str, Path, None] = None, resize: Optional[int] = None, *,
+             weights_only_where_used: bool = False) -> Dict[str, Any]:
+    """The named conf with a user's ``--weights`` file and ``--resize`` longer side applied — the
+    one place the CLI's matcher options reach a conf (match, reconstruct, localize, evaluate).
 
-    ``weights`` is only valid for weight-file matchers (fmrt); ``resize`` falsy keeps the conf's.
+    ``weights`` is only valid for weight-file matchers (fmrt, trunk-mnn); with
+    ``weights_only_where_used`` (several matchers evaluated side by side) it is ignored for the
+    others. ``resize``: None keeps the conf's, 0 means the original size, > 0 the longer side.
     """
     conf = get_conf(name)
     if weights:
         if "weights" not in conf["model"]:
-            raise UserError(f"--weights applies to weight-file matchers (fmrt); {name!r} has none")
-        conf["model"]["weights"] = str(Path(weights).resolve())
-    if resize:
-        conf.setdefault("preprocessing", {})["resize_max"] = int(resize)
+            if not weights_only_where_used:
+                raise UserError(f"--weights applies to weight-file matchers (fmrt, trunk-mnn); {name!r} has none")
+        else:
+            if not Path(weights).is_file():
+                raise UserError(f"{weights}: FMRT weights file not found (--weights)")
+            conf["model"]["weights"] = str(Path(weights).resolve())
+    if resize is not None:
+        if int(resize) < 0:
+            raise UserError(f"--resize {resize}: must be ≥ 0 (0 keeps the original size)")
+        conf.setdefault("preprocessing", {})["resize_max"] = int(resize) or None
     return conf
 
 

@@ -15,7 +15,7 @@ from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 import numpy as np
 import pycolmap
 
-from .. import logger
+from ..log import logger
 from ..errors import UserError
 
 VERIFY_PAIRS_FILE = ".verify_pairs.txt"

@@ -27,7 +27,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import pycolmap
 
-from .. import __version__, logger
+from ..log import __version__, logger
 from ..errors import UserError
 from ..io.atomic import write_json_atomic
 from . import colmap as C
@@ -116,7 +116,7 @@ def _plot_pairs(image_dir: Path, features: Path, matches: Path, db_path: Path, i
     """Side-by-side match plots (green: verified inliers, red: rejected) for ``n`` spread-out pairs."""
     import cv2
 
-    from ..eval.report import match_panel
+    from ..plots import match_panel
     from ..image import read_image
     from ..io import h5 as h5io
 

@@ -30,7 +30,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 from tqdm import tqdm
 
-from .. import logger
+from ..log import logger
 from ..errors import UserError
 from .render import View, covisible, covisible_share, photometric_rgb, render, visibility
 from .scene import Camera, Scene, build_scene, intrinsics, look_at, plane_scene, room_scene, yaw_pitch_rotation

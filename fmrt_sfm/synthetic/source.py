@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import torch
 
-from .. import logger
+from ..log import logger
 from .render import covisible_share, photometric_rgb, render
 from .scene import Camera, Scene, build_scene, intrinsics
 from .textures import PhotoPool, TextureFactory, check_photo_root
@@ -152,7 +152,7 @@ def training_source(spec: Dict[str, Any], cfg, seed: int) -> RenderedPairs:
     (["room", "street"]), scenes_per_epoch (8), max_angle (45°, largest viewing-direction change),
     min_overlap (0.25), photometric (1.0), hfov ([45, 75]°), texture_size (128), supersample (1)."""
     from ..errors import UserError
-    from ..training.sources import split_photos
+    from ..datasets.folder import split_photos
 
     unknown = set(spec) - TRAIN_KEYS
     if unknown:
@@ -175,12 +175,3 @@ def training_source(spec: Dict[str, Any], cfg, seed: int) -> RenderedPairs:
                              photos=photos, **kw)
     except ValueError as e:
         raise UserError(str(e)) from e
-
-
-def _register():
-    from ..training.sources import register_source
-
-    register_source("rendered", training_source)
-
-
-_register()

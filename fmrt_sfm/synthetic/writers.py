@@ -40,8 +40,11 @@ from typing import Dict, Iterable, Iterator, List, Sequence, Tuple
 import cv2
 import numpy as np
 
-from .. import logger
+from ..log import logger
+from ..datasets.inloc import format_matrix, inloc_cutout_name, write_inloc_alignment  # noqa: F401 (beside the reader)
+from ..datasets.matfile import write_mat  # noqa: F401 (beside the reader)
 from ..errors import UserError
+from ..geometry import qvec_to_rotmat, rotmat_to_qvec  # noqa: F401 (re-exported)
 
 MEGADEPTH_IMAGES = "Undistorted_SfM/{scene}/images"
 MEGADEPTH_DEPTHS = "phoenix/S6/zl548/MegaDepth_v1/{scene}/dense0/depths"
@@ -100,33 +103,10 @@ def write_depth_h5(path: Path, depth: np.ndarray) -> None:
         f.create_dataset("depth", data=np.asarray(depth, np.float32), compression="gzip", compression_opts=4)
 
 
-def format_matrix(M: np.ndarray) -> str:
-    return "".join(" ".join(f"{v:.17g}" for v in row) + "\n" for row in np.asarray(M, np.float64))
-
-
 def write_matrix_text(path: Path, M: np.ndarray) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(format_matrix(M))
-
-
-def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
-    """Rotation matrix → unit quaternion (w, x, y, z), w ≥ 0 (COLMAP/hloc order)."""
-    R = np.asarray(R, np.float64)
-    K = np.array([[R[0, 0] - R[1, 1] - R[2, 2], 0, 0, 0],
-                  [R[1, 0] + R[0, 1], R[1, 1] - R[0, 0] - R[2, 2], 0, 0],
-                  [R[2, 0] + R[0, 2], R[2, 1] + R[1, 2], R[2, 2] - R[0, 0] - R[1, 1], 0],
-                  [R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1], R[0, 0] + R[1, 1] + R[2, 2]]]) / 3.0
-    w, V = np.linalg.eigh(K)
-    q = V[[3, 0, 1, 2], np.argmax(w)]
-    return -q if q[0] < 0 else q
-
-
-def qvec_to_rotmat(q: Sequence[float]) -> np.ndarray:
-    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def write_poses(path: Path, entries: Iterable[Tuple]) -> None:
@@ -141,46 +121,7 @@ def write_poses(path: Path, entries: Iterable[Tuple]) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
-# MATLAB Level 5 MAT-file
-_MI_INT8, _MI_INT32, _MI_UINT32, _MI_SINGLE, _MI_DOUBLE, _MI_MATRIX, _MI_COMPRESSED = 1, 5, 6, 7, 9, 14, 15
-_MX_CLASS = {np.dtype(np.float64): (6, _MI_DOUBLE), np.dtype(np.float32): (7, _MI_SINGLE)}
-
-
-def _element(typ: int, payload: bytes) -> bytes:
-    return struct.pack("<II", typ, len(payload)) + payload + b"\0" * ((-len(payload)) % 8)
-
-
-def write_mat(path: Path, variables: Dict[str, np.ndarray], compress: bool = True) -> None:
-    """Write float64/float32 arrays as a MATLAB Level 5 MAT-file (little-endian).
-
-    Layout: 128-byte header (116 bytes of text, 8 bytes subsystem offset, version 0x0100, endian
-    indicator "IM"), then per variable one miMATRIX element — array flags (miUINT32: class,
-    nzmax), dimensions (miINT32), name (miINT8), real part (miDOUBLE or miSINGLE, column-major),
-    each sub-element padded to 8 bytes — wrapped in a zlib miCOMPRESSED element if ``compress``.
-    """
-    path = Path(path)
-    header = f"MATLAB 5.0 MAT-file, Platform: fmrt-sfm, Created on: {time.strftime('%a %b %d %H:%M:%S %Y')}"
-    out = [header.encode("ascii")[:116].ljust(116, b" "), b"\0" * 8, struct.pack("<H", 0x0100), b"IM"]
-    for name, arr in variables.items():
-        arr = np.asarray(arr)
-        if arr.dtype not in _MX_CLASS:
-            raise ValueError(f"{path}: variable {name!r}: only float64/float32 arrays are written, got {arr.dtype}")
-        if not name.isidentifier() or len(name) > 63:
-            raise ValueError(f"{path}: {name!r} is not a valid MATLAB variable name")
-        cls, mi = _MX_CLASS[arr.dtype]
-        dims = arr.shape if arr.ndim >= 2 else (1, arr.size)
-        body = (_element(_MI_UINT32, struct.pack("<II", cls, 0))
-                + _element(_MI_INT32, struct.pack(f"<{len(dims)}i", *dims))
-                + _element(_MI_INT8, name.encode("ascii"))
-                + _element(mi, np.asarray(arr, arr.dtype.newbyteorder("<")).tobytes(order="F")))
-        mat = struct.pack("<II", _MI_MATRIX, len(body)) + body
-        if compress:
-            z = zlib.compress(mat, 1)  # level 1: 4× faster than 6, within 2 % of its size on XYZcut
-            out.append(struct.pack("<II", _MI_COMPRESSED, len(z)) + z)
-        else:
-            out.append(mat)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(b"".join(out))
+# MATLAB Level 5 MAT-file: written beside its reader, fmrt_sfm.datasets.matfile.write_mat
 
 
 # ---------------------------------------------------------------------------------------------
@@ -234,28 +175,12 @@ def write_hpatches_sequence(root: Path, seq: str, images: Sequence[np.ndarray], 
 
 # ---------------------------------------------------------------------------------------------
 # InLoc
-def inloc_cutout_name(scan: str, yaw: int, pitch: int) -> str:
-    return f"DUC_cutout_{scan}_{yaw}_{pitch}.jpg"
-
-
 def write_inloc_cutout(root: Path, floor: str, scan: str, yaw: int, pitch: int, rgb: np.ndarray,
                        xyz_scan: np.ndarray, dtype=np.float32) -> str:
     """Cutout image + ``.jpg.mat`` with XYZcut (scan frame); returns the path relative to root."""
     rel = f"database/cutouts/{floor}/{scan}/{inloc_cutout_name(scan, yaw, pitch)}"
     write_image(Path(root) / rel, rgb)
     write_mat(Path(root) / (rel + ".mat"), {"XYZcut": np.asarray(xyz_scan, dtype)})
-    return rel
-
-
-def write_inloc_alignment(root: Path, floor: str, scan: str, P_after: np.ndarray, P_before: np.ndarray) -> str:
-    """``database/alignments/<floor>/transformations/DUC_trans_<scan>.txt``: P_before_GICP on
-    lines 1–4 and P_after_GICP (scan → floor, the one to use) on lines 7–10 (0-based)."""
-    rel = f"database/alignments/{floor}/transformations/DUC_trans_{scan}.txt"
-    text = (f"{floor} scan {scan} -> {floor} floor frame, P_before_GICP\n" + format_matrix(P_before) + "\n"
-            + "P_after_GICP\n" + format_matrix(P_after))
-    p = Path(root) / rel
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(text)
     return rel
 
 

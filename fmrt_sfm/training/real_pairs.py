@@ -26,33 +26,11 @@ import cv2
 import numpy as np
 import torch
 
-from ..datasets.sfm_labels import GT_AGREEMENT_DEG, SceneLabels, project, read_index, unproject
+from ..datasets.sfm_labels import (GT_AGREEMENT_DEG, VALIDATION_SCENES, SceneLabels, project,  # noqa: F401
+                                   read_index, split_scenes, unproject)
 from ..errors import UserError
 from ..model.fmb import CELL_OFFSET, COARSE_STRIDE
 from .homographic import photometric
-
-# The declared split of ../shared/data/train_multiview (docs/training.md). Same-place scenes stay
-# together (the two Herz-Jesu captures; the two castle captures).
-VALIDATION_SCENES = ("strecha_herz_jesus_p8", "strecha_herz_jesus_p25", "alicevision_buddha",
-                     "vggsfm_british_museum", "mast3r_nle_tower")
-
-
-def split_scenes(index: Dict[str, Any], split: str, scenes: Optional[Sequence[str]] = None) -> List[str]:
-    """Scenes of a label set in ``split`` ("train", "val" or "all"), or exactly ``scenes``."""
-    have = sorted(s for s, v in index.get("scenes", {}).items() if "error" not in v)
-    if scenes:
-        missing = [s for s in scenes if s not in have]
-        if missing:
-            raise UserError(f"label set has no scene {missing[0]!r}; it has {', '.join(have)}")
-        return list(scenes)
-    if split == "all":
-        return have
-    if split == "val":
-        return [s for s in have if s in VALIDATION_SCENES]
-    if split == "train":
-        return [s for s in have if s not in VALIDATION_SCENES]
-    raise UserError(f"sfm_labels split must be train, val or all, got {split!r}")
-
 
 def similarity(src_centre: np.ndarray, dst_centre: np.ndarray, scale: float, angle: float) -> np.ndarray:
     """2×3 affine x ↦ s·R(angle)·(x − src_centre) + dst_centre."""

@@ -1,24 +1,14 @@
 """Training data sources and their mixture (``TrainConfig.sources``)."""
 from __future__ import annotations
 
-import zlib
 from pathlib import Path
 from typing import Any, Callable, Dict, List
 
 import numpy as np
 import torch
 
-from .homographic import HomographicPairs, list_images
-
-
-def split_photos(root: Path, val_fraction: float = 0.1):
-    """Deterministic train/validation split of a photo pool by a hash of the file name."""
-    photos = list_images(root)
-    if not photos:
-        raise FileNotFoundError(f"{root}: no photos found for the homographic source")
-    val = [p for p in photos if zlib.crc32(p.name.encode()) % 1000 < val_fraction * 1000]
-    train = [p for p in photos if p not in val]
-    return train, val
+from ..datasets.folder import split_photos  # noqa: F401 (re-exported)
+from .homographic import HomographicPairs
 
 
 def _homographic(spec: Dict[str, Any], cfg, seed: int):
@@ -40,7 +30,26 @@ def _sfm_labels(spec: Dict[str, Any], cfg, seed: int):
                          photometric_strength=spec.get("photometric", 1.0))
 
 
-SOURCES: Dict[str, Callable] = {"homographic": _homographic, "sfm_labels": _sfm_labels}
+def _lazy(target: str) -> Callable:
+    """A factory that lives in a lower layer (datasets/, synthetic/), imported when first used;
+    those modules never import training/."""
+    def factory(spec, cfg, seed):
+        import importlib
+
+        mod, fn = target.split(":")
+        return getattr(importlib.import_module(mod), fn)(spec, cfg, seed)
+
+    factory.target = target
+    return factory
+
+
+# every training source, registered here (explicitly: no registration by import side effect)
+SOURCES: Dict[str, Callable] = {
+    "homographic": _homographic,
+    "sfm_labels": _sfm_labels,
+    "rendered": _lazy("fmrt_sfm.synthetic.source:training_source"),
+    "megadepth": _lazy("fmrt_sfm.datasets.megadepth:training_source"),
+}
 
 
 def register_source(name: str, factory: Callable) -> None:
@@ -84,9 +93,6 @@ class MixedPairs(torch.utils.data.Dataset):
 
 
 def build_sources(cfg, rank: int = 0, world: int = 1) -> MixedPairs:
-    from ..datasets import megadepth  # noqa: F401  (registers the "megadepth" source)
-    from ..synthetic import source  # noqa: F401  (registers the "rendered" source)
-
     seed = cfg.seed * 1000 + rank  # every rank sees different pairs
     dsets, weights = [], []
     for name, spec in cfg.sources.items():
@@ -103,7 +109,7 @@ def build_sources(cfg, rank: int = 0, world: int = 1) -> MixedPairs:
 
 def validation_batches(cfg) -> List[Dict[str, Any]]:
     """Fixed held-aside pairs: homographic pairs from the validation photos (never trained on)."""
-    from .train import collate
+    from .collate import collate
 
     spec = cfg.sources.get("homographic")
     if spec is None:

@@ -27,11 +27,12 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from .. import logger
+from ..log import logger
 from ..config import get_config
 from ..io.atomic import atomic_path
 from ..model import FMRT
 from ..weights import save_weights
+from .collate import collate  # noqa: F401 (re-exported)
 from .losses import fmrt_loss
 from .supervision import coarse_supervision
 
@@ -89,14 +90,6 @@ def lr_at(step: int, cfg: TrainConfig, base_lr: float) -> float:
     if step < warm:
         return base_lr * (0.1 + 0.9 * step / max(warm, 1))
     return base_lr * cfg.decay_gamma ** math.floor((step - warm) / (cfg.decay_every_epochs * cfg.epoch_steps))
-
-
-def collate(items: List[Dict[str, Any]]) -> Dict[str, Any]:
-    out: Dict[str, Any] = {}
-    for k in items[0]:
-        vals = [it[k] for it in items]
-        out[k] = torch.stack(vals) if torch.is_tensor(vals[0]) else vals
-    return out
 
 
 def _to(batch: Dict[str, Any], device) -> Dict[str, Any]:

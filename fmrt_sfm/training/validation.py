@@ -19,9 +19,8 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
-from ..datasets.sfm_labels import GT_AGREEMENT_DEG, SceneLabels, read_index, unproject
+from ..datasets.sfm_labels import GT_AGREEMENT_DEG, SceneLabels, read_index, split_scenes, unproject
 from ..eval.metrics import pose_auc, relative_pose_error
-from .real_pairs import split_scenes
 
 MatchFn = Callable[[np.ndarray, np.ndarray], Tuple[np.ndarray, np.ndarray]]
 

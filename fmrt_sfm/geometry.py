@@ -1,0 +1,40 @@
+"""One home for rotations and angular errors (pycolmap does the rotation algebra).
+
+Quaternions are (w, x, y, z) as in COLMAP's text files and hloc's pose files; pycolmap's
+``Rotation3d.quat`` is (x, y, z, w), converted here once.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import pycolmap
+
+
+def qvec_to_rotmat(q: Sequence[float]) -> np.ndarray:
+    """Quaternion (w, x, y, z), normalised first → 3×3 rotation matrix."""
+    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(np.asarray(q, np.float64))
+    return np.asarray(pycolmap.Rotation3d(np.array([x, y, z, w])).matrix(), np.float64)
+
+
+def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
+    """3×3 rotation matrix → unit quaternion (w, x, y, z) with w ≥ 0."""
+    x, y, z, w = np.asarray(pycolmap.Rotation3d(np.asarray(R, np.float64)).quat, np.float64)
+    q = np.array([w, x, y, z])
+    q = -q if q[0] < 0 else q
+    return q / np.linalg.norm(q)
+
+
+def angle_error_mat(R1: np.ndarray, R2: np.ndarray) -> float:
+    """Angle (degrees) of the rotation R1ᵀ·R2: arccos((trace − 1) / 2), clipped for round-off."""
+    cos = (np.trace(np.asarray(R1, np.float64).T @ np.asarray(R2, np.float64)) - 1.0) / 2.0
+    return float(np.rad2deg(np.abs(np.arccos(np.clip(cos, -1.0, 1.0)))))
+
+
+def angle_error_vec(v1: np.ndarray, v2: np.ndarray) -> float:
+    """Angle (degrees) between two vectors (0–180). ∞ if either is zero-length."""
+    v1, v2 = np.asarray(v1, np.float64).ravel(), np.asarray(v2, np.float64).ravel()
+    n = np.linalg.norm(v1) * np.linalg.norm(v2)
+    if n == 0:
+        return float("inf")
+    return float(np.rad2deg(np.arccos(np.clip(np.dot(v1, v2) / n, -1.0, 1.0))))
