@@ -51,7 +51,7 @@ from .io.atomic import atomic_path
 from .io.stage import OutputExistsError, file_signature, open_stage  # noqa: F401 (re-exported)
 from .matchers.base import BaseMatcher, canonical_json
 from .matchers.registry import get_conf, load_matcher
-from .pairs import Pair, check_pairs, list_images, pairs_from_spec, unique_pairs, write_pairs_file
+from .pairs import Pair, check_pairs, kind_of, list_images, pairs_from_spec, unique_pairs, write_pairs_file
 from .quantize import aggregate_pairs
 
 STATE_FORMAT = "fmrt-sfm-match/1"
@@ -203,7 +203,7 @@ def check_images_readable(image_dir: Path, names: Iterable[str], progress: bool 
 # -- the stage -----------------------------------------------------------------------------------
 def _resolve_pairs(pairs: Union[str, Sequence[Pair]], image_dir: Path, progress: bool) -> Tuple[List[Pair], str]:
     if isinstance(pairs, str):
-        names = list_images(image_dir) if not pairs.startswith(("file:", "covisibility:")) else None
+        names = list_images(image_dir) if kind_of(pairs) not in ("file", "covisibility") else None
         prog = (lambda it, **kw: tqdm(it, **kw)) if progress else None
         return pairs_from_spec(pairs, image_dir, names, progress=prog), f"--pairs {pairs}"
     out = []

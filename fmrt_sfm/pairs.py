@@ -273,9 +273,21 @@ def _int(s: str, spec: str) -> int:
         raise PairsError(f"--pairs {spec!r}: {s!r} is not an integer ({SPEC_HELP})") from None
 
 
+def kind_of(spec: str) -> str:
+    """The kind of a pair spec: exhaustive, sequential, retrieval, file (also a plain existing
+    path) or covisibility; "" when it is none of them."""
+    kind = spec.partition(":")[0]
+    if kind in ("exhaustive", "sequential", "retrieval", "file", "covisibility"):
+        return kind
+    return "file" if Path(spec).is_file() else ""
+
+
 def pairs_from_spec(spec: str, image_dir: PathLike, names: Optional[Sequence[str]] = None, progress=None
                     ) -> List[Pair]:
-    """Pairs for a spec string (see the module docstring) over the images of ``image_dir``."""
+    """Pairs for a spec string (see the module docstring) over the images of ``image_dir``. A plain
+    path to an existing file is read as a pairs file (hloc's habit: ``--pairs pairs.txt``)."""
+    if kind_of(spec) == "file" and not spec.startswith("file:"):
+        return read_pairs_file(spec)
     kind, _, arg = spec.partition(":")
     if kind in ("exhaustive", "sequential", "retrieval") and names is None:
         names = list_images(image_dir)

@@ -219,15 +219,23 @@ def test_cli_pose_scannet_sift_two_pairs(shared_data, tmp_path, capsys):
         assert r["time_s"] > 0 and r["peak_rss_mb"] > 0
     summ = data["matchers"]["sift"]["summary"]
     assert summ["auc@5"] == pytest.approx(M.pose_auc([r["pose_err"] for r in recs])["auc@5"])
-    assert summ["footprint_mb"] >= 0 and summ["rss_before_load_mb"] > 0
+    # footprint = worst pair's peak RSS minus the RSS before the matcher was built (never negative)
+    assert summ["footprint_mb"] == pytest.approx(max(0.0, summ["peak_rss_mb"] - summ["rss_before_load_mb"]))
+    assert summ["rss_before_load_mb"] > 50 and summ["peak_rss_mb"] >= summ["rss_before_load_mb"]
     assert data["matchers"]["sift"]["fingerprint"]["conf"]["preprocessing"]["resize_max"] == 640
     png = cv2.imread(str(out / "pose-scannet.png"))
     assert png is not None and png.shape[0] > 300 and png.shape[1] > 500
-    # no overwrite without --overwrite, one clear error naming the file
+    # the same command again: nothing recomputed; other arguments: refused without --overwrite
+    before = (out / "pose-scannet.json").read_bytes()
+    rc = _cli(["evaluate", "pose", "--dataset", f"scannet:{root}", "--matchers", "sift", "--resize", "640",
+               "--max-pairs", "2", "--out", str(out), "--no-progress"])
+    assert rc == 0 and "[up to date]" in capsys.readouterr().out
+    assert (out / "pose-scannet.json").read_bytes() == before
     rc = _cli(["evaluate", "pose", "--dataset", f"scannet:{root}", "--matchers", "sift", "--max-pairs", "2",
                "--out", str(out), "--no-progress"])
     err = capsys.readouterr().err
-    assert rc == 2 and "pose-scannet.json" in err and "--overwrite" in err
+    assert rc == 2 and "evaluate-pose-scannet" in err and "differs in config" in err and "--overwrite" in err
+    assert (out / "pose-scannet.json").read_bytes() == before
 
 
 def test_cli_homography_graffiti_sift_is_accurate(shared_data, tmp_path, capsys):
@@ -258,7 +266,7 @@ def test_cli_resume_reuses_finished_pairs(shared_data, tmp_path, capsys):
     (out / "homography-hpatches-synth.json").unlink()
     (out / "homography-hpatches-synth.png").unlink()
     assert _cli([a if a != "480" else "320" for a in args]) == 2
-    assert "different arguments" in capsys.readouterr().err
+    assert "other inputs or options" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("argv,needle", [
@@ -314,4 +322,11 @@ def test_cli_fmrt_from_weights_file_is_recorded(shared_data, tmp_path, tiny_mode
     assert data["matchers"]["fmrt"]["fingerprint"]["weights_sha256"] == file_sha256(w)
     assert data["confs"]["fmrt"]["preprocessing"]["resize_max"] == 320
     (rec,) = data["matchers"]["fmrt"]["records"]
-    assert rec["num_matches"] >= 0 and (rec["corner_err"] == "inf" or rec["corner_err"] >= 0)
+    # the record is what this very matcher returns on the pair at the evaluation size
+    from fmrt_sfm.datasets.registry import open_dataset
+    from fmrt_sfm.matchers.registry import conf_for, load_matcher
+
+    m = load_matcher(conf_for("fmrt", w, 320))
+    sample = open_dataset("oxford", root)[0]
+    r = m.match(m.extract(m.prepare(sample["image0"])), m.extract(m.prepare(sample["image1"])))
+    assert rec["num_matches"] == len(r["keypoints0"])

@@ -27,7 +27,7 @@ PAIRS = "pairs-query-covis20.txt"
 # stated shares of the matchable queries (8 of the 10) that land within (0.25 m, 10°)
 SIFT_MIN_SHARE = 5 / 8  # measured 6 / 8 (one query retrieves cutouts with < 20 matches only; one is
 #                         fooled by a texture repeated on two walls: the pool has 3 photos)
-FMRT_MIN_SHARE = 3 / 8  # provisional mid-training weights: measured 4 / 8 with the step-100 checkpoint
+FMRT_MIN_SHARE = 3 / 8  # the shipped weights' stated floor on this rendered set (README: localization)
 
 
 @pytest.fixture(scope="module")

@@ -138,3 +138,16 @@ def test_retrieval_finds_overlapping_frames_and_separates_scenes(shared_data, tm
     assert adjacent >= 6, pairs
     with pytest.raises(UserError, match="not among the images"):
         pairs_from_retrieval(tmp_path, names, 2, query_names=["x.jpg"], descriptors=desc)
+
+
+def test_a_plain_path_is_a_pairs_file(tmp_path):
+    """hloc's habit, `--pairs pairs.txt`, works like `file:pairs.txt`."""
+    from fmrt_sfm.pairs import kind_of, pairs_from_spec
+
+    _touch_images(tmp_path / "imgs", ["a.jpg", "b.jpg", "c.jpg"])
+    p = tmp_path / "pairs.txt"
+    p.write_text("a.jpg b.jpg\nb.jpg c.jpg\n")
+    assert kind_of(str(p)) == "file" and kind_of("exhaustive") == "exhaustive" and kind_of("nope.txt") == ""
+    assert pairs_from_spec(str(p), tmp_path / "imgs") == pairs_from_spec(f"file:{p}", tmp_path / "imgs")
+    with pytest.raises(UserError, match="unknown pair spec"):
+        pairs_from_spec(str(tmp_path / "missing.txt"), tmp_path / "imgs")
