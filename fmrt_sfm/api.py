@@ -8,6 +8,7 @@ import torch
 
 from .image import ImageLike, preprocess
 from .model import FMRT
+from .model.fmrt import finalize_matches
 
 
 @torch.inference_mode()
@@ -32,10 +33,6 @@ def match_images(model: FMRT, image0: ImageLike, image1: ImageLike, resize: Opti
         out = model(data)
     finally:
         model.train(was_training)
-    k0 = out["keypoints0"].float().cpu().numpy()
-    k1 = out["keypoints1"].float().cpu().numpy()
-    # refined points may leave the image by a fraction of the window: clip to the image
-    w1, h1 = p1.original_size
-    k1[:, 0] = k1[:, 0].clip(-0.5, w1 - 0.5)
-    k1[:, 1] = k1[:, 1].clip(-0.5, h1 - 0.5)
-    return {"keypoints0": k0, "keypoints1": k1, "confidence": out["confidence"].float().cpu().numpy()}
+    k0, k1, conf = finalize_matches(out["keypoints0"].float(), out["keypoints1"].float(), out["confidence"].float(),
+                                    p1.original_size)
+    return {"keypoints0": k0.cpu().numpy(), "keypoints1": k1.cpu().numpy(), "confidence": conf.cpu().numpy()}

@@ -77,14 +77,11 @@ class FMRTHlocMixin:
         a, mask_a = _pad8(img1)
         b, mask_b = _pad8(img0)
         pred = self.net({"image0": a, "image1": b, "mask0": mask_a, "mask1": mask_b})
-        scores = pred["confidence"]
-        kp_grid, kp_refined = pred["keypoints0"], pred["keypoints1"]
+        from .model.fmrt import finalize_matches
+
         h0, w0 = img0.shape[-2:]
-        kp_refined = torch.stack([kp_refined[:, 0].clamp(-0.5, w0 - 0.5), kp_refined[:, 1].clamp(-0.5, h0 - 0.5)], -1)
-        top_k = self.conf.get("max_num_matches")
-        if top_k is not None and len(scores) > top_k:
-            keep = torch.argsort(scores, descending=True)[:top_k]
-            kp_grid, kp_refined, scores = kp_grid[keep], kp_refined[keep], scores[keep]
+        kp_grid, kp_refined, scores = finalize_matches(pred["keypoints0"], pred["keypoints1"], pred["confidence"],
+                                                       (w0, h0), self.conf.get("max_num_matches"))
         # swap back: refined points on image 0, as hloc expects
         return {"keypoints0": kp_refined, "keypoints1": kp_grid, "scores": scores}
 

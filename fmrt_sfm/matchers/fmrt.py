@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from ..image import Preprocessed, preprocess, read_image
-from ..model.fmrt import FMRT, to_original
+from ..model.fmrt import FMRT, finalize_matches, to_original
 from .base import BaseMatcher, empty_pair, file_sha256, state_dict_sha256
 
 
@@ -137,16 +137,10 @@ class FMRTMatcher(BaseMatcher):
         out = self.model.match_extracted({k: feats0[k] for k in keys}, {k: feats1[k] for k in keys})
         if out["keypoints0"].shape[0] == 0:
             return empty_pair()
-        k0 = to_original(out["keypoints0"], feats0["scale"]).float().cpu().numpy()
-        k1 = to_original(out["keypoints1"], feats1["scale"]).float().cpu().numpy()
-        sc = out["confidence"].float().cpu().numpy()
-        w1, h1 = feats1["original_size"]
-        # the refined point may leave the image by a fraction of the window: clip it back
-        k1[:, 0] = k1[:, 0].clip(-0.5, w1 - 0.5)
-        k1[:, 1] = k1[:, 1].clip(-0.5, h1 - 0.5)
-        top = self.conf["max_num_matches"]
-        if top is not None and len(sc) > top:
-            keep = np.sort(np.argsort(-sc, kind="stable")[:top])
-            k0, k1, sc = k0[keep], k1[keep], sc[keep]
+        k0, k1, sc = finalize_matches(to_original(out["keypoints0"], feats0["scale"]).float(),
+                                      to_original(out["keypoints1"], feats1["scale"]).float(),
+                                      out["confidence"].float(), feats1["original_size"],
+                                      self.conf["max_num_matches"])
+        k0, k1, sc = k0.cpu().numpy(), k1.cpu().numpy(), sc.cpu().numpy()
         return {"keypoints0": k0.astype(np.float32), "keypoints1": k1.astype(np.float32),
                 "scores": sc.astype(np.float32)}

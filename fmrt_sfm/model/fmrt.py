@@ -10,7 +10,7 @@ compute it once per image and reuse it across all pairs; ``match_extracted`` run
 """
 from __future__ import annotations
 
-from typing import Dict, Optional
+from typing import Dict, Optional, Tuple
 
 import torch
 from torch import nn
@@ -162,6 +162,20 @@ class FMRT(nn.Module):
                 out[f"{k}_network"] = out[k]
                 out[k] = to_original(out[k], s[out["batch_indexes"]])
         return out
+
+
+def finalize_matches(kpts0: torch.Tensor, kpts1: torch.Tensor, scores: torch.Tensor, size1: Tuple[int, int],
+                     max_num_matches: Optional[int] = None) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The one post-processing of FMRT's matches (the matcher plugin, ``match_images`` and the hloc
+    adapter all use it): refined image-1 points may leave the image by a fraction of the fine
+    window, so they are clipped to image 1 of size ``size1`` = (W, H) (pixel-centre convention:
+    [−0.5, W − 0.5]); with ``max_num_matches`` only the most confident are kept, in their order."""
+    w1, h1 = size1
+    kpts1 = torch.stack([kpts1[:, 0].clamp(-0.5, w1 - 0.5), kpts1[:, 1].clamp(-0.5, h1 - 0.5)], -1)
+    if max_num_matches is not None and len(scores) > max_num_matches:
+        keep = torch.sort(torch.argsort(-scores, stable=True)[:max_num_matches]).values
+        kpts0, kpts1, scores = kpts0[keep], kpts1[keep], scores[keep]
+    return kpts0, kpts1, scores
 
 
 def to_original(kpts: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
