@@ -152,7 +152,7 @@ class FeatureCache:
         if self.spill_dir is not None and self._spill_path(name).is_file():
             try:
                 feats = torch.load(self._spill_path(name), map_location="cpu", weights_only=True)
-                feats = {k: tuple(v) if k == "original_size" else v for k, v in feats.items()}
+                feats = {k: tuple(v) if k == "image_size" and isinstance(v, list) else v for k, v in feats.items()}
                 self.stats["disk_hits"] += 1
             except Exception:  # noqa: BLE001 - a damaged cache entry is just recomputed
                 feats = None
@@ -423,8 +423,8 @@ def _raw_stage(matcher: BaseMatcher, image_dir: Path, pairs: List[Pair], raw: Pa
         t_match += time.perf_counter() - t
         arrays = {"names": np.array([a, b]), "keypoints0": r["keypoints0"], "keypoints1": r["keypoints1"],
                   "scores": r["scores"],
-                  "image_size0": np.asarray(f0.get("image_size", f0.get("original_size")), np.int64),
-                  "image_size1": np.asarray(f1.get("image_size", f1.get("original_size")), np.int64)}
+                  "image_size0": np.asarray(f0["image_size"], np.int64),
+                  "image_size1": np.asarray(f1["image_size"], np.int64)}
         if not matcher.detector_free:
             arrays.update(matches0=r["matches0"], matching_scores0=r["matching_scores0"])
         _save_npz_atomic(pair_file[i], arrays)

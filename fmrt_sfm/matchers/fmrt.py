@@ -123,7 +123,7 @@ class FMRTMatcher(BaseMatcher):
         dev = self.device
         x = self.model.extract(image_data.image.to(dev), image_data.mask.to(dev))
         x["scale"] = image_data.scale.to(dev)
-        x["original_size"] = image_data.original_size
+        x["image_size"] = image_data.original_size  # (W, H) of the stored image, as every extract()
         return x
 
     # -- per pair ----------------------------------------------------------------------------
@@ -139,7 +139,7 @@ class FMRTMatcher(BaseMatcher):
             return empty_pair()
         k0, k1, sc = finalize_matches(to_original(out["keypoints0"], feats0["scale"]).float(),
                                       to_original(out["keypoints1"], feats1["scale"]).float(),
-                                      out["confidence"].float(), feats1["original_size"],
+                                      out["confidence"].float(), feats1["image_size"],
                                       self.conf["max_num_matches"])
         k0, k1, sc = k0.cpu().numpy(), k1.cpu().numpy(), sc.cpu().numpy()
         return {"keypoints0": k0.astype(np.float32), "keypoints1": k1.astype(np.float32),

@@ -38,7 +38,7 @@ class TrunkMNNMatcher(FMRTMatcher):
         _, _, x8 = self.model.backbone.trunk(x)
         d = torch.nn.functional.normalize(x8[0].flatten(1), dim=0)  # C×N
         return {"desc": d, "mask_c": image_data.mask[0].flatten().to(self.device), "hw": tuple(x8.shape[-2:]),
-                "scale": image_data.scale.to(self.device), "original_size": image_data.original_size}
+                "scale": image_data.scale.to(self.device), "image_size": image_data.original_size}
 
     @torch.inference_mode()
     def match(self, feats0: Dict[str, Any], feats1: Dict[str, Any]) -> Dict[str, np.ndarray]:
