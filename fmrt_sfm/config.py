@@ -17,6 +17,27 @@ import json
 from dataclasses import dataclass, field, fields, is_dataclass
 from typing import Any, Dict, Tuple
 
+def _part(part: str, default: Any) -> Any:
+    """A field that belongs to the ``inference`` or ``training`` part of a config; unmarked fields
+    are the architecture (they change the parameter set, so they decide whether weights fit)."""
+    return field(default=default, metadata={"part": part})
+
+
+def config_parts(cfg: Any) -> Dict[str, Dict[str, Any]]:
+    """{"architecture": ..., "inference": ..., "training": ...}: a config's fields by part (nested
+    configs contribute under their field name)."""
+    out: Dict[str, Dict[str, Any]] = {"architecture": {}, "inference": {}, "training": {}}
+    for f in fields(cfg):
+        v = getattr(cfg, f.name)
+        if is_dataclass(v):
+            for part, d in config_parts(v).items():
+                if d:
+                    out[part][f.name] = d
+        else:
+            out[f.metadata.get("part", "architecture")][f.name] = v if not isinstance(v, tuple) else list(v)
+    return out
+
+
 POS_ENCODINGS = ("awpe", "sinusoidal", "mlp", "none")
 ATTENTIONS = ("gpal", "linear")
 PWL_MODES = ("channel", "token", "none")
@@ -30,7 +51,7 @@ class BackboneConfig:
     type: str = "resnetfpn"  # "resnetfpn" (LoFTR ResNetFPN_8_2 shape) or "xfeat" (pretrained trunk + FPN neck)
     initial_dim: int = 128  # resnetfpn stem width
     block_dims: Tuple[int, int, int] = (128, 196, 256)  # resnetfpn stage widths (1/2, 1/4, 1/8)
-    freeze: bool = False  # freeze the trunk (xfeat: everything but the trainable neck)
+    freeze: bool = _part("training", False)  # freeze the trunk (xfeat: everything but the trainable neck)
     fine_blocks: int = 0  # xfeat: residual full-3×3 blocks on C̃ at 1/2 after the neck (docs/design.md)
 
     def __post_init__(self):
@@ -78,22 +99,23 @@ class FMRTConfig:
     # counts RecFormer layers (one self, one cross: LoFTR's fine transformer), i.e. l2 = 1 (docs/design.md)
     l2: int = 1
     # Coarse Matches Block
-    match_threshold: float = 0.2  # ρ
-    temperature: float = 0.1  # dual-softmax temperature (LoFTR)
-    border_rm: int = 2  # coarse cells at the (valid-region) border that never match (LoFTR)
-    chunk_size: int = 1024  # rows of the score matrix computed at once at inference (memory cap)
+    match_threshold: float = _part("inference", 0.2)  # ρ
+    temperature: float = _part("inference", 0.1)  # dual-softmax temperature (LoFTR)
+    border_rm: int = _part("inference", 2)  # coarse cells at the (valid-region) border that never match
+    chunk_size: int = _part("inference", 1024)  # rows of the score matrix computed at once (memory cap)
     # Fine Matches Block
     use_fmb: bool = True  # ablation "w/o FMB"
     window: int = 5  # w
     fine_concat_coarse: bool = True  # merge the coarse descriptor into each fine window token (LoFTR)
     # Loss
-    beta: float = 0.2  # β in L = L_c + β L_f (eq. 9)
-    gamma: float = 8.0  # γ: GT fine offsets larger than γ px (network resolution) are not supervised
-    coarse_loss: str = "bce"  # "bce" (eq. 9) or "focal" (LoFTR's released code)
-    focal_alpha: float = 0.25
-    focal_gamma: float = 2.0
-    train_coarse_percent: float = 0.3  # share of fine-stage samples drawn from predictions (LoFTR)
-    train_pad_num_gt_min: int = 64  # GT matches always fed to the fine stage in training
+    beta: float = _part("training", 0.2)  # β in L = L_c + β L_f (eq. 9)
+    # γ: GT fine offsets larger than γ px (network resolution) are not supervised
+    gamma: float = _part("training", 8.0)
+    coarse_loss: str = _part("training", "bce")  # "bce" (eq. 9) or "focal" (LoFTR's released code)
+    focal_alpha: float = _part("training", 0.25)
+    focal_gamma: float = _part("training", 2.0)
+    train_coarse_percent: float = _part("training", 0.3)  # share of fine samples drawn from predictions
+    train_pad_num_gt_min: int = _part("training", 64)  # GT matches always fed to the fine stage in training
 
     def __post_init__(self):
         if self.pos_encoding not in POS_ENCODINGS:
@@ -129,14 +151,21 @@ class FMRTConfig:
         return FMRTConfig.from_dict(d)
 
     def architecture_dict(self) -> Dict[str, Any]:
-        """The fields that change the parameter set (used to compare a checkpoint with a config)."""
-        d = self.to_dict()
-        for k in ("name", "match_threshold", "temperature", "border_rm", "chunk_size", "beta", "gamma",
-                  "coarse_loss", "focal_alpha", "focal_gamma", "train_coarse_percent",
-                  "train_pad_num_gt_min"):
-            d.pop(k)
-        d["backbone"].pop("freeze")
+        """The fields that change the parameter set (used to compare a checkpoint with a config):
+        the ``architecture`` part of :func:`config_parts`, without the preset's name."""
+        d = config_parts(self)["architecture"]
+        d.pop("name")
         return d
+
+    @property
+    def inference(self) -> Dict[str, Any]:
+        """Settings that change the output of given weights but not their shape (ρ, τ, ...)."""
+        return config_parts(self)["inference"]
+
+    @property
+    def training(self) -> Dict[str, Any]:
+        """Loss and sampling settings (only training reads them)."""
+        return config_parts(self)["training"]
 
 
 def _set_dotted(d: Dict[str, Any], key: str, value: Any) -> None:

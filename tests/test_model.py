@@ -602,3 +602,37 @@ def test_benchmark_model_command_runs(tmp_path, capsys):
     assert r["forced"]["median_s"] > 0 and r["peak_mb"] > 0 and r["work_mb"] >= 0
     assert set(r["forced"]["stages_s"]) == {"backbone", "coarse_tf", "matching", "fine"}
     assert main(["benchmark", "model", "--sizes", "65x48"]) == 2  # sides must be multiples of 8
+
+
+def test_config_parts_cover_every_field_once_and_only_architecture_decides_fit(tmp_path):
+    """architecture / inference / training parts (#17): each field in exactly one part; weights
+    load into a config that differs in inference or training settings, not in architecture."""
+    from dataclasses import fields, is_dataclass
+
+    from fmrt_sfm import FMRT, get_config, load_model, save_weights
+    from fmrt_sfm.config import config_parts
+    from fmrt_sfm.weights import WeightsError
+
+    cfg = get_config("tiny")
+    parts = config_parts(cfg)
+
+    def leaves(d, prefix=""):
+        return {prefix + k for k, v in d.items() for _ in [0] if not isinstance(v, dict)} | \
+            {x for k, v in d.items() if isinstance(v, dict) for x in leaves(v, prefix + k + ".")}
+
+    def all_fields(c, prefix=""):
+        out = set()
+        for f in fields(c):
+            v = getattr(c, f.name)
+            out |= all_fields(v, prefix + f.name + ".") if is_dataclass(v) else {prefix + f.name}
+        return out
+
+    got = [leaves(p) for p in parts.values()]
+    assert set().union(*got) == all_fields(cfg) and sum(map(len, got)) == len(all_fields(cfg))
+    assert "match_threshold" in parts["inference"] and "beta" in parts["training"]
+    assert parts["training"]["backbone"] == {"freeze": cfg.backbone.freeze}
+    w = save_weights(FMRT(cfg), tmp_path / "t.pt")
+    m = load_model(w, config=cfg.replace(match_threshold=0.5, beta=1.0, chunk_size=64))
+    assert m.config.match_threshold == 0.5
+    with pytest.raises(WeightsError, match=r"they differ in \['l1"):
+        load_model(w, config=cfg.replace(l1=cfg.l1 + 1))
