@@ -132,6 +132,25 @@ def gt_cameras(scene: Path) -> Tuple[Optional[Dict[str, np.ndarray]], str]:
     return None, "gt format not read (not ground truth, or unverified: CO3D NDC, Bundler estimates)"
 
 
+def roll_gt_to_images(poses: Dict[str, np.ndarray], gt: Dict[str, np.ndarray]) -> Tuple[Dict[str, np.ndarray], int]:
+    """Ground-truth cameras in the stored images' pixel frame: when a scene's images were stored
+    rotated by a multiple of 90° (Middlebury's temple ring: the GT is for 640×480, the stored photos
+    are 480×640), every GT camera is rolled about its optical axis by the same k·90°. The k whose
+    relative poses agree best with ``poses`` is used (0 for every scene stored as captured)."""
+    names = sorted(set(poses) & set(gt))
+    best = (np.inf, 0, gt)
+    for k in range(4):
+        c, s_ = np.cos(k * np.pi / 2), np.sin(k * np.pi / 2)
+        Rz = np.eye(4)
+        Rz[:2, :2] = [[c, -s_], [s_, c]]
+        rolled = {n: Rz @ T for n, T in gt.items()}
+        pe = relative_pose_errors({n: poses[n] for n in names}, {n: rolled[n] for n in names})
+        med = float(np.median(list(pe.values()))) if pe else np.inf
+        if med < best[0] - 1e-9:
+            best = (med, k, rolled)
+    return best[2], best[1]
+
+
 def _rot_err(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
 
@@ -208,7 +227,7 @@ def write_scene_labels(rec, path: Path, scene: str, teacher: Dict[str, Any], ima
         gt_err = np.full(len(arr), np.nan, np.float32)
         if gt:
             poses = {im.name: np.vstack([np.asarray(im.cam_from_world().matrix()), [0, 0, 0, 1]]) for im in ims}
-            pe = relative_pose_errors(poses, gt)
+            pe = relative_pose_errors(poses, roll_gt_to_images(poses, gt)[0])
             for r, (a, b) in enumerate(arr[:, :2].astype(int)):
                 gt_err[r] = pe.get((ims[a].name, ims[b].name), np.nan)
         g_pairs.create_dataset("gt_rel_err", data=gt_err)

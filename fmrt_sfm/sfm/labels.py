@@ -11,7 +11,8 @@ import numpy as np
 
 from ..log import __version__, logger
 from ..datasets.sfm_labels import (DEFAULT_TEACHER, INDEX_FILE, LABEL_FORMAT, MAX_EXHAUSTIVE, MIN_SHARED, WINDOW,
-                                   gt_cameras, list_scenes, relative_pose_errors, write_scene_labels)
+                                   gt_cameras, list_scenes, relative_pose_errors, roll_gt_to_images,
+                                   write_scene_labels)
 from ..errors import UserError
 from ..io.atomic import file_sha256, write_json_atomic
 
@@ -28,6 +29,9 @@ def compare_with_gt(poses: Dict[str, np.ndarray], gt: Dict[str, np.ndarray]) -> 
     res: Dict[str, Any] = {"images_compared": len(names)}
     if len(names) < 3:
         return res
+    gt, k = roll_gt_to_images(poses, gt)
+    if k:
+        res["gt_roll_deg"] = 90 * k  # the GT is for images stored rotated by this much
 
     def centre(T):
         return -T[:3, :3].T @ T[:3, 3]
