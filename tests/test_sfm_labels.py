@@ -287,3 +287,16 @@ def test_label_set_and_multiview_folder_readers_and_specs(labels, mv_root):
     assert len(mv) == 45 and mv.names()[0][0].startswith("room/images/")
     with pytest.raises(UserError, match="split must be"):
         open_dataset("sfm_labels", out, split="test")
+
+
+def test_gt_for_rotated_images_is_rolled_back_to_the_stored_frame(mv_root):
+    from fmrt_sfm.datasets.sfm_labels import relative_pose_errors, roll_gt_to_images
+
+    _, true = mv_root
+    Rz = np.eye(4)
+    Rz[:2, :2] = [[0, 1], [-1, 0]]  # GT given for images rotated by −90° about the optical axis
+    gt = {n: Rz @ T for n, T in true.items()}
+    assert np.median(list(relative_pose_errors(true, gt).values())) > 5
+    rolled, k = roll_gt_to_images(true, gt)
+    assert k == 1 and max(relative_pose_errors(true, rolled).values()) < 1e-6
+    assert roll_gt_to_images(true, true)[1] == 0
