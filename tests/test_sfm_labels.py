@@ -298,5 +298,5 @@ def test_gt_for_rotated_images_is_rolled_back_to_the_stored_frame(mv_root):
     gt = {n: Rz @ T for n, T in true.items()}
     assert np.median(list(relative_pose_errors(true, gt).values())) > 5
     rolled, k = roll_gt_to_images(true, gt)
-    assert k == 1 and max(relative_pose_errors(true, rolled).values()) < 1e-6
+    assert k == 1 and max(relative_pose_errors(true, rolled).values()) < 1e-4  # degrees (arccos round-off)
     assert roll_gt_to_images(true, true)[1] == 0
