@@ -112,7 +112,7 @@ def test_compare_with_gt_is_zero_for_a_similar_copy_and_sees_a_wrong_camera():
 def test_label_command_writes_a_checked_label_set(labels, mv_root):
     out, index = labels
     root, true = mv_root
-    assert index["format"] == "fmrt-sfm-sfm-labels/1" and index["teacher"] == "sift"
+    assert index["format"] == "fmrt-sfm-sfm-labels/2" and index["teacher"] == "sift"
     assert list(index["scenes"]) == ["room"]  # the folder without images/ is not a scene
     s = index["scenes"]["room"]
     assert s["images"] == s["images_given"] == 10 and s["pairs"] > 10

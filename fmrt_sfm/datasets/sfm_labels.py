@@ -15,8 +15,11 @@ per scene (datasets_spec/sfm_labels.json)::
                    centre (0, 0)), point3D (N int64), reprojection (N×2, the 3D point projected)
         points3D   ids (P int64), xyz (P×3), error (P, px), track_length (P)
         pairs      image0, image1 (M int32: indices k of images/<k>), shared (M), overlap (M),
-                   gt_rel_err (M, deg: SfM vs ground-truth relative pose; NaN without GT)
-        matches/<m> idx0, idx1 (int32 into the two images' observations: the same 3D point)
+                   gt_rel_err (M, deg: SfM vs ground-truth relative pose; NaN without GT),
+                   offset (M: where the pair's correspondences start in matches/)
+        matches    idx0, idx1 (int32, all pairs concatenated: pair m's correspondences are
+                   [offset[m], offset[m] + shared[m]), observation indices in its two images
+                   that see the same 3D point)
 
 A pair's overlap is ``shared 3D points / min(points seen in either image)``. Labels are only as
 good as the teacher's model: scenes with ground-truth cameras (Strecha ``.camera`` files,
@@ -39,7 +42,7 @@ from ..log import __version__
 from ..errors import UserError
 from ..io.atomic import atomic_path, file_sha256
 
-LABEL_FORMAT = "fmrt-sfm-sfm-labels/1"
+LABEL_FORMAT = "fmrt-sfm-sfm-labels/2"
 INDEX_FILE = "index.json"
 DEFAULT_TEACHER = "disk+lightglue"
 MIN_SHARED = 16  # a pair needs this many shared 3D points to be labelled
@@ -211,19 +214,23 @@ def write_scene_labels(rec, path: Path, scene: str, teacher: Dict[str, Any], ima
                            compression="gzip")
         g_p.create_dataset("track_length", data=np.array([rec.points3D[p].track.length() for p in pid_list],
                                                          np.int32), compression="gzip")
-        rows, g_m = [], f.create_group("matches")
+        rows, idx0_all, idx1_all, offset = [], [], [], 0
         for a in range(len(ims)):
             for b in range(a + 1, len(ims)):
                 common = sorted(set(obs[a]) & set(obs[b]))
                 if len(common) < min_shared:
                     continue
-                m = len(rows)
-                g = g_m.create_group(str(m))
-                g.create_dataset("idx0", data=np.array([obs[a][p] for p in common], np.int32), compression="gzip")
-                g.create_dataset("idx1", data=np.array([obs[b][p] for p in common], np.int32), compression="gzip")
-                rows.append((a, b, len(common), len(common) / max(1, min(len(obs[a]), len(obs[b])))))
+                idx0_all.append(np.array([obs[a][p] for p in common], np.int32))
+                idx1_all.append(np.array([obs[b][p] for p in common], np.int32))
+                rows.append((a, b, len(common), len(common) / max(1, min(len(obs[a]), len(obs[b]))), offset))
+                offset += len(common)
+        g_m = f.create_group("matches")
+        g_m.create_dataset("idx0", data=np.concatenate(idx0_all) if idx0_all else np.zeros(0, np.int32),
+                           compression="gzip")
+        g_m.create_dataset("idx1", data=np.concatenate(idx1_all) if idx1_all else np.zeros(0, np.int32),
+                           compression="gzip")
         g_pairs = f.create_group("pairs")
-        arr = np.array(rows, np.float64).reshape(-1, 4)
+        arr = np.array(rows, np.float64).reshape(-1, 5)
         gt_err = np.full(len(arr), np.nan, np.float32)
         if gt:
             poses = {im.name: np.vstack([np.asarray(im.cam_from_world().matrix()), [0, 0, 0, 1]]) for im in ims}
@@ -235,6 +242,7 @@ def write_scene_labels(rec, path: Path, scene: str, teacher: Dict[str, Any], ima
         g_pairs.create_dataset("image1", data=arr[:, 1].astype(np.int32))
         g_pairs.create_dataset("shared", data=arr[:, 2].astype(np.int32))
         g_pairs.create_dataset("overlap", data=arr[:, 3].astype(np.float32))
+        g_pairs.create_dataset("offset", data=arr[:, 4].astype(np.int64))
     ov = arr[:, 3] if len(arr) else np.zeros(0)
     bad = int((gt_err > GT_AGREEMENT_DEG).sum())
     return {"images": len(ims), "pairs_off_gt": bad, "points3D": len(pid_list), "observations": int(sum(len(o) for o in obs)),
@@ -295,8 +303,9 @@ class SceneLabels:
             self.shared = p["shared"][()]
             self.overlap = p["overlap"][()]
             self.gt_rel_err = p["gt_rel_err"][()] if "gt_rel_err" in p else np.full(len(self.overlap), np.nan)
-            self._matches = [(f["matches"][str(m)]["idx0"][()], f["matches"][str(m)]["idx1"][()])
-                             for m in range(len(self.pairs))]
+            off = p["offset"][()] if len(self.pairs) else np.zeros(0, np.int64)
+            i0, i1 = f["matches"]["idx0"][()], f["matches"]["idx1"][()]
+            self._matches = [(i0[o:o + n], i1[o:o + n]) for o, n in zip(off, self.shared)]
         self._pid_pos = {int(p): i for i, p in enumerate(self.point_ids)}
 
     def correspondences(self, m: int) -> Tuple[np.ndarray, np.ndarray]:
