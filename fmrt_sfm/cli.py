@@ -23,6 +23,7 @@ COMMANDS = {
     "match": "fmrt_sfm.commands.match",
     "reconstruct": "fmrt_sfm.commands.reconstruct",
     "localize": "fmrt_sfm.commands.localize",
+    "export": "fmrt_sfm.commands.export",
     "evaluate-poses": "fmrt_sfm.commands.evaluate_poses",
     "evaluate": "fmrt_sfm.commands.evaluate",
     "datasets": "fmrt_sfm.commands.datasets",

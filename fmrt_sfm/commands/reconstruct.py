@@ -30,6 +30,8 @@ def add_parser(sub):
     p.add_argument("--resize", type=int, help="longer side given to the matcher (default: the conf's)")
     p.add_argument("--min-inliers", type=int, default=15, help="verified matches a pair needs (default 15)")
     p.add_argument("--plots", type=int, default=0, metavar="N", help="write match plots of N pairs to OUT/plots")
+    p.add_argument("--export", choices=["colmap-undistorted", "nerfstudio"],
+                   help="at the end, export the model to OUT/export-<format> (see `fmrt-sfm export`)")
     p.add_argument("--device", help="torch device for the matcher (default: cpu)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace a previous run's outputs in --out (only the files this command writes)")
@@ -53,5 +55,11 @@ def run(args) -> int:
                               verbose=args.verbose)
     summary = reconstruct(args.images, out, opts, overwrite=args.overwrite, progress=not args.no_progress)
     print(format_summary(summary))
+    if args.export:
+        from ..sfm.export import export_model
+
+        e = export_model(summary["model"], args.images, Path(out) / f"export-{args.export}", args.export,
+                         overwrite=args.overwrite)
+        print(f"export ({args.export}): {e}")
     print(f"summary: {Path(out) / 'summary.json'}")
     return 0

@@ -36,7 +36,7 @@ STATE_FILE = "reconstruct_state.json"
 STATE_FORMAT = "fmrt-sfm-reconstruct/1"
 # everything the pipeline writes into OUT (what --overwrite may remove; nothing else is touched)
 OUTPUTS = ("matches", "database.db", "sparse", "model", "plots", "summary.json", "colmap.log", C.VERIFY_PAIRS_FILE,
-           STATE_FILE)
+           "export-colmap-undistorted", "export-nerfstudio", STATE_FILE)
 COLMAP_UNREADABLE = (".webp",)
 
 
