@@ -113,14 +113,7 @@ def _npz_ok(path: Path, keys: Sequence[str], names: Optional[Tuple[str, str]] = 
 
 
 # -- per-image feature cache -------------------------------------------------------------------
-def _nbytes(x: Any) -> int:
-    if isinstance(x, torch.Tensor):
-        return x.element_size() * x.nelement()
-    if isinstance(x, np.ndarray):
-        return x.nbytes
-    if isinstance(x, Mapping):
-        return sum(_nbytes(v) for v in x.values())
-    return 64
+from .cluster import _nbytes  # noqa: E402 (one definition, shared with the cluster workers)
 
 
 class FeatureCache:
@@ -219,7 +212,7 @@ def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf
                     cell_size: Optional[float] = None, max_error: Optional[float] = None,
                     unquantized: Collection[str] = (), overwrite: bool = False,
                     device: Union[str, torch.device, None] = None, cache_mb: float = DEFAULT_CACHE_MB,
-                    keep_raw: bool = False, progress: bool = True) -> MatchResult:
+                    keep_raw: bool = False, progress: bool = True, client=None) -> MatchResult:
     """Match image pairs into hloc-layout files. See :func:`match_images_dir` for the arguments;
     returns a :class:`MatchResult` with paths and timing/caching statistics."""
     image_dir, out = Path(image_dir), Path(out_dir)
@@ -236,6 +229,8 @@ def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf
         logger.warning("%d unquantized name(s) are in no pair, e.g. %s", len(stray), stray[0])
 
     # matcher and conf (may raise UserError: missing weights, optional package absent)
+    if client is not None and matcher is not None:
+        raise UserError("a matcher built in this process cannot be sent to a cluster; pass its conf instead")
     if matcher is None:
         conf = get_conf(conf if conf is not None else "fmrt")
         matcher = load_matcher(conf, device=device)
@@ -301,7 +296,7 @@ def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf
                     canonical_json(fingerprint["quantization"]))
         (raw / "pairs").mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
-        stats = _raw_stage(matcher, image_dir, pairs, raw, cache_mb, progress)
+        stats = _raw_stage(matcher, image_dir, pairs, raw, cache_mb, progress, client, conf)
         stats["raw_stage_s"] = time.perf_counter() - t0
         t1 = time.perf_counter()
         _final_stage(matcher, pairs, raw, features_path, matches_path, cell_size, max_error, unquantized, progress)
@@ -377,7 +372,7 @@ def _raw_pair_names(path: Path) -> Optional[Tuple[str, str]]:
 
 
 def _raw_stage(matcher: BaseMatcher, image_dir: Path, pairs: List[Pair], raw: Path, cache_mb: float,
-               progress: bool) -> Dict[str, Any]:
+               progress: bool, client=None, conf: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
     pair_file = [raw / "pairs" / f"{_hash_name(a, b)}.npz" for a, b in pairs]
     need = PAIR_KEYS if matcher.detector_free else PAIR_KEYS + ("matches0", "matching_scores0")
     todo = [i for i, p in enumerate(pair_file) if not _npz_ok(p, need, pairs[i])]
@@ -388,6 +383,9 @@ def _raw_stage(matcher: BaseMatcher, image_dir: Path, pairs: List[Pair], raw: Pa
         return stats
     budget = int(cache_mb * 2 ** 20)
     t_extract = [0.0]
+    if client is not None:
+        return _raw_stage_cluster(client, conf, matcher, image_dir, pairs, todo, pair_file, raw, cache_mb, progress,
+                                  stats)
 
     if matcher.detector_free:
         def compute(name: str):
@@ -431,6 +429,39 @@ def _raw_stage(matcher: BaseMatcher, image_dir: Path, pairs: List[Pair], raw: Pa
     if matcher.detector_free:
         stats.update({f"images_{k}": v for k, v in cache.stats.items()})
     stats.update(extract_s=round(t_extract[0], 3), pair_match_s=round(t_match, 3))
+    return stats
+
+
+def _raw_stage_cluster(client, conf, matcher: BaseMatcher, image_dir: Path, pairs: List[Pair], todo: List[int],
+                       pair_file: List[Path], raw: Path, cache_mb: float, progress: bool,
+                       stats: Dict[str, Any]) -> Dict[str, Any]:
+    """The raw step on a Dask cluster (fmrt_sfm.cluster): the workers compute, this process writes."""
+    from . import cluster
+
+    sha = matcher.fingerprint().get("weights_sha256")
+    image_root = str(image_dir.resolve())
+    bar = (lambda desc: (lambda total: tqdm(total=total, desc=desc))) if progress else (lambda desc: None)
+    t0 = time.perf_counter()
+    features_of = None
+    if not matcher.detector_free:
+        feat_dir = raw / "features"
+        feat_dir.mkdir(parents=True, exist_ok=True)
+        needed = sorted({n for i in todo for n in pairs[i]})
+        missing = [n for n in needed if not _npz_ok(feat_dir / f"{_hash_name(n)}.npz", ("keypoints",))]
+        cluster.run_extract(client, conf, image_root, missing,
+                            lambda n, f: _save_npz_atomic(feat_dir / f"{_hash_name(n)}.npz", f), sha,
+                            progress=bar("extracting features"))
+        stats["images_extracted"] = len(missing)
+
+        def features_of(n):
+            return _npz(feat_dir / f"{_hash_name(n)}.npz")
+    index = {p: i for i, p in enumerate(pairs)}
+    cstats = cluster.run_raw_pairs(client, conf, image_root, [pairs[i] for i in todo],
+                                   lambda p, arrays: _save_npz_atomic(pair_file[index[p]], arrays),
+                                   detector_free=matcher.detector_free, weights_sha256=sha, features_of=features_of,
+                                   cache_mb=cache_mb, progress=bar("matching pairs"))
+    stats.update({f"cluster_{k}": v for k, v in cstats.items()})
+    stats.update(extract_s=0.0, pair_match_s=round(time.perf_counter() - t0, 3))
     return stats
 
 
@@ -480,7 +511,7 @@ def match_images_dir(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], con
                      cell_size: Optional[float] = None, max_error: Optional[float] = None,
                      unquantized: Collection[str] = (), overwrite: bool = False,
                      device: Union[str, torch.device, None] = None, cache_mb: float = DEFAULT_CACHE_MB,
-                     keep_raw: bool = False, progress: bool = True) -> Tuple[Path, Path]:
+                     keep_raw: bool = False, progress: bool = True, client=None) -> Tuple[Path, Path]:
     """Match image pairs and write hloc-layout ``OUT/features.h5`` and ``OUT/matches.h5``.
 
     Args:
@@ -500,11 +531,14 @@ def match_images_dir(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], con
             disk); 0 disables caching (each pair recomputes both images — for benchmarking only).
         keep_raw: keep ``OUT/raw`` (per-pair raw matches) after success.
         progress: show tqdm progress bars.
+        client: a ``dask.distributed.Client``: the pairs are matched on its workers (fmrt_sfm.cluster;
+            the files are identical for detector-based matchers, equal within float tolerance for
+            FMRT); this process stays the only writer of ``out_dir``.
 
     Returns:
         ``(features_path, matches_path)``.
     """
     r = run_match_stage(image_dir, pairs, conf, out_dir, matcher=matcher, cell_size=cell_size, max_error=max_error,
                         unquantized=unquantized, overwrite=overwrite, device=device, cache_mb=cache_mb,
-                        keep_raw=keep_raw, progress=progress)
+                        keep_raw=keep_raw, progress=progress, client=client)
     return r.features_path, r.matches_path

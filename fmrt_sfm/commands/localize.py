@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ._cluster import add_cluster_args, cluster_client
+
 DESCRIPTION = """Estimate each query's camera pose (cam_from_world) with matches and PnP (pycolmap).
 
   SfM model:  fmrt-sfm localize --queries DIR|LIST --reference MODEL_DIR --images DB_DIR --out OUT
@@ -62,6 +64,7 @@ def add_parser(sub):
     p.add_argument("--device", help="torch device for the matcher (default: cpu)")
     p.add_argument("--overwrite", action="store_true", help="replace another localization's outputs in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_cluster_args(p)
     p.set_defaults(func=run)
 
 
@@ -93,11 +96,14 @@ def run(args) -> int:
             raise UserError("--reference needs --images DB_DIR (the folder the model's image names are relative to)")
         if args.queries is None:
             raise UserError("--reference needs --queries DIR|LIST")
-        res = localize_sfm_model(args.queries, args.reference, args.images, args.out, opts,
-                                 query_images=args.query_images, overwrite=args.overwrite, progress=progress)
+        with cluster_client(args) as client:
+            res = localize_sfm_model(args.queries, args.reference, args.images, args.out, opts,
+                                     query_images=args.query_images, overwrite=args.overwrite, progress=progress,
+                                     client=client)
     else:
-        res = localize_inloc(args.inloc, args.out, opts, queries=args.queries, query_images=args.query_images,
-                             overwrite=args.overwrite, progress=progress)
+        with cluster_client(args) as client:
+            res = localize_inloc(args.inloc, args.out, opts, queries=args.queries, query_images=args.query_images,
+                                 overwrite=args.overwrite, progress=progress, client=client)
     s = res.summary
     print(f"localized {s['ok']} / {s['queries']} queries"
           + "".join(f", {k}: {s[k]}" for k in ("too few matches", "PnP failed", "error") if s[k]))

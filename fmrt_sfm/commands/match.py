@@ -5,6 +5,7 @@ import fnmatch
 from pathlib import Path
 
 from ..errors import UserError
+from ._cluster import add_cluster_args, cluster_client
 
 DESCRIPTION = """Match image pairs and write OUT/features.h5 and OUT/matches.h5 in hloc's layout
 (readable by hloc unchanged), plus OUT/pairs.txt. Resumable: re-running the same command skips
@@ -47,6 +48,7 @@ def add_parser(sub):
                    help="memory for cached per-image features before spilling to disk (default 2048)")
     p.add_argument("--keep-raw", action="store_true", help="keep OUT/raw (per-pair raw matches) after success")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_cluster_args(p)
     p.set_defaults(func=run)
 
 
@@ -70,16 +72,21 @@ def run(args) -> int:
             if not hits:
                 raise UserError(f"--unquantized {pat!r}: matches no image under {args.images}")
             unquantized += hits
-    r = run_match_stage(args.images, args.pairs, conf, args.out, cell_size=args.cell_size, max_error=args.max_error,
-                        unquantized=unquantized, overwrite=args.overwrite, device=args.device,
-                        cache_mb=DEFAULT_CACHE_MB if args.cache_mb is None else args.cache_mb,
-                        keep_raw=args.keep_raw, progress=not args.no_progress)
+    with cluster_client(args) as client:
+        r = run_match_stage(args.images, args.pairs, conf, args.out, cell_size=args.cell_size,
+                            max_error=args.max_error, unquantized=unquantized, overwrite=args.overwrite,
+                            device=args.device, cache_mb=DEFAULT_CACHE_MB if args.cache_mb is None else args.cache_mb,
+                            keep_raw=args.keep_raw, progress=not args.no_progress, client=client)
     print(f"features: {r.features_path}")
     print(f"matches:  {r.matches_path}")
     print(f"pairs:    {r.pairs_path} ({r.num_pairs} pairs, {r.num_images} images)")
     s = r.stats
     if s.get("up_to_date"):
         print("already up to date: nothing matched")
+    elif "cluster_tasks" in s:
+        print(f"matched {s['pairs_matched']} pairs ({s['pairs_done_before']} done before) on {s['cluster_workers']} "
+              f"workers in {s['cluster_tasks']} tasks, {s['pair_match_s']:.1f} s; "
+              f"{s['cluster_bytes_received'] / 2 ** 20:.1f} MB of results received")
     elif "extract_s" in s:
         n_img = s.get("images_computed", s.get("images_extracted", 0))
         print(f"matched {s['pairs_matched']} pairs ({s['pairs_done_before']} done before): per-image stage "

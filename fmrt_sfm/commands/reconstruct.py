@@ -3,6 +3,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ._cluster import add_cluster_args, cluster_client
+
 
 def add_parser(sub):
     p = sub.add_parser(
@@ -36,6 +38,7 @@ def add_parser(sub):
     p.add_argument("--overwrite", action="store_true",
                    help="replace a previous run's outputs in --out (only the files this command writes)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_cluster_args(p)
     p.set_defaults(func=run)
 
 
@@ -53,7 +56,9 @@ def run(args) -> int:
                               weights=str(args.weights) if args.weights else None, resize=args.resize,
                               min_num_inliers=args.min_inliers, plots=args.plots, device=args.device,
                               verbose=args.verbose)
-    summary = reconstruct(args.images, out, opts, overwrite=args.overwrite, progress=not args.no_progress)
+    with cluster_client(args) as client:
+        summary = reconstruct(args.images, out, opts, overwrite=args.overwrite, progress=not args.no_progress,
+                              client=client)
     print(format_summary(summary))
     if args.export:
         from ..sfm.export import export_model

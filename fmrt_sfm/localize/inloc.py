@@ -122,7 +122,7 @@ def _cutout_alias(name: str) -> Optional[str]:
 
 def localize_inloc(root: R.PathLike, out: R.PathLike, opts: Optional[R.LocalizeOptions] = None,
                    queries: Optional[R.PathLike] = None, query_images: Optional[R.PathLike] = None,
-                   overwrite: bool = False, progress: bool = True) -> R.LocalizeResult:
+                   overwrite: bool = False, progress: bool = True, client=None) -> R.LocalizeResult:
     """Localize queries against an InLoc-layout dataset at ``root``.
 
     Args:
@@ -188,7 +188,7 @@ def localize_inloc(root: R.PathLike, out: R.PathLike, opts: Optional[R.LocalizeO
         to_match = {q: ds for q, ds in retrieved.items() if ds}
         features = matches = None
         if to_match:
-            mres = R.run_matching(space, to_match, opts, out, run, progress)
+            mres = R.run_matching(space, to_match, opts, out, run, progress, client)
             features, matches = mres.features_path, mres.matches_path
         xyz_cache = _XYZCache(root)
 

@@ -347,7 +347,7 @@ def open_output(out: Path, fingerprint: Dict[str, Any], overwrite: bool, inputs:
 
 
 def run_matching(space: ImageSpace, retrieved: Mapping[str, Sequence[str]], opts: LocalizeOptions, out: Path,
-                 run, progress: bool):
+                 run, progress: bool, client=None):
     """Match every query with its retrieved database images (queries unquantized); returns the
     match stage's result (paths of features.h5 / matches.h5)."""
     from ..match import OutputExistsError, run_match_stage
@@ -361,12 +361,12 @@ def run_matching(space: ImageSpace, retrieved: Mapping[str, Sequence[str]], opts
     unq = sorted({space.query(q) for q in retrieved})
     try:
         return run_match_stage(space.root, pairs, conf, out / MATCH_DIR, unquantized=unq, device=opts.device,
-                               progress=progress)
+                               progress=progress, client=client)
     except OutputExistsError:
         if not overwrite:
             raise
         return run_match_stage(space.root, pairs, conf, out / MATCH_DIR, unquantized=unq, device=opts.device,
-                               overwrite=True, progress=progress)
+                               overwrite=True, progress=progress, client=client)
 
 
 # -- the batch -----------------------------------------------------------------------------------

@@ -189,7 +189,7 @@ def _same_file_exclusions(space: R.ImageSpace, queries: Sequence[str], db: Seque
 
 def localize_sfm_model(queries: R.PathLike, reference: R.PathLike, images: R.PathLike, out: R.PathLike,
                        opts: Optional[R.LocalizeOptions] = None, query_images: Optional[R.PathLike] = None,
-                       overwrite: bool = False, progress: bool = True) -> R.LocalizeResult:
+                       overwrite: bool = False, progress: bool = True, client=None) -> R.LocalizeResult:
     """Localize query images against a COLMAP model.
 
     Args:
@@ -245,7 +245,7 @@ def localize_sfm_model(queries: R.PathLike, reference: R.PathLike, images: R.Pat
         to_match = {q: ds for q, ds in retrieved.items() if ds}
         features = matches = None
         if to_match:
-            mres = R.run_matching(space, to_match, opts, out, run, progress)
+            mres = R.run_matching(space, to_match, opts, out, run, progress, client)
             features, matches = mres.features_path, mres.matches_path
             _check_db_sizes(rec, index, features, space, sorted({d for ds in to_match.values() for d in ds}), images)
 

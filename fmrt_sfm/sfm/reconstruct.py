@@ -168,14 +168,15 @@ def _legacy_state(state: Dict[str, Any]) -> Optional[Dict[str, Any]]:
 
 
 def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[ReconstructOptions] = None,
-                overwrite: bool = False, progress: bool = True) -> Dict[str, Any]:
+                overwrite: bool = False, progress: bool = True, client=None) -> Dict[str, Any]:
     """Run the whole pipeline; returns the summary dict (also written to OUT/summary.json).
 
     The output folder follows fmrt_sfm.io.stage: one run at a time, a re-run with the same inputs
     reuses finished stages, other inputs are refused unless ``overwrite`` — which removes only this
     pipeline's own outputs, never the images or other files. Raises
     :class:`fmrt_sfm.errors.UserError` for bad input and :class:`StageFailed` (naming the stage and
-    the reason) when the scene does not reconstruct.
+    the reason) when the scene does not reconstruct. ``client``: a ``dask.distributed.Client`` to
+    match on (fmrt_sfm.cluster); everything else runs here.
     """
     from ..io.stage import open_stage
     from ..match import run_match_stage
@@ -225,7 +226,8 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
         # 2. matching (the match stage resumes per pair on its own)
         t = time.time()
         match_dir = Path(opts.matches) if opts.matches else out / "matches"
-        mres = run_match_stage(image_dir, pairs, conf, match_dir, device=opts.device, progress=progress)
+        mres = run_match_stage(image_dir, pairs, conf, match_dir, device=opts.device, progress=progress,
+                               client=client)
         times["matching"] = time.time() - t
         feats, matches = mres.features_path, mres.matches_path
 
