@@ -67,7 +67,8 @@ def worker_matcher(conf: Mapping[str, Any], weights_sha256: Optional[str] = None
         _MATCHERS[key] = m
     if weights_sha256 is not None and m.fingerprint().get("weights_sha256") != weights_sha256:
         raise UserError(f"{_where()}: its weight file differs from the head's (sha256 "
-                        f"{m.fingerprint().get('weights_sha256')} vs {weights_sha256}); give every machine the same file")
+                        f"{m.fingerprint().get('weights_sha256')} vs {weights_sha256}); give every machine the same "
+                        f"file")
     return m
 
 

@@ -103,7 +103,8 @@ def test_killing_a_worker_mid_run_still_writes_every_pair_once(tmp_path):
 
     imgs = tmp_path / "imgs"
     shutil.copytree(DEMO_DIR / "images", imgs)  # 12 frames at 640 px: 66 pairs, a few seconds of work
-    conf = {"model": {"name": "sift", "backend": "opencv", "max_num_features": 4000}, "preprocessing": {"resize_max": 640}}
+    conf = {"model": {"name": "sift", "backend": "opencv", "max_num_features": 4000},
+            "preprocessing": {"resize_max": 640}}
     ref = run_match_stage(imgs, "exhaustive", conf, tmp_path / "ref", progress=False)
     lc = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
     c = Client(lc)

@@ -20,8 +20,8 @@ from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Tuple
 
 from ..errors import UserError
-
 from ..io.paths import SHARED_DATA
+
 DEFAULT_PAIR = ("eval/scannet/images/scene0711_00_frame-001680.jpg", "eval/scannet/images/scene0711_00_frame-001995.jpg")
 LOFTR = "loftr"
 
@@ -394,8 +394,89 @@ def _run_model(args) -> int:
 
 
 # name → (add_arguments(parser), run(args) -> int, help, description)
+MATCH_HELP = """\
+Pairs per second of the match stage in one process and on local Dask clusters of 1 and 2 worker
+processes (one thread each), for each matcher, on the bundled demo (12 frames, sequential:4) and
+on a 40+-image set (../shared/data/photos, sequential:2; --images-dir for another). Every run
+starts from an empty output folder. Reports pairs/s, the scaling efficiency of 2 workers
+(pairs/s(2) / (2 · pairs/s(1))), the per-task overhead of the cluster path ((t(1 worker) −
+t(one process)) / tasks) and the result bytes received. Wall-clock: only comparable within a run.
+"""
+
+
+def _add_match_args(p) -> None:
+    p.add_argument("--matchers", default="sift,fmrt", help="comma-separated matcher confs (default sift,fmrt)")
+    p.add_argument("--images-dir", type=Path, help="the 40+-image set (default ../shared/data/photos, 48 images)")
+    p.add_argument("--max-images", type=int, default=48)
+    p.add_argument("--resize", type=int, default=640, help="longer side for every matcher (default 640)")
+    p.add_argument("--json", type=Path, help="also write the table as JSON")
+
+
+def _run_match(args) -> int:
+    import shutil
+    import tempfile
+
+    from ..cluster import make_client
+    from ..match import run_match_stage
+    from ..matchers.registry import conf_for
+    from ..pairs import list_images
+    from ..sfm.demo import DEMO_DIR, DEMO_PAIRS
+
+    big = args.images_dir or SHARED_DATA / "photos"
+    sets = [("demo", DEMO_DIR / "images", DEMO_PAIRS, None)]
+    if big.is_dir():
+        sets.append((f"{big.name} ({args.max_images} images)", big, "sequential:2", args.max_images))
+    rows = []
+    tmp = Path(tempfile.mkdtemp(prefix="fmrt-bench-match-"))
+    try:
+        for label, root, spec, limit in sets:
+            if limit:
+                sub = tmp / "imgs"
+                shutil.rmtree(sub, ignore_errors=True)
+                sub.mkdir()
+                for n in list_images(root)[:limit]:
+                    (sub / Path(n).name).symlink_to((root / n).resolve())
+                root = sub
+            for name in [m.strip() for m in args.matchers.split(",") if m.strip()]:
+                conf = conf_for(name, resize=args.resize)
+                times = {}
+                for mode in ("one process", "1 worker", "2 workers"):
+                    out = tmp / f"{label[:4]}-{name}-{mode.replace(' ', '')}"
+                    client = None if mode == "one process" else make_client(workers=int(mode[0]))
+                    try:
+                        t = time.perf_counter()
+                        r = run_match_stage(root, spec, conf, out, progress=False, client=client)
+                        times[mode] = (time.perf_counter() - t, r)
+                    finally:
+                        if client is not None:
+                            cl = client.cluster
+                            client.close()
+                            cl.close()
+                    shutil.rmtree(out, ignore_errors=True)
+                n = times["one process"][1].num_pairs
+                pps = {k: n / v[0] for k, v in times.items()}
+                tasks = times["1 worker"][1].stats.get("cluster_tasks", 1)
+                mb = times["2 workers"][1].stats.get("cluster_bytes_received", 0) / 2 ** 20
+                rows.append({"set": label, "matcher": name, "pairs": n,
+                             **{f"pairs/s {k}": round(v, 3) for k, v in pps.items()},
+                             "efficiency 2 workers": round(pps["2 workers"] / (2 * pps["1 worker"]), 2),
+                             "overhead s/task": round((times["1 worker"][0] - times["one process"][0]) / tasks, 3),
+                             "MB received": round(mb, 2)})
+                print(" | ".join(f"{k}: {v}" for k, v in rows[-1].items()), flush=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    keys = list(rows[0]) if rows else []
+    print("\n| " + " | ".join(keys) + " |\n|" + "---|" * len(keys))
+    for r in rows:
+        print("| " + " | ".join(str(r[k]) for k in keys) + " |")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1) + "\n")
+    return 0
+
+
 BENCHMARKS: Dict[str, Tuple[Callable, Callable, str, str]] = {
     "model": (_add_model_args, _run_model, "FMRT presets vs kornia LoFTR: time per pair and peak memory", MODEL_HELP),
+    "match": (_add_match_args, _run_match, "the match stage: one process vs local Dask clusters", MATCH_HELP),
 }
 
 
