@@ -192,20 +192,14 @@ def resize_sample(sample: PairSample, max_side: Optional[int]) -> PairSample:
 # --------------------------------------------------------------------------- pair-list helpers
 
 def read_pairs_file(path: PathLike) -> List[Tuple[str, str]]:
-    """hloc pairs file: 'name0 name1' per line ('#' comments and blank lines skipped)."""
-    path = Path(path)
-    if not path.is_file():
-        raise DatasetError(f"{path}: pairs file not found")
-    out = []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        tok = line.split()
-        if len(tok) < 2:
-            raise DatasetError(f"{path}:{n}: expected 'name0 name1', got {line!r}")
-        out.append((tok[0], tok[1]))
-    return out
+    """hloc pairs file: 'name0 name1' per line — the one reader (fmrt_sfm.pairs.read_pairs_file:
+    exactly two names per line, '#' comments and blank lines skipped), errors as DatasetError."""
+    from ..pairs import read_pairs_file as _read
+
+    try:
+        return _read(path)
+    except UserError as e:
+        raise DatasetError(str(e)) from None
 
 
 def pair_indices(n: int, mode: str, window: int = 1) -> List[Tuple[int, int]]:
