@@ -5,7 +5,8 @@ reads a label set written by ``fmrt-sfm datasets label`` (fmrt_sfm.datasets.sfm_
 photos it was made from. Each sample is a co-visible pair (overlap in
 [``min_overlap``, ``max_overlap``]) seen through two random similarity warps to the network size
 (view 0 mild; view 1 rotated by up to ±``max_angle`` — any angle 10 % of the time — and rescaled
-within ``scale_range``) plus independent photometric changes (the homographic source's).
+within ``scale_range``) plus independent photometric changes (the homographic source's). Scenes
+are drawn with probability ∝ √(usable pairs), then a pair uniformly within the scene.
 
 Supervision (paper §III-F, from sparse labels instead of dense depth): a coarse cell of one
 image that holds an observation of a 3D point *also observed in the other image* gets that
@@ -132,6 +133,9 @@ class SfMLabelPairs(torch.utils.data.Dataset):
         self.max_angle, self.scale_range, self.zoom_range = max_angle, tuple(scale_range), tuple(zoom_range)
         self.strength = photometric_strength
         self._cache: Dict[Tuple[int, int], np.ndarray] = {}
+        # scenes are drawn ∝ sqrt(usable pairs): big scenes count more, tiny ones are not repeated ad nauseam
+        w = np.sqrt([len(p) for p in self.pairs])
+        self.scene_p = w / w.sum()
 
     def __len__(self):
         return self.length
@@ -177,7 +181,7 @@ class SfMLabelPairs(torch.utils.data.Dataset):
 
     def __getitem__(self, idx: int) -> Dict[str, Any]:
         rng = np.random.default_rng([self.seed, self.epoch, idx, 5])
-        s = int(rng.integers(len(self.scenes)))
+        s = int(rng.choice(len(self.scenes), p=self.scene_p))
         lab = self.scenes[s]
         m = int(self.pairs[s][rng.integers(len(self.pairs[s]))])
         a, b = (int(x) for x in lab.pairs[m])
