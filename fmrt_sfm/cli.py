@@ -46,7 +46,20 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         module.add_parser(sub)
+    _add_logging_flags(sub)
     return parser
+
+
+def _add_logging_flags(subparsers) -> None:
+    """-v/-q in every (sub-)command's --help, with one meaning: they may stand anywhere."""
+    for p in subparsers.choices.values():
+        g = p.add_argument_group("logging (also before the command)")
+        g.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="debug logging")
+        g.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
+                       help="warnings and errors only")
+        for action in p._actions:  # nested sub-commands (datasets check, benchmark model, ...)
+            if isinstance(action, argparse._SubParsersAction):
+                _add_logging_flags(action)
 
 
 class Terminated(KeyboardInterrupt):
@@ -72,14 +85,9 @@ def _install_signal_handlers() -> None:
         pass
 
 
-GLOBAL_FLAGS = ("-v", "--verbose", "-q", "--quiet")
-
-
 def main(argv: Optional[List[str]] = None) -> int:
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
-    # -v/-q mean the same before or after the command (`fmrt-sfm match ... -q`)
-    argv = [a for a in argv if a in GLOBAL_FLAGS] + [a for a in argv if a not in GLOBAL_FLAGS]
     args = parser.parse_args(argv)
     if args.verbose:
         logger.setLevel(logging.DEBUG)

@@ -116,6 +116,7 @@ def _add_label(dsub) -> None:
     p.add_argument("--matcher", default="disk+lightglue", help="teacher matcher (default disk+lightglue)")
     p.add_argument("--scenes", help="comma-separated scene names (default: all)")
     p.add_argument("--overwrite", action="store_true", help="label scenes again that are labelled already")
+    p.add_argument("--device", help="torch device for the teacher matcher (default: cpu)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_run_label)
 
@@ -125,7 +126,7 @@ def _run_label(args) -> int:
 
     scenes = [s.strip() for s in args.scenes.split(",") if s.strip()] if args.scenes else None
     index = label_scenes(args.root, args.out, args.work, args.matcher, scenes, overwrite=args.overwrite,
-                         progress=not args.no_progress)
+                         progress=not args.no_progress, device=args.device)
     for s, v in sorted(index["scenes"].items()):
         if "error" in v:
             print(f"{s:32s} no model: {v['error']}")

@@ -71,7 +71,7 @@ def choose_camera_mode(scene: Path) -> str:
 
 def label_scenes(root: Path, out: Path, work: Optional[Path] = None, matcher: str = DEFAULT_TEACHER,
                  scenes: Optional[Sequence[str]] = None, overwrite: bool = False, progress: bool = True,
-                 min_shared: int = MIN_SHARED) -> Dict[str, Any]:
+                 min_shared: int = MIN_SHARED, device: Optional[str] = None) -> Dict[str, Any]:
     """Label every scene of ``root`` into ``out`` (see the module doc); the teacher's matches and
     models stay in ``work`` (default ``out/work``), so a re-run resumes and an interrupted run loses
     at most the scene in progress. Returns the index written to ``out/index.json``."""
@@ -123,7 +123,7 @@ def label_scenes(root: Path, out: Path, work: Optional[Path] = None, matcher: st
         best = None
         for md in modes:
             opts = ReconstructOptions(matcher=matcher, pairs=f"file:{Path(pairs_file).resolve()}", camera_mode=md,
-                                      matches=str((work / s / "matches").resolve()))
+                                      matches=str((work / s / "matches").resolve()), device=device)
             logger.info("%s: reconstructing with %s (camera mode %s)", s, matcher, md)
             try:
                 # work/<scene>/sfm-<mode> is this command's own scratch: a model made with other
