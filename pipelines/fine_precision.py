@@ -65,7 +65,6 @@ def measure(scene: Path, pairs: str, weights, resize: int) -> Dict[str, object]:
     ds = MultiViewDataset(scene, pairs=pairs)
     m = load_matcher(conf_for("fmrt", weights, resize or 0))
     fmb = m.model.fmb
-    fmb.return_heatmap = True
     errs: Dict[str, List[np.ndarray]] = {}
     std, conf = [], []
     keys = ("feat_c", "feat_f", "mask_c")
@@ -73,7 +72,7 @@ def measure(scene: Path, pairs: str, weights, resize: int) -> Dict[str, object]:
         s = ds[i]
         with torch.inference_mode():
             f0, f1 = m.extract(m.prepare(s["image0"])), m.extract(m.prepare(s["image1"]))
-            out = m.model.match_extracted({k: f0[k] for k in keys}, {k: f1[k] for k in keys})
+            out = m.model.match_extracted({k: f0[k] for k in keys}, {k: f1[k] for k in keys}, return_heatmaps=True)
         k0 = to_original(out["keypoints0"], f0["scale"]).numpy()
         base1 = out["keypoints1_coarse"]
         for name, ex in readouts(out["heatmap"], fmb.grid, fmb.win).items():

@@ -372,7 +372,8 @@ def test_fmb_window_geometry_known_answer(win):
         f0[0, :, 4 * 2 + 2, 4 * 3 + 2] = e
         f1[0, :, 4 * 3 + 2 + dy, 4 * 2 + 2 + dx] = e
         with torch.no_grad():
-            out = fmb(f0, f1, None, None, torch.tensor([0]), torch.tensor([i_cell]), torch.tensor([j_cell]), wc, wc)
+            out = fmb((f0, f1), (None, None), {"b_ids": torch.tensor([0]), "i_ids": torch.tensor([i_cell]),
+                                               "j_ids": torch.tensor([j_cell])}, (wc, wc))
         off = out["offset"][0]
         assert off.abs().max() <= 2 * r + 1e-5
         if max(abs(dx), abs(dy)) <= r:
@@ -409,15 +410,14 @@ def test_returned_heatmaps_are_the_distributions_behind_the_offsets():
     i0, i1, _ = _pair(64, 96, seed=2)
     with torch.inference_mode():
         plain = m({"image0": i0, "image1": i1})
-        m.fmb.return_heatmap = True
-        out = m({"image0": i0, "image1": i1})
+        out = m({"image0": i0, "image1": i1}, return_heatmaps=True)
     assert "heatmap" not in plain
     heat = out["heatmap"]
     ww = m.config.window ** 2
     assert heat.shape == (out["keypoints1"].shape[0], ww)
     torch.testing.assert_close(heat.sum(1), torch.ones(len(heat)))
     torch.testing.assert_close(heat @ m.fmb.grid, out["expec_f"])  # eq. 12: expectation over the grid
-    torch.testing.assert_close(out["keypoints1"], plain["keypoints1"])  # the switch changes nothing else
+    torch.testing.assert_close(out["keypoints1"], plain["keypoints1"])  # the argument changes nothing else
 
 
 # -- training step ------------------------------------------------------------------------------------

@@ -130,31 +130,26 @@ def _sample_pairs(k: int, n0: int, n1: int, sel0=None, sel1=None):
 
 
 class _ForceFMRT:
-    """Replace FMRT's coarse matches by K fixed pairs after the real (timed) coarse matching ran."""
+    """K fixed coarse pairs for FMRT's fine stage, passed as ``forced_matches`` (the real coarse
+    matching still runs and is timed)."""
 
-    def __init__(self, k: int):
-        self.k = k
-        self._orig = None
-
-    def __enter__(self):
+    def __init__(self, model, k: int, size: Tuple[int, int]):
         import torch
 
-        from ..model import fmrt as fmrt_mod
+        from ..model.cmb import border_mask
 
-        self._mod = fmrt_mod
-        self._orig = orig = fmrt_mod.chunked_coarse_matches
-        k = self.k
+        w, h = size
+        mask = torch.ones(1, h // 8, w // 8, dtype=torch.bool)
+        sel = border_mask(mask, model.config.border_rm)[0]
+        i, j = _sample_pairs(k, sel.numel(), sel.numel(), sel, sel)
+        self.kwargs = {"forced_matches": {"b_ids": torch.zeros(k, dtype=torch.long), "i_ids": i, "j_ids": j,
+                                          "mconf": torch.ones(k)}}
 
-        def forced(fa, fb, mask_a, mask_b, sel_a, sel_b, *args, **kwargs):
-            orig(fa, fb, mask_a, mask_b, sel_a, sel_b, *args, **kwargs)
-            i, j = _sample_pairs(k, fa.shape[1], fb.shape[1], sel_a[0], sel_b[0])
-            return {"b_ids": torch.zeros(k, dtype=torch.long), "i_ids": i, "j_ids": j, "mconf": torch.ones(k)}
-
-        fmrt_mod.chunked_coarse_matches = forced
+    def __enter__(self):
         return self
 
     def __exit__(self, *exc):
-        self._mod.chunked_coarse_matches = self._orig
+        return None
 
 
 class _ForceLoFTR:
@@ -204,7 +199,7 @@ def _build(name: str):
         model = LoFTR(pretrained=None).eval()
         stages = {"backbone": [model.backbone, model.pos_encoding], "coarse_tf": [model.loftr_coarse],
                   "fine": [model.fine_preprocess, model.loftr_fine, model.fine_matching]}
-        return model, stages, lambda k: _ForceLoFTR(model, k)
+        return model, stages, lambda k, size=None: _ForceLoFTR(model, k)
     from ..config import get_config
     from ..model import FMRT
 
@@ -212,7 +207,7 @@ def _build(name: str):
     stages = {"backbone": [model.backbone, model.pos_encoding], "coarse_tf": [model.coarse_transformer]}
     if model.fmb is not None:
         stages["fine"] = [model.fmb]
-    return model, stages, lambda k: _ForceFMRT(k)
+    return model, stages, lambda k, size=None: _ForceFMRT(model, k, size)
 
 
 def _worker(spec: Dict[str, Any]) -> Dict[str, Any]:
@@ -227,11 +222,11 @@ def _worker(spec: Dict[str, Any]) -> Dict[str, Any]:
     rss_ready = _rss_mb("VmRSS")
     res: Dict[str, Any] = {"model": spec["model"], "size": [w, h], "params": n_params}
 
-    def timed(n):
+    def timed(n, kwargs=None):
         ts, counts = [], []
         for _ in range(n):
             t = time.perf_counter()
-            out = model(data)
+            out = model(data, **(kwargs or {}))
             ts.append(time.perf_counter() - t)
             counts.append(int(out["keypoints0"].shape[0]))
         return ts, counts
@@ -242,10 +237,11 @@ def _worker(spec: Dict[str, Any]) -> Dict[str, Any]:
         res["natural"] = {"seconds": ts, "median_s": statistics.median(ts), "matches": counts[-1]}
         res["peak_natural_mb"] = _rss_mb("VmHWM")
         timer = _StageTimer(stages)
-        with force(spec["fine_matches"]):
-            timed(1)
+        with force(spec["fine_matches"], (w, h)) as forced:
+            kw = getattr(forced, "kwargs", None)
+            timed(1, kw)
             timer.reset()
-            ts, counts = timed(spec["repeats"])
+            ts, counts = timed(spec["repeats"], kw)
             n = spec["repeats"]
             st = {k: v / n for k, v in timer.acc.items()}
             st["matching"] = statistics.mean(ts) - sum(st.values())
@@ -255,7 +251,7 @@ def _worker(spec: Dict[str, Any]) -> Dict[str, Any]:
                 from torch.profiler import ProfilerActivity, profile
 
                 with profile(activities=[ProfilerActivity.CPU]) as prof:
-                    model(data)
+                    model(data, **(kw or {}))
                 rows = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)
                 total = sum(e.self_cpu_time_total for e in rows) or 1
                 res["profile_top_ops"] = [

@@ -11,7 +11,7 @@ offsets are 2·(-w//2 … w//2) px, so |σ| ≤ 2·(w//2) px (±4 px for w = 5).
 """
 from __future__ import annotations
 
-from typing import Dict, Optional
+from typing import Dict, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -60,31 +60,45 @@ class FMB(nn.Module):
         gy, gx = torch.meshgrid(g, g, indexing="ij")
         self.register_buffer("grid", torch.stack([gx, gy], -1).reshape(-1, 2), persistent=False)  # win²×2
         self.radius_px = float(r * FINE_STRIDE)  # expectation in [-1, 1] ↦ ±radius_px
-        self.return_heatmap = False  # analysis switch: also return the K×w² window heatmaps
 
-    def forward(self, feat_f0, feat_f1, feat_c0, feat_c1, b_ids, i_ids, j_ids, w_c0: int, w_c1: int,
+    def forward(self, fine: Tuple[torch.Tensor, torch.Tensor], coarse: Tuple[torch.Tensor, torch.Tensor],
+                matches: Dict[str, torch.Tensor], coarse_widths: Tuple[int, int], *, return_heatmap: bool = False,
                 chunk: int = 512) -> Dict[str, torch.Tensor]:
-        """Returns ``expec_f`` (K×2 in [-1, 1]), ``offset`` (K×2, network px), ``std`` (K), and
-        ``heatmap`` (K×w², row-major over B's window) when ``return_heatmap`` is set.
+        """Refine K coarse matches inside w×w windows of the 1/2 maps (§III-E).
 
-        Without gradients the K windows are processed ``chunk`` at a time (the 8C̄-channel LPFFN
-        intermediates of thousands of windows would otherwise take GBs); results are identical.
+        Args:
+            fine: (``feat_f0``, ``feat_f1``), B×C̃×H/2×W/2 fine maps of images A and B.
+            coarse: (``feat_c0``, ``feat_c1``), B×N×C̄ coarse sequences after the RecFormer stack.
+            matches: ``b_ids``, ``i_ids``, ``j_ids`` (K each): pair index and coarse cell of A / B.
+            coarse_widths: (w_c0, w_c1), the coarse maps' widths (cell id → row, column).
+            return_heatmap: also return ``heatmap``.
+            chunk: without gradients the windows are processed this many at a time (the
+                8C̄-channel LPFFN intermediates of thousands of windows would otherwise take GBs);
+                results are identical.
+
+        Returns:
+            ``expec_f`` (K×2 in [-1, 1], eq. 12's expectation), ``offset`` (K×2, network px),
+            ``std`` (K), and with ``return_heatmap`` ``heatmap`` (K×w², row-major over B's window).
         """
+        (feat_f0, feat_f1), (feat_c0, feat_c1) = fine, coarse
+        b_ids, i_ids, j_ids = matches["b_ids"], matches["i_ids"], matches["j_ids"]
+        w_c0, w_c1 = coarse_widths
         k = b_ids.numel()
         if k > chunk and not torch.is_grad_enabled():
             parts = [self._windows(feat_f0, feat_f1, feat_c0, feat_c1, b_ids[i:i + chunk], i_ids[i:i + chunk],
-                                   j_ids[i:i + chunk], w_c0, w_c1) for i in range(0, k, chunk)]
+                                   j_ids[i:i + chunk], w_c0, w_c1, return_heatmap) for i in range(0, k, chunk)]
             return {key: torch.cat([p[key] for p in parts]) for key in parts[0]}
-        return self._windows(feat_f0, feat_f1, feat_c0, feat_c1, b_ids, i_ids, j_ids, w_c0, w_c1)
+        return self._windows(feat_f0, feat_f1, feat_c0, feat_c1, b_ids, i_ids, j_ids, w_c0, w_c1, return_heatmap)
 
-    def _windows(self, feat_f0, feat_f1, feat_c0, feat_c1, b_ids, i_ids, j_ids, w_c0: int, w_c1: int):
+    def _windows(self, feat_f0, feat_f1, feat_c0, feat_c1, b_ids, i_ids, j_ids, w_c0: int, w_c1: int,
+                 return_heatmap: bool = False):
         k = b_ids.numel()
         c = feat_f0.shape[1]
         ww = self.win * self.win
         if k == 0:
             z = feat_f0.new_zeros(0, 2)
             res = {"expec_f": z, "offset": z, "std": feat_f0.new_zeros(0)}
-            if self.return_heatmap:
+            if return_heatmap:
                 res["heatmap"] = feat_f0.new_zeros(0, ww)
             return res
         wa = crop_windows(feat_f0, b_ids, i_ids, w_c0, self.win)
@@ -103,6 +117,6 @@ class FMB(nn.Module):
         var = heat @ self.grid ** 2 - expec ** 2
         std = var.clamp(min=1e-10).sqrt().sum(-1)
         res = {"expec_f": expec, "offset": expec * self.radius_px, "std": std}
-        if self.return_heatmap:
+        if return_heatmap:
             res["heatmap"] = heat
         return res

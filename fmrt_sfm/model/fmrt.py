@@ -66,8 +66,14 @@ class FMRT(nn.Module):
 
     # -- pair stage -----------------------------------------------------------------------
     def match_extracted(self, x0: Dict[str, torch.Tensor], x1: Dict[str, torch.Tensor],
-                        supervision: Optional[Dict[str, torch.Tensor]] = None) -> Dict[str, torch.Tensor]:
-        """RTB + CMB + FMB on two outputs of :meth:`extract`. Keypoints are in network pixels."""
+                        supervision: Optional[Dict[str, torch.Tensor]] = None, *, return_heatmaps: bool = False,
+                        forced_matches: Optional[Dict[str, torch.Tensor]] = None) -> Dict[str, torch.Tensor]:
+        """RTB + CMB + FMB on two outputs of :meth:`extract`. Keypoints are in network pixels.
+
+        ``return_heatmaps``: also return FMB's window distributions (``heatmap``, M×w²).
+        ``forced_matches`` (``b_ids``, ``i_ids``, ``j_ids``, ``mconf``): replace the coarse matches
+        after coarse matching ran (benchmarks time the fine stage on a fixed number of matches).
+        """
         cfg = self.config
         h0, w0 = x0["feat_c"].shape[-2:]
         h1, w1 = x1["feat_c"].shape[-2:]
@@ -91,6 +97,8 @@ class FMRT(nn.Module):
         else:
             m = chunked_coarse_matches(fa, fb, ma, mb, sel_a, sel_b, cfg.temperature, cfg.match_threshold,
                                        cfg.chunk_size)
+            if forced_matches is not None:
+                m = dict(forced_matches)
         b_ids, i_ids, j_ids = m["b_ids"], m["i_ids"], m["j_ids"]
         grid0 = coarse_grid(h0, w0, fa.device)
         grid1 = coarse_grid(h1, w1, fa.device)
@@ -98,7 +106,8 @@ class FMRT(nn.Module):
         kpts1_c = grid1[j_ids]
         # 4. FMB: only image-1 points move
         if self.fmb is not None:
-            f = self.fmb(x0["feat_f"], x1["feat_f"], fa, fb, b_ids, i_ids, j_ids, w0, w1)
+            f = self.fmb((x0["feat_f"], x1["feat_f"]), (fa, fb), {"b_ids": b_ids, "i_ids": i_ids, "j_ids": j_ids},
+                         (w0, w1), return_heatmap=return_heatmaps)
             kpts1 = kpts1_c + f["offset"]
             out.update(expec_f=f["expec_f"], std=f["std"])
             if "heatmap" in f:
@@ -131,8 +140,10 @@ class FMRT(nn.Module):
             "mconf": cat(m["mconf"], torch.zeros(n_gt, device=dev)),
         }
 
-    def forward(self, data: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
-        """Match a batch of image pairs.
+    def forward(self, data: Dict[str, torch.Tensor], *, return_heatmaps: bool = False,
+                forced_matches: Optional[Dict[str, torch.Tensor]] = None) -> Dict[str, torch.Tensor]:
+        """Match a batch of image pairs (``return_heatmaps``, ``forced_matches``: see
+        :meth:`match_extracted`).
 
         Args:
             data: ``image0``, ``image1``: B×1×H×W grayscale in [0, 1], sides multiples of 8
@@ -154,7 +165,7 @@ class FMRT(nn.Module):
         spv = None
         if self.training and "spv_b_ids" in data:
             spv = {k: data[k] for k in ("spv_b_ids", "spv_i_ids", "spv_j_ids")}
-        out = self.match_extracted(x0, x1, spv)
+        out = self.match_extracted(x0, x1, spv, return_heatmaps=return_heatmaps, forced_matches=forced_matches)
         for i in (0, 1):
             s = data.get(f"scale{i}")
             if s is not None:

@@ -76,6 +76,7 @@ class FPL(nn.Module):
         self.pw = nn.Conv2d(d, d // 2, 1, bias=False)  # C1(·)
 
     def forward(self, u, hw, mask=None):
+        """u: B×N×C with map size hw = (h, w), N = h·w; mask: B×N (True = valid). → B×N×C/2 (Ŭ)."""
         return i2s(self.pw(self.dw(s2i(_masked(u, mask), hw))))
 
 
@@ -93,7 +94,8 @@ class GPAL(nn.Module):
         self.attention = LinearAttention()
 
     def forward(self, u, r, hw_u, u_mask=None, r_mask=None):
-        """Returns (M3, M5), each B×N×C/2."""
+        """u: B×N×C queries' sequence (map size hw_u), r: B×S×C keys/values' sequence; masks B×N /
+        B×S (True = valid). Returns (M3, M5), each B×N×C/2 (eq. 3 per branch)."""
         b, n, _ = u.shape
         s = r.shape[1]
         out = []
@@ -144,6 +146,7 @@ class PWL(nn.Module):
         self.norm = nn.LayerNorm(d)
 
     def forward(self, m3, m5):
+        """m3, m5: B×N×C/2 branch messages → M̆: B×N×C (eqs. 4–5)."""
         if self.mode != "none":
             logits = torch.stack([self.score[0](m3), self.score[1](m5)], 0)  # α1, α2
             a = torch.softmax(logits, dim=0)  # eq. 4: (α̂1, α̂2) = Softmax(MLP(M3), MLP(M5))
@@ -180,6 +183,7 @@ class LPFFN(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(cin, hidden, bias=False), nn.GELU(), nn.Linear(hidden, d, bias=False))
 
     def forward(self, u, m, hw, mask=None):
+        """u: B×N×C input, m: B×N×C reconciled message (M̆), hw: map size, mask: B×N → M_F: B×N×C."""
         x = torch.cat([u, m], -1)  # eq. 6: [U ‖ M̆]
         if self.use_dw:
             x = s2i(_masked(x, mask), hw)
@@ -203,6 +207,8 @@ class RecFormer(nn.Module):
         self.lpffn = LPFFN(d, tuple(cfg.dw_kernels), cfg.lpffn_dw, cfg.lpffn_hidden)
 
     def forward(self, u, r, hw_u, u_mask=None, r_mask=None):
+        """u: B×N×C (map size hw_u), r: B×S×C (r = u for self-attention); masks B×N / B×S.
+        → M_F = RecF(U, R): B×N×C."""
         if self.attention_kind == "gpal":
             m = self.pwl(*self.gpal(u, r, hw_u, u_mask, r_mask))
         else:
@@ -233,6 +239,7 @@ class RecFormerStack(nn.Module):
             nn.init.zeros_(layer.lpffn.mlp[-1].weight)
 
     def forward(self, fa, fb, hw_a, hw_b, mask_a=None, mask_b=None):
+        """fa: B×Na×C, fb: B×Nb×C sequences of maps hw_a, hw_b; masks B×Na / B×Nb. → (fa, fb) updated."""
         same = hw_a == hw_b and fa.shape == fb.shape
         for self_l, cross_l in zip(self.self_layers, self.cross_layers):
             if same:  # self-attention of A and B in one batched call (identical maths)
