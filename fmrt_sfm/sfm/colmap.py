@@ -135,10 +135,11 @@ def import_matches(db_path: Path, image_ids: Dict[str, int], pairs: Iterable[Tup
     return n
 
 
-# Two-view verification as hloc runs it (reconstruction.estimation_and_geometric_verification):
-# COLMAP's defaults but RANSAC's minimum inlier ratio 0.25 → 0.1 and 10 000 → 20 000 trials, so
-# that pairs of dense matches with many outliers (wide baselines) are not dropped.
-VERIFY_OPTIONS = {"min_inlier_ratio": 0.1, "max_num_trials": 20000}
+# Two-view verification RANSAC: COLMAP's defaults. hloc lowers the minimum inlier ratio to 0.1
+# and raises the trials to 20 000; on three validation scenes (pipelines/mapping_options.py,
+# FMRT matches) that gave the same cameras on Herz-Jesu P8 and slightly worse ones on the British
+# Museum and NLE tower (pairwise AUC@10 32.9 → 30.3 and 5.2 → 0.0), so the defaults stay.
+VERIFY_OPTIONS = {"min_inlier_ratio": 0.25, "max_num_trials": 10000}
 
 
 def verify(db_path: Path, pairs: Sequence[Tuple[str, str]], min_num_inliers: int = 15,

@@ -59,7 +59,7 @@ class ReconstructOptions:
     weights: Optional[str] = None  # FMRT weight file (fmrt matcher)
     resize: Optional[int] = None  # longer side at the matcher (None: the conf's)
     min_num_inliers: int = 15
-    # two-view verification RANSAC (hloc's values; COLMAP's defaults are 0.25 and 10000)
+    # two-view verification RANSAC (COLMAP's defaults; hloc uses 0.1 and 20000: see sfm/colmap.py)
     verify_min_inlier_ratio: float = C.VERIFY_OPTIONS["min_inlier_ratio"]
     verify_max_num_trials: int = C.VERIFY_OPTIONS["max_num_trials"]
     plots: int = 0  # match plots of this many pairs
