@@ -195,3 +195,31 @@ def test_fmrt_reconstructs_sceaux_close_to_the_reference_poses(shared_data, tmp_
     # median 3 %, worst camera 8 % of the cameras' spread
     assert len(err) == 6
     assert np.median(list(err.values())) < 0.03 * _extent(ref) and max(err.values()) < 0.08 * _extent(ref)
+
+
+def test_reconstruct_decodes_each_image_once_in_full(room, tmp_path, monkeypatch):
+    """Our code decodes each photo once at full size (feature extraction) plus once at 1/8 size (the
+    up-front readability check); COLMAP's own reads (database import, point colours) are separate."""
+    import fmrt_sfm.image as image_mod
+
+    real_cv2 = image_mod.cv2
+    calls = {"full": 0, "reduced": 0}
+
+    class Spy:
+        def __getattr__(self, name):
+            return getattr(real_cv2, name)
+
+        def imdecode(self, data, flags):
+            reduced = flags & real_cv2.IMREAD_REDUCED_GRAYSCALE_8 == real_cv2.IMREAD_REDUCED_GRAYSCALE_8
+            img = real_cv2.imdecode(data, flags)
+            if not reduced or img is None or min(img.shape[:2]) * 8 <= 2 * image_mod.MIN_IMAGE_SIDE:
+                calls["full" if not reduced else "reduced"] += 1
+            else:
+                calls["reduced"] += 1
+            return img
+
+    monkeypatch.setattr(image_mod, "cv2", Spy())
+    s = reconstruct(room / "images", tmp_path / "rec", ReconstructOptions(matcher="sift", pairs="exhaustive"),
+                    progress=False)
+    assert s["images_registered"] == 10
+    assert calls == {"full": 10, "reduced": 10}
