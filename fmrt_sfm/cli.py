@@ -97,6 +97,9 @@ def main(argv: Optional[List[str]] = None) -> int:
         parser.print_help()
         return 2
     _install_signal_handlers()
+    from .device import tune_cpu_allocator
+
+    tune_cpu_allocator()  # reuse freed activation memory (fmrt_sfm.device; FMRT_DEFAULT_MALLOC=1 skips)
     try:
         return int(args.func(args) or 0)
     except UserError as e:

@@ -60,8 +60,10 @@ def worker_matcher(conf: Mapping[str, Any], weights_sha256: Optional[str] = None
     if m is None:
         import torch
 
+        from .device import tune_cpu_allocator
         from .matchers.registry import load_matcher
 
+        tune_cpu_allocator()  # as the CLI does in the head process
         torch.set_num_threads(int(os.environ.get("FMRT_WORKER_THREADS", "1")))
         m = load_matcher(dict(conf))
         _MATCHERS[key] = m

@@ -636,3 +636,63 @@ def test_config_parts_cover_every_field_once_and_only_architecture_decides_fit(t
     assert m.config.match_threshold == 0.5
     with pytest.raises(WeightsError, match=r"they differ in \['l1"):
         load_model(w, config=cfg.replace(l1=cfg.l1 + 1))
+
+
+def _recformer_by_the_equations(layer, u, r, hw, u_mask=None, r_mask=None):
+    """RecF(U, R) written literally from eqs. 2–8, both LPFFN concatenations materialised (the
+    reference the forward must reproduce)."""
+    import torch.nn.functional as F
+    from fmrt_sfm.model.recformer import elu_feature_map, i2s, s2i
+
+    def masked(x, m):
+        return x if m is None else x * m[..., None].to(x.dtype)
+
+    def attention(q, k, v):  # eq. 3, LoFTR's einsums
+        Q, K = elu_feature_map(q), elu_feature_map(k)
+        if u_mask is not None:
+            Q = Q * u_mask[:, :, None, None]
+        if r_mask is not None:
+            K, v = K * r_mask[:, :, None, None], v * r_mask[:, :, None, None]
+        s = v.shape[1]
+        kv = torch.einsum("bshd,bshv->bhdv", K, v / s)
+        z = 1.0 / (torch.einsum("blhd,bhd->blh", Q, K.sum(dim=1)) + 1e-6)
+        return torch.einsum("blhd,bhdv,blh->blhv", Q, kv, z) * s
+
+    g, b, n, s = layer.gpal, u.shape[0], u.shape[1], r.shape[1]
+    msgs = []
+    for fpl, q, k, v in zip(g.fpl, g.q, g.k, g.v):
+        qi = q(i2s(fpl.pw(fpl.dw(s2i(masked(u, u_mask), hw))))).view(b, n, g.nhead, -1)  # eq. 2
+        msgs.append(attention(qi, k(r).view(b, s, g.nhead, -1), v(r).view(b, s, g.nhead, -1)).reshape(b, n, -1))
+    p = layer.pwl
+    a = torch.softmax(torch.stack([p.score[0](msgs[0]), p.score[1](msgs[1])], 0), 0)  # eq. 4
+    m = p.norm(p.merge(torch.cat([a[0] * msgs[0], a[1] * msgs[1]], -1)))  # eq. 5
+    lp = layer.lpffn
+    x = s2i(masked(torch.cat([u, m], -1), u_mask), hw)  # eq. 6
+    x = F.gelu(torch.cat([c(x) for c in lp.dw1.convs], 1))  # eq. 7
+    x = F.gelu(torch.cat([c(x) for c in lp.dw2.convs], 1))
+    return u + lp.mlp(i2s(x))  # eq. 8
+
+
+@pytest.mark.parametrize("preset", ["tiny", "cpu"])
+def test_recformer_forward_equals_the_equations_written_literally(preset):
+    """The forward (LPFFN without materialised concatenations) computes eqs. 2–8 as written — with
+    masks, self and cross, and gradients."""
+    from fmrt_sfm.model.recformer import RecFormer
+
+    cfg = get_config(preset)
+    torch.manual_seed(0)
+    layer = RecFormer(cfg.d_coarse, cfg.coarse)
+    for prm in layer.parameters():  # no zero-initialised branch: every term must matter
+        torch.nn.init.normal_(prm, std=0.2)
+    hw = (6, 7)
+    u = torch.randn(2, 42, cfg.d_coarse, requires_grad=True)
+    r = torch.randn(2, 42, cfg.d_coarse)
+    mask = torch.ones(2, 42, dtype=torch.bool)
+    mask[1, 30:] = False
+    for args in ((u, u, hw), (u, r, hw), (u, r, hw, mask, mask)):
+        ref = _recformer_by_the_equations(layer, *args)
+        out = layer(*args)
+        torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-4)
+        g_out, = torch.autograd.grad(out.square().sum(), u)
+        g_ref, = torch.autograd.grad(ref.square().sum(), u)
+        torch.testing.assert_close(g_out, g_ref, rtol=1e-3, atol=1e-3)

@@ -213,6 +213,9 @@ def _build(name: str):
 def _worker(spec: Dict[str, Any]) -> Dict[str, Any]:
     import torch
 
+    from ..device import tune_cpu_allocator
+
+    res_alloc = tune_cpu_allocator()  # as the CLI does, for every model alike (FMRT_DEFAULT_MALLOC=1: off)
     torch.set_num_threads(spec["threads"])
     w, h = spec["size"]
     i0, i1 = _load_pair(spec["images"], w, h)
@@ -220,7 +223,7 @@ def _worker(spec: Dict[str, Any]) -> Dict[str, Any]:
     n_params = sum(p.numel() for p in model.parameters())
     data = {"image0": i0, "image1": i1}
     rss_ready = _rss_mb("VmRSS")
-    res: Dict[str, Any] = {"model": spec["model"], "size": [w, h], "params": n_params}
+    res: Dict[str, Any] = {"model": spec["model"], "size": [w, h], "params": n_params, "tuned_malloc": res_alloc}
 
     def timed(n, kwargs=None):
         ts, counts = [], []

@@ -77,7 +77,9 @@ class FPL(nn.Module):
 
     def forward(self, u, hw, mask=None):
         """u: B×N×C with map size hw = (h, w), N = h·w; mask: B×N (True = valid). → B×N×C/2 (Ŭ)."""
-        return i2s(self.pw(self.dw(s2i(_masked(u, mask), hw))))
+        # C1 as a linear layer on the sequence: the same 1×1 convolution without PyTorch's slow
+        # channels-last 1×1 path
+        return F.linear(i2s(self.dw(s2i(_masked(u, mask), hw))), self.pw.weight.flatten(1))
 
 
 class GPAL(nn.Module):
@@ -185,12 +187,26 @@ class LPFFN(nn.Module):
     def forward(self, u, m, hw, mask=None):
         """u: B×N×C input, m: B×N×C reconciled message (M̆), hw: map size, mask: B×N → M_F: B×N×C."""
         x = torch.cat([u, m], -1)  # eq. 6: [U ‖ M̆]
-        if self.use_dw:
-            x = s2i(_masked(x, mask), hw)
-            x = self.act(self.dw1(x))  # eq. 7
-            x = self.act(self.dw2(x))
-            x = i2s(x)
-        return u + self.mlp(x)  # eq. 8: M_F = U + MLP(I2S([DW3 ‖ DW5]))
+        if not self.use_dw:
+            return u + self.mlp(x)
+        x = s2i(_masked(x, mask), hw)
+        # eq. 7: [DW3 ‖ DW5] (2C → 4C); eq. 8: [DW3 ‖ DW5] again (4C → 8C), then the MLP. Written
+        # without materialising either concatenation: both DW stages are per channel, so the 8C map
+        # is four 2C blocks [DW3(a3), DW3(a5), DW5(a3), DW5(a5)] of a3 = DW3(x), a5 = DW5(x), and the
+        # MLP's first linear layer is the sum of its four column blocks applied to them.
+        # The activations run on the maps' channels-last memory as a plain B×h×w×C tensor: the same
+        # values, but PyTorch's vectorised kernel (2× faster on CPU than on the permuted view).
+        c2 = x.shape[1]
+        a = [self.act(conv(x).permute(0, 2, 3, 1)).permute(0, 3, 1, 2) for conv in self.dw1.convs]
+        w1 = self.mlp[0].weight  # hidden × 8C
+        h = None
+        for j, conv in enumerate(self.dw2.convs):
+            for i, ai in enumerate(a):
+                blk = self.act(i2s(F.conv2d(ai, conv.weight[i * c2:(i + 1) * c2], padding=conv.padding,
+                                            groups=c2)))
+                part = F.linear(blk, w1[:, (2 * j + i) * c2:(2 * j + i + 1) * c2])
+                h = part if h is None else h.add_(part)
+        return u + self.mlp[2](self.mlp[1](h))  # eq. 8: M_F = U + MLP(I2S([DW3 ‖ DW5]))
 
 
 class RecFormer(nn.Module):
