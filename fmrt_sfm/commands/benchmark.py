@@ -415,6 +415,8 @@ def _run_match(args) -> int:
     import shutil
     import tempfile
 
+    import torch
+
     from ..cluster import make_client
     from ..match import run_match_stage
     from ..matchers.registry import conf_for
@@ -442,6 +444,7 @@ def _run_match(args) -> int:
                 for mode in ("one process", "1 worker", "2 workers"):
                     out = tmp / f"{label[:4]}-{name}-{mode.replace(' ', '')}"
                     client = None if mode == "one process" else make_client(workers=int(mode[0]))
+                    torch.set_num_threads(1)  # every mode: one thread per process, as the workers
                     try:
                         t = time.perf_counter()
                         r = run_match_stage(root, spec, conf, out, progress=False, client=client)
