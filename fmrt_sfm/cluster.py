@@ -200,14 +200,19 @@ def run_raw_pairs(client, conf: Mapping[str, Any], image_dir: str, todo: Sequenc
 
     chunks = chunks_by_image(todo, chunk)
     futures = []
+    sent = 0
     for c in chunks:
         feats = None
         if not detector_free:
+            # a detector's features travel inside the task (not scattered: scattered data dies with
+            # its worker, and the retried task could not run elsewhere)
             names = sorted({n for p in c for n in p})
             feats = {n: features_of(n) for n in names}
+            sent += int(sum(np.asarray(v).nbytes for f in feats.values() for v in f.values()))
         futures.append(client.submit(match_chunk, dict(conf), image_dir, c, weights_sha256, feats, cache_mb,
                                      pure=False, retries=retries))
-    stats = {"tasks": len(futures), "bytes_received": 0, "workers": len(client.scheduler_info()["workers"])}
+    stats = {"tasks": len(futures), "bytes_received": 0, "bytes_sent": sent,
+             "workers": len(client.scheduler_info()["workers"])}
     bar = progress(total=len(todo)) if progress else None
     try:
         for fut in as_completed(futures):

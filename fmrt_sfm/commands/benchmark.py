@@ -459,11 +459,12 @@ def _run_match(args) -> int:
                 pps = {k: n / v[0] for k, v in times.items()}
                 tasks = times["1 worker"][1].stats.get("cluster_tasks", 1)
                 mb = times["2 workers"][1].stats.get("cluster_bytes_received", 0) / 2 ** 20
+                mb_out = times["2 workers"][1].stats.get("cluster_bytes_sent", 0) / 2 ** 20
                 rows.append({"set": label, "matcher": name, "pairs": n,
                              **{f"pairs/s {k}": round(v, 3) for k, v in pps.items()},
                              "efficiency 2 workers": round(pps["2 workers"] / (2 * pps["1 worker"]), 2),
                              "overhead s/task": round((times["1 worker"][0] - times["one process"][0]) / tasks, 3),
-                             "MB received": round(mb, 2)})
+                             "MB received": round(mb, 2), "MB sent": round(mb_out, 2)})
                 print(" | ".join(f"{k}: {v}" for k, v in rows[-1].items()), flush=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
