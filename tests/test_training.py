@@ -151,3 +151,21 @@ def test_the_card_says_which_step_its_validation_was_measured_at(tmp_path):
     train(_cfg(tmp_path / "run", max_steps=4, val_every=3, val_pairs=2))
     _, _, card = read_weights(tmp_path / "run" / "fmrt_cpu.pt")
     assert card["steps"] == 4 and card["validation_step"] == 3 and card["validation"]
+
+
+def test_weight_card_declares_the_scene_split():
+    """A run on the real labels writes its train / validation scenes into the weight card, and
+    the two never overlap (the README's test sets are named as untouched)."""
+    from pathlib import Path
+
+    from fmrt_sfm.datasets.sfm_labels import VALIDATION_SCENES
+    from fmrt_sfm.training.train import TrainConfig, declared_split
+
+    labels = Path(__file__).resolve().parents[1] / "data" / "labels" / "train_multiview"
+    cfg = TrainConfig(sources={"sfm_labels": {"labels": str(labels), "images": "unused", "split": "train"}},
+                      val_real={"labels": str(labels), "images": "unused"})
+    split = declared_split(cfg)
+    assert set(split["validation"]) == set(VALIDATION_SCENES)
+    assert split["train"] and not set(split["train"]) & set(split["validation"])
+    assert "eval" in split["test"]
+    assert declared_split(TrainConfig(sources={"homographic": {"root": "x"}})) == {}

@@ -349,6 +349,26 @@ def parent_record(path: str, card: Optional[Dict[str, Any]] = None) -> Dict[str,
             "card": card if card is not None else read_weights(path)[2]}
 
 
+def declared_split(cfg: TrainConfig) -> Dict[str, Any]:
+    """The scene split behind a run with real labels: which scenes trained, which validated (and
+    chose the checkpoint), and that the README's test sets took no part (docs/training.md)."""
+    from ..datasets.sfm_labels import read_index, split_scenes
+
+    src = (cfg.sources or {}).get("sfm_labels")
+    if not src and not cfg.val_real:
+        return {}
+    labels = Path((src or cfg.val_real)["labels"])
+    try:
+        index = read_index(labels)
+    except Exception:  # noqa: BLE001 - a card is still written without the scene lists
+        return {"labels": str(labels)}
+    out = {"labels": str(labels), "train": split_scenes(index, "train") if src else []}
+    if cfg.val_real:
+        out["validation"] = split_scenes(index, "val")
+    out["test"] = "../shared/data/eval (README tables only; no training or selection used it)"
+    return out
+
+
 def training_card(cfg: TrainConfig, step: int, wall: float, val: Dict[str, float], world: int, device,
                   base_lr: Optional[float] = None, parent: Optional[Dict[str, Any]] = None,
                   val_step: Optional[int] = None) -> Dict:
@@ -368,6 +388,9 @@ def training_card(cfg: TrainConfig, step: int, wall: float, val: Dict[str, float
                    f"×{cfg.decay_gamma:g} every {every:g} steps after it, clip {cfg.clip:g}, "
                    f"β {get_config(cfg.preset, **cfg.model_overrides).beta:g}"),
     }
+    split = declared_split(cfg)
+    if split:
+        card["split"] = split
     if parent is not None:
         card["initialised_from"] = parent
         ps = parent["card"].get("total", parent["card"])
