@@ -169,3 +169,27 @@ def test_weight_card_declares_the_scene_split():
     assert split["train"] and not set(split["train"]) & set(split["validation"])
     assert "eval" in split["test"]
     assert declared_split(TrainConfig(sources={"homographic": {"root": "x"}})) == {}
+
+
+def test_train_cli_overwrite_starts_over_and_device_is_checked(tmp_path, capsys):
+    """`fmrt-sfm train` resumes by default; --overwrite removes only the run's own files and
+    starts from step 0; a bad --device is one error line before anything is built."""
+    from fmrt_sfm.cli import main
+
+    out = tmp_path / "run"
+    args = ["train", "--out", str(out), "--set", "preset=tiny", "size=[96,64]", "batch_size=1", "epoch_steps=3",
+            "workers=0", "log_every=1", "val_every=0", "ckpt_every=1",
+            f'sources={{"homographic": {{"root": "{PHOTOS}", "weight": 1.0}}}}']
+    assert main(args + ["max_steps=2", "--device", "cpu"]) == 0
+    (out / "notes.txt").write_text("mine")
+    assert main(args + ["max_steps=3"]) == 0  # resumes: one more step
+    steps = [json.loads(ln)["step"] for ln in (out / "log.jsonl").read_text().splitlines() if '"step"' in ln]
+    assert steps[-1] == 3 and steps.count(1) == 1
+    assert main(args + ["max_steps=1", "--overwrite"]) == 0
+    steps = [json.loads(ln)["step"] for ln in (out / "log.jsonl").read_text().splitlines() if '"step"' in ln]
+    assert steps == [1] and torch.load(out / "last.pt", weights_only=True)["step"] == 1
+    assert (out / "notes.txt").read_text() == "mine"
+    capsys.readouterr()
+    assert main(args + ["--device", "banana"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--device banana" in err[0]

@@ -15,7 +15,25 @@ def add_parser(sub):
     p.add_argument("--out", help="output folder (checkpoints, log.jsonl, exported weights)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                    help="override config keys, values parsed as JSON (e.g. max_steps=1000 batch_size=4)")
+    p.add_argument("--device", help="torch device: cpu, cuda or cuda:N (default: CUDA where available, else CPU)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start over in --out: remove the run's checkpoint, log and exported weights "
+                        "(default: resume from OUT/last.pt)")
     p.set_defaults(func=run)
+
+
+def clear_run(out: Path, export_name: str) -> list:
+    """The files ``train`` writes into ``out`` (nothing else there is touched)."""
+    names = ["last.pt", "log.jsonl", "train_config.json"]
+    for stem in (export_name, f"best_{export_name}"):
+        names += [stem, f"{stem}.json"]
+    removed = []
+    for n in names:
+        f = out / n
+        if f.is_file():
+            f.unlink()
+            removed.append(f)
+    return removed
 
 
 def run(args) -> int:
@@ -39,10 +57,19 @@ def run(args) -> int:
             d[k] = v
     if args.out:
         d["out"] = args.out
+    if args.device:
+        from ..device import resolve_device
+
+        resolve_device(args.device)  # one clear line before anything is built
+        d["device"] = args.device
     try:
         cfg = TrainConfig.from_dict(d)
     except (KeyError, TypeError) as e:
         raise UserError(f"training config: {e}") from e
+    if args.overwrite:
+        removed = clear_run(Path(cfg.out), cfg.export_name)
+        if removed:
+            print(f"--overwrite: removed {len(removed)} file(s) of the previous run in {cfg.out}")
     path = train(cfg)
     print(f"weights: {path}")
     return 0

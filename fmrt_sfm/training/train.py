@@ -63,6 +63,7 @@ class TrainConfig:
     seed: int = 0
     workers: int = 1
     threads: int = 0  # torch intra-op threads (0: torch default)
+    device: Optional[str] = None  # cpu | cuda | cuda:N (None: CUDA where available, else CPU; torchrun ranks add LOCAL_RANK)
     log_every: int = 20
     val_every: int = 500
     val_pairs: int = 32
@@ -136,8 +137,15 @@ def train(cfg: TrainConfig) -> Path:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     distributed = world > 1
-    device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0"))) if torch.cuda.is_available() \
-        else torch.device("cpu")
+    if cfg.device:
+        from ..device import resolve_device
+
+        device = resolve_device(cfg.device)
+        if device.type == "cuda" and device.index is None:
+            device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+    else:
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0"))) if torch.cuda.is_available() \
+            else torch.device("cpu")
     if distributed:
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     if cfg.threads:
