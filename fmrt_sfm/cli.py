@@ -97,11 +97,11 @@ def main(argv: Optional[List[str]] = None) -> int:
         parser.print_help()
         return 2
     _install_signal_handlers()
-    from .device import tune_cpu_allocator
+    from .device import cpu_allocator_tuned
 
-    tune_cpu_allocator()  # reuse freed activation memory (fmrt_sfm.device; FMRT_DEFAULT_MALLOC=1 skips)
     try:
-        return int(args.func(args) or 0)
+        with cpu_allocator_tuned():  # reuse freed activation memory (fmrt_sfm.device; FMRT_DEFAULT_MALLOC=1 skips)
+            return int(args.func(args) or 0)
     except UserError as e:
         print(f"fmrt-sfm {args.command}: error: {e}", file=sys.stderr)
         return int(getattr(e, "exit_code", 2))

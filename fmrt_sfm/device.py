@@ -35,8 +35,25 @@ def resolve_device(device: Union[str, torch.device, None]) -> Optional[torch.dev
     return dev
 
 
-# glibc mallopt parameters (malloc.h)
+# glibc mallopt parameters (malloc.h) and their defaults
 _M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
+_DEFAULT_TRIM_THRESHOLD, _DEFAULT_MMAP_MAX = 128 * 1024, 65536
+
+
+def _glibc():
+    import ctypes
+    import ctypes.util
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.mallopt.argtypes, libc.mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+        libc.malloc_trim.argtypes, libc.malloc_trim.restype = [ctypes.c_size_t], ctypes.c_int
+        return libc
+    except (OSError, AttributeError):
+        return None
 
 
 def tune_cpu_allocator() -> bool:
@@ -48,21 +65,44 @@ def tune_cpu_allocator() -> bool:
     CPU (docs/design.md, "CPU speed"). This turns mmap off for the heap and raises the trim
     threshold, so the blocks are reused — the same effect as running under jemalloc or tcmalloc,
     which PyTorch's CPU performance guide recommends. The price: the process keeps its peak memory
-    until it exits. The CLI calls this once at start (set ``FMRT_DEFAULT_MALLOC=1`` to skip);
-    library users may call it themselves. Returns whether it took effect (False where the C
-    library is not glibc, e.g. macOS, Windows, musl).
+    while tuned. The CLI tunes for the duration of a command (:func:`cpu_allocator_tuned`; set
+    ``FMRT_DEFAULT_MALLOC=1`` to skip); library users may call this themselves and undo it with
+    :func:`restore_cpu_allocator`. Returns whether it took effect (False where the C library is
+    not glibc, e.g. macOS, Windows, musl).
     """
-    import ctypes
-    import ctypes.util
     import os
-    import sys
 
-    if os.environ.get("FMRT_DEFAULT_MALLOC") == "1" or not sys.platform.startswith("linux"):
+    libc = None if os.environ.get("FMRT_DEFAULT_MALLOC") == "1" else _glibc()
+    if libc is None:
         return False
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
+    return bool(libc.mallopt(_M_MMAP_MAX, 0)) and bool(libc.mallopt(_M_TRIM_THRESHOLD, 2 ** 31 - 1))
+
+
+def restore_cpu_allocator() -> None:
+    """Undo :func:`tune_cpu_allocator` (glibc's default limits) and hand retained memory back."""
+    libc = _glibc()
+    if libc is not None:
+        libc.mallopt(_M_MMAP_MAX, _DEFAULT_MMAP_MAX)
+        libc.mallopt(_M_TRIM_THRESHOLD, _DEFAULT_TRIM_THRESHOLD)
+        libc.malloc_trim(0)
+
+
+def release_free_memory() -> None:
+    """Return the allocator's free memory to the OS (glibc malloc_trim), so that the RSS counts
+    only memory in use — memory measurements call this first."""
+    libc = _glibc()
+    if libc is not None:
+        libc.malloc_trim(0)
+
+
+class cpu_allocator_tuned:
+    """``with cpu_allocator_tuned():`` — :func:`tune_cpu_allocator` for the body, then restored."""
+
+    def __enter__(self):
+        self.active = tune_cpu_allocator()
+        return self
+
+    def __exit__(self, *exc):
+        if self.active:
+            restore_cpu_allocator()
         return False
-    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
-    return bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, 2 ** 31 - 1))

@@ -121,6 +121,20 @@ def test_peak_memory_sees_a_transient_allocation():
     assert m2.peak_delta_mb < 50
 
 
+def test_peak_memory_is_right_while_the_allocator_keeps_freed_memory():
+    """The CLI tunes glibc to keep freed memory (fmrt_sfm.device); a transient allocation must still
+    show as the call's peak, not vanish into memory the process already held."""
+    from fmrt_sfm.device import cpu_allocator_tuned
+
+    with cpu_allocator_tuned():
+        a = np.ones(300 * 2 ** 20 // 8)  # freed below, but kept by the tuned allocator
+        del a
+        with PeakMemory() as m:
+            b = np.ones(200 * 2 ** 20 // 8)
+            del b
+    assert m.peak_delta_mb > 150
+
+
 # ------------------------------------------------------------------ runner wiring (oracles)
 def _pose_samples(n=4):
     rng = np.random.default_rng(0)

@@ -115,6 +115,9 @@ class PeakMemory:
             import torch
 
             torch.cuda.reset_peak_memory_stats()
+        from ..device import release_free_memory
+
+        release_free_memory()  # memory freed earlier but kept by the allocator would hide this call's peak
         self.before = _status_kb("VmRSS") or 0
         if PeakMemory._reset_ok:
             self.method = "VmHWM"
