@@ -46,15 +46,10 @@ def match_images(model: Union[FMRT, str, Mapping[str, Any], Any], image0: ImageL
 def _match_with_matcher(matcher, image0: ImageLike, image1: ImageLike, resize: Optional[int], device
                         ) -> Dict[str, np.ndarray]:
     from .matchers.base import BaseMatcher
-    from .matchers.registry import conf_for, get_conf, load_matcher
+    from .matchers.registry import conf_for, load_matcher
 
     if not isinstance(matcher, BaseMatcher):
-        if isinstance(matcher, str):
-            conf = conf_for(matcher, resize=resize or 0)
-        else:
-            conf = get_conf(matcher)
-            conf.setdefault("preprocessing", {})["resize_max"] = resize or None
-        matcher = load_matcher(conf, device=device)
+        matcher = load_matcher(conf_for(matcher, resize=resize or 0), device=device)
     f0 = matcher.extract(matcher.prepare(image0))
     f1 = matcher.extract(matcher.prepare(image1))
     r = matcher.match(f0, f1)

@@ -170,9 +170,10 @@ def get_conf(name_or_conf: Union[str, Mapping[str, Any]]) -> Dict[str, Any]:
     return base
 
 
-def conf_for(name: str, weights: Union[str, Path, None] = None, resize: Optional[int] = None, *,
+def conf_for(name: Union[str, Mapping[str, Any]], weights: Union[str, Path, None] = None, resize: Optional[int] = None, *,
              weights_only_where_used: bool = False) -> Dict[str, Any]:
-    """The named conf with a user's ``--weights`` file and ``--resize`` longer side applied — the
+    """The named conf (or a conf dict, completed by :func:`get_conf`) with a user's ``--weights``
+    file and ``--resize`` longer side applied — the
     one place the CLI's matcher options reach a conf (match, reconstruct, localize, evaluate).
 
     ``weights`` is only valid for weight-file matchers (fmrt, trunk-mnn); with
