@@ -518,7 +518,7 @@ def match_images_dir(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], con
         image_dir: image root; names are paths relative to it ("/"-separated).
         pairs: a list of (name0, name1), or a pair spec string (fmrt_sfm.pairs: ``exhaustive``,
             ``sequential:K[:P]``, ``retrieval:K``, ``file:PATH``, ``covisibility:MODEL[:K]``).
-        conf: matcher conf name (``fmrt``, ``fmrt-fast``, ``sift``, ``sift-opencv``,
+        conf: matcher conf name (``fmrt``, ``fmrt-fast``, ``fmrt-rot``, ``sift``, ``sift-opencv``,
             ``disk+lightglue``, or a plugin's) or conf dict (fmrt_sfm.matchers.registry); None →
             ``fmrt`` (or the given ``matcher``'s plain conf).
         out_dir: output folder (created). Also receives ``pairs.txt`` and ``match_state.json``.

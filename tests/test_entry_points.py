@@ -15,7 +15,7 @@ from fmrt_sfm.match import match_images_dir
 from fmrt_sfm.sfm.reconstruct import ReconstructOptions, StageFailed, reconstruct
 
 LUND = Path(__file__).resolve().parents[1] / "tests" / "data" / "lund_320"
-MATCHERS = ["fmrt", "fmrt-fast", "sift", "sift-opencv", "trunk-mnn", "disk+lightglue"]
+MATCHERS = ["fmrt", "fmrt-fast", "fmrt-rot", "sift", "sift-opencv", "trunk-mnn", "disk+lightglue"]
 
 
 def _skip_absent(name):

@@ -271,3 +271,37 @@ def test_the_documented_call_works_with_a_detector_based_conf_name(images, tmp_p
     (its conf has no quantization keys: the defaults are filled in one place, get_conf)."""
     f, m = match_images_dir(images, "sequential:1", name, tmp_path / "out", progress=False)
     assert len(h5io.list_pairs(m)) == 5 and len(h5io.list_images(f)) == 6
+
+
+def test_rotation_search_through_the_stage(tmp_path):
+    """fmrt-rot in the stage: a frame turned upside down is matched (refined points land in the
+    turned image's own pixels), and spilling the per-image features to disk changes nothing."""
+    import cv2
+
+    root = tmp_path / "imgs"
+    root.mkdir()
+    for i in (1, 2):
+        shutil.copy(LUND / f"{i:02d}.jpg", root / f"{i:02d}.jpg")
+    cv2.imwrite(str(root / "03_turned.jpg"), cv2.rotate(cv2.imread(str(LUND / "03.jpg")), cv2.ROTATE_180))
+    c = {"model": {"name": "fmrt", "rotation_search": True}, "preprocessing": {"resize_max": 320}}
+    for label, cache_mb in (("memory", 512), ("spill", 0.05)):
+        run_match_stage(root, "exhaustive", c, tmp_path / label, cache_mb=cache_mb, progress=False)
+    for name in ("features.h5", "matches.h5"):
+        assert (tmp_path / "spill" / name).read_bytes() == (tmp_path / "memory" / name).read_bytes()
+    with h5py.File(tmp_path / "memory" / "features.h5") as f, h5py.File(tmp_path / "memory" / "matches.h5") as m:
+        for a, b in (("01.jpg", "03_turned.jpg"), ("02.jpg", "03_turned.jpg")):
+            g = m[a][b] if a in m and b in m[a] else m[b][a]
+            m0 = g["matches0"][()]
+            ka, kb = (f[a]["keypoints"][()], f[b]["keypoints"][()]) if a in m and b in m[a] else \
+                (f[b]["keypoints"][()], f[a]["keypoints"][()])
+            i = np.flatnonzero(m0 >= 0)
+            k0, k1 = ka[i], kb[m0[i]]
+            assert len(i) >= 50, (a, b, len(i))
+            _, inl = cv2.findFundamentalMat(k0.astype(np.float64), k1.astype(np.float64), cv2.USAC_MAGSAC, 2.0,
+                                            0.999, 10000)
+            assert inl.mean() > 0.5, (a, b, inl.mean())
+
+
+def test_rotation_search_needs_a_trunk_preset(tiny_weights):
+    with pytest.raises(UserError, match="frozen-trunk preset"):
+        FMRTMatcher({"weights": str(tiny_weights), "rotation_search": True})

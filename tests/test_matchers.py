@@ -243,3 +243,48 @@ def test_fmrt_fingerprint_follows_the_weights(tiny_weights, tmp_path):
     assert a["weights_sha256"] != b["weights_sha256"] and "weights" not in a["conf"]
     with pytest.raises(UserError, match="weights file not found"):
         FMRTMatcher({"weights": str(tmp_path / "missing.pt")})
+
+
+# -- rotation search ---------------------------------------------------------------------------
+def test_unturn_points_inverts_torch_rot90():
+    """A point of the turned image maps back to the pixel of the unturned image it came from."""
+    from fmrt_sfm.matchers.fmrt import unturn_points
+
+    h, w = 24, 40
+    a = torch.arange(h * w, dtype=torch.float32).reshape(h, w)
+    for k in range(4):
+        b = torch.rot90(a, k, (-2, -1))
+        ys, xs = torch.meshgrid(torch.arange(b.shape[0]), torch.arange(b.shape[1]), indexing="ij")
+        pts = torch.stack([xs.flatten(), ys.flatten()], -1).float()
+        back = unturn_points(pts, k, (h // 2, w // 2)).round().long()
+        assert torch.equal(a[back[:, 1], back[:, 0]], b.flatten()), k
+
+
+def test_fmrt_rotation_search_matches_a_photo_turned_by_a_quarter(test_data):
+    """Turned image 1: the search picks the turn that undoes it, and the matches (in the turned
+    image's pixels, as given) agree with the upright pair's geometry; without the search the
+    upright model finds far fewer consistent matches."""
+    from fmrt_sfm.matchers.fmrt import choose_turns
+
+    root = test_data / "lund_320"
+    img0 = cv2.imread(str(root / "01.jpg"), cv2.IMREAD_GRAYSCALE)
+    img1 = cv2.imread(str(root / "02.jpg"), cv2.IMREAD_GRAYSCALE)
+    turned = np.ascontiguousarray(np.rot90(img1, 1))  # 90° counter-clockwise
+    conf = {"preprocessing": {"resize_max": 320}}
+    search = FMRTMatcher({**conf, "rotation_search": True})
+    f0, f1 = search.extract(search.prepare(img0)), search.extract(search.prepare(turned))
+    assert choose_turns(f0, f1) == 3
+    assert choose_turns(f0, search.extract(search.prepare(img1))) == 0
+    out = search({"image0": img0, "image1": turned})
+    n = check_schema(out, n_min=50)
+    # back to the upright image 1: a point (x, y) of rot90(A) is (W−1−y, x) in A
+    k1 = np.stack([img1.shape[1] - 1 - out["keypoints1"][:, 1], out["keypoints1"][:, 0]], -1)
+    upright = FMRTMatcher(conf)({"image0": img0, "image1": img1})
+    F, _ = cv2.findFundamentalMat(upright["keypoints0"].astype(np.float64), upright["keypoints1"].astype(np.float64),
+                                  cv2.USAC_MAGSAC, 1.0, 0.999, 10000)
+    lines = cv2.computeCorrespondEpilines(out["keypoints0"].reshape(-1, 1, 2), 1, F).reshape(-1, 3)
+    dist = np.abs((lines[:, :2] * k1).sum(1) + lines[:, 2]) / np.linalg.norm(lines[:, :2], axis=1)
+    assert np.median(dist) < 2.0, (n, np.median(dist))
+    plain = FMRTMatcher(conf)({"image0": img0, "image1": turned})
+    assert inlier_ratio(plain["keypoints0"], plain["keypoints1"]) * len(plain["scores"]) < \
+        0.5 * inlier_ratio(out["keypoints0"], out["keypoints1"]) * n

@@ -19,6 +19,7 @@ from typing import Any, Dict, Mapping, Optional
 import numpy as np
 import torch
 
+from ..errors import UserError
 from ..image import Preprocessed, preprocess, read_image
 from ..model.fmrt import FMRT, finalize_matches, to_original
 from .base import BaseMatcher, empty_pair, file_sha256, state_dict_sha256
@@ -30,7 +31,11 @@ class FMRTMatcher(BaseMatcher):
     * ``weights``: FMRT weight file (None: the shipped ``fmrt_sfm/weights/fmrt_cpu.pt``);
     * ``match_threshold``: override the coarse confidence threshold ρ stored with the weights;
     * ``max_num_matches``: keep only the most confident matches (None: all);
-    * ``preprocessing.resize_max``: longer image side at the network (None/0: original size).
+    * ``preprocessing.resize_max``: longer image side at the network (None/0: original size);
+    * ``rotation_search``: also try image 1 turned by 90°, 180° and 270° and match at the turn whose
+      frozen-trunk descriptors agree best with image 0's (mutual nearest neighbours); for photo
+      sets with unknown in-plane orientation (no EXIF, aerial, documents). Off by default: it
+      costs three trunk passes per image and one backbone pass per turned pair.
     """
 
     default_conf = {
@@ -39,6 +44,7 @@ class FMRTMatcher(BaseMatcher):
         "match_threshold": None,
         "max_num_matches": None,
         "preprocessing": {"resize_max": 840},
+        "rotation_search": False,
     }
     detector_free = True
 
@@ -68,6 +74,9 @@ class FMRTMatcher(BaseMatcher):
                                  "build it with the desired config instead")
             self._weights_sha = state_dict_sha256(model)
         self.model = model.eval()
+        if conf.get("rotation_search") and getattr(model.backbone, "trunk", None) is None:
+            raise UserError(f"rotation_search (fmrt-rot) needs weights of a frozen-trunk preset such as 'cpu'; "
+                            f"these are {model.config.name!r}")
 
     def _weights_path(self) -> Path:
         from ..weights import DEFAULT_WEIGHTS
@@ -124,6 +133,9 @@ class FMRTMatcher(BaseMatcher):
         x = self.model.extract(image_data.image.to(dev), image_data.mask.to(dev))
         x["scale"] = image_data.scale.to(dev)
         x["image_size"] = image_data.original_size  # (W, H) of the stored image, as every extract()
+        if self.conf["rotation_search"]:
+            x.update(rotation_descriptors(self.model, image_data.image.to(dev), image_data.mask.to(dev)))
+            x["image"], x["mask"] = image_data.image.to(dev), image_data.mask.to(dev)
         return x
 
     # -- per pair ----------------------------------------------------------------------------
@@ -134,13 +146,81 @@ class FMRTMatcher(BaseMatcher):
         ``keypoints0`` are coarse-cell centres of image 0 (unrefined); ``keypoints1`` are refined.
         """
         keys = ("feat_c", "feat_f", "mask_c")
-        out = self.model.match_extracted({k: feats0[k] for k in keys}, {k: feats1[k] for k in keys})
+        turns = choose_turns(feats0, feats1) if self.conf["rotation_search"] else 0
+        x1 = {k: feats1[k] for k in keys}
+        if turns:  # image 1 turned by turns·90° counter-clockwise, through the whole network
+            x1 = self.model.extract(torch.rot90(feats1["image"], turns, (-2, -1)),
+                                    torch.rot90(feats1["mask"], turns, (-2, -1)))
+        out = self.model.match_extracted({k: feats0[k] for k in keys}, x1)
         if out["keypoints0"].shape[0] == 0:
             return empty_pair()
+        kpts1 = out["keypoints1"]
+        if turns:
+            kpts1 = unturn_points(kpts1, turns, tuple(feats1["feat_f"].shape[-2:]))
         k0, k1, sc = finalize_matches(to_original(out["keypoints0"], feats0["scale"]).float(),
-                                      to_original(out["keypoints1"], feats1["scale"]).float(),
+                                      to_original(kpts1, feats1["scale"]).float(),
                                       out["confidence"].float(), feats1["image_size"],
                                       self.conf["max_num_matches"])
         k0, k1, sc = k0.cpu().numpy(), k1.cpu().numpy(), sc.cpu().numpy()
         return {"keypoints0": k0.astype(np.float32), "keypoints1": k1.astype(np.float32),
                 "scores": sc.astype(np.float32)}
+
+
+# -- rotation search (conf ``rotation_search``) ------------------------------------------------
+def rotation_descriptors(model: FMRT, image: torch.Tensor, mask: torch.Tensor) -> Dict[str, torch.Tensor]:
+    """The frozen trunk's 1/8 descriptors of ``image`` (1×1×Hp×Wp) turned by 0, 1, 2 and 3 quarter
+    turns (``torch.rot90``), averaged over 2×2 cells and L2-normalised (a 4× smaller similarity
+    matrix for the choice): ``rot_desc`` 4×C×N and ``rot_mask`` 4×N (N = ⌈Hp/16⌉·⌈Wp/16⌉)."""
+    trunk = model.backbone.trunk  # FMRTMatcher checks that the preset has one
+    descs, masks = [], []
+    for k in range(4):
+        x8 = trunk(torch.rot90(image, k, (-2, -1)))[2]
+        x16 = torch.nn.functional.avg_pool2d(x8, 2, ceil_mode=True)
+        descs.append(torch.nn.functional.normalize(x16[0].flatten(1), dim=0))
+        m = torch.rot90(mask, k, (-2, -1)).float()[:, None]
+        masks.append(torch.nn.functional.max_pool2d(m, 2, ceil_mode=True)[0, 0].flatten() > 0)
+    return {"rot_desc": torch.stack(descs), "rot_mask": torch.stack(masks)}
+
+
+def turn_scores(feats0: Dict[str, Any], feats1: Dict[str, Any], ratio: float = 0.9) -> list:
+    """For 0–3 quarter turns of image 1: the number of its trunk descriptors' mutual nearest
+    neighbours with image 0's upright ones that also pass Lowe's ratio test (distance to the
+    nearest / to the second nearest < ``ratio``). Plain mutual-NN counts hardly separate the right
+    turn from the wrong ones (on the validation pairs the right one scores a median 1.19× the best
+    wrong one; with the ratio test 2.0×), docs/design.md "Rotation search"."""
+    d0, m0 = feats0["rot_desc"][0], feats0["rot_mask"][0]
+    counts = []
+    for k in range(4):
+        sim = d0.T @ feats1["rot_desc"][k]
+        sim[~m0] = -2
+        sim[:, ~feats1["rot_mask"][k]] = -2
+        top = sim.topk(2, dim=1)
+        j = top.indices[:, 0]
+        i = torch.arange(sim.shape[0], device=sim.device)
+        dist = (2 - 2 * top.values.clamp(-1, 1)).clamp(min=0).sqrt()  # unit vectors: ‖a − b‖² = 2 − 2·a·b
+        ok = (sim.argmax(0)[j] == i) & (dist[:, 0] < ratio * dist[:, 1]) & m0
+        counts.append(int(ok.sum()))
+    return counts
+
+
+def choose_turns(feats0: Dict[str, Any], feats1: Dict[str, Any], ratio: float = 0.9,
+                 upright_margin: float = 1.0) -> int:
+    """Quarter turns of image 1 (0–3) with the most trunk matches (:func:`turn_scores`); a turn
+    must beat upright by the factor ``upright_margin``; ties go to the fewest turns."""
+    counts = turn_scores(feats0, feats1, ratio)
+    k = int(np.argmax(counts))
+    return k if counts[k] > upright_margin * counts[0] else 0
+
+
+def unturn_points(pts: torch.Tensor, turns: int, size_hw: tuple) -> torch.Tensor:
+    """Points (x, y) in network pixels of ``torch.rot90(image, turns)`` → the same points in the
+    unturned image of fine-map size ``size_hw`` (H/2, W/2); pixel-centre convention."""
+    hp, wp = 2 * size_hw[0], 2 * size_hw[1]  # the padded network image
+    x, y = pts[:, 0], pts[:, 1]
+    if turns % 4 == 1:  # B[i, j] = A[j, W−1−i]
+        return torch.stack([wp - 1 - y, x], -1)
+    if turns % 4 == 2:
+        return torch.stack([wp - 1 - x, hp - 1 - y], -1)
+    if turns % 4 == 3:  # B[i, j] = A[H−1−j, i]
+        return torch.stack([y, hp - 1 - x], -1)
+    return pts

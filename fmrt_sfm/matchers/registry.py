@@ -57,6 +57,13 @@ _CONFS: Dict[str, Dict[str, Any]] = {
         "cell_size": DEFAULT_CELL_SIZE,
         "max_error": DEFAULT_MAX_ERROR,
     },
+    "fmrt-rot": {  # fmrt that also tries image 1 turned by 90°, 180°, 270° (photos of unknown orientation)
+        "output": "matches-fmrt-rot",
+        "model": {"name": "fmrt", "weights": None, "rotation_search": True},
+        "preprocessing": {"resize_max": 840},
+        "cell_size": DEFAULT_CELL_SIZE,
+        "max_error": DEFAULT_MAX_ERROR,
+    },
     "trunk-mnn": {  # FMRT's frozen trunk alone (mutual NN at 1/8): what the trained layers add to
         "output": "matches-trunk-mnn",
         "model": {"name": "trunk-mnn", "weights": None},

@@ -1,0 +1,122 @@
+"""Choose the shipped matcher's inference settings on the validation pairs (issue #14).
+
+    python -m pipelines.inference_sweep --labels LABELS --images ../shared/data/train_multiview \
+        [--thresholds 0.1,0.2,0.3] [--resizes 640,840] [--weights W.pt] [--json OUT.json]
+    python -m pipelines.inference_sweep --labels LABELS --images ... --turn-check [--resizes 840]
+
+Every (ρ = ``match_threshold``, ``resize_max``) cell runs the ``fmrt`` matcher plugin with that
+conf on the same validation pairs (fmrt_sfm.training.validation: the 5 validation scenes of the
+declared split, never the test sets) and prints pose AUC, epipolar precision against the SfM
+labels, matches per pair and seconds per pair. ``--turn-check`` instead measures the
+``rotation_search`` choice: image 1 of every validation pair is turned by 0–3 quarter turns and
+the share of pairs whose chosen turn undoes it is printed. Settings are chosen here only; the README's test
+tables are then re-run with the chosen ones.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+
+def fmrt_fn(threshold: float, resize: int, weights=None, rotation_search: bool = False):
+    from fmrt_sfm.matchers.registry import conf_for, load_matcher
+
+    conf = conf_for("fmrt", weights=weights, resize=resize)
+    conf["model"]["match_threshold"] = threshold
+    conf["model"]["rotation_search"] = rotation_search
+    m = load_matcher(conf)
+
+    def match(im0, im1):
+        with torch.inference_mode():
+            r = m.match(m.extract(m.prepare(im0)), m.extract(m.prepare(im1)))
+        return r["keypoints0"], r["keypoints1"]
+
+    return match
+
+
+def turn_check(pairs, resize: int, weights=None, ratios=(1.0, 0.9, 0.8)) -> dict:
+    """Trunk match counts (:func:`turn_scores`, for several ratio-test thresholds; 1.0 = plain
+    mutual NN) of every validation pair with image 1 turned by 0–3 quarter turns, and the share
+    of choices that undo the turn for each (ratio, upright margin) rule."""
+    import numpy as np
+
+    from fmrt_sfm.matchers.fmrt import rotation_descriptors, turn_scores
+    from fmrt_sfm.matchers.registry import conf_for, load_matcher
+
+    m = load_matcher(conf_for("fmrt", weights=weights, resize=resize))
+    counts = []  # pair × turn given × ratio × turn tried
+    with torch.inference_mode():
+        for p in pairs:
+            im0, im1 = p.images(True)
+            x0 = m.prepare(im0)
+            f0 = rotation_descriptors(m.model, x0.image, x0.mask)
+            per = []
+            for k in range(4):
+                x1 = m.prepare(np.ascontiguousarray(np.rot90(im1, k)))
+                f1 = rotation_descriptors(m.model, x1.image, x1.mask)
+                per.append([turn_scores(f0, f1, r) for r in ratios])
+            counts.append(per)
+    c = np.asarray(counts, dtype=float)
+    rules = {}
+    for ri, r in enumerate(ratios):
+        for margin in (1.0, 1.25, 1.5):
+            right = []
+            for k in range(4):
+                sc = c[:, k, ri]  # pairs × tried
+                best = sc.argmax(1)
+                chosen = np.where(sc[np.arange(len(sc)), best] > margin * sc[:, 0], best, 0)
+                right.append(float((chosen == (4 - k) % 4).mean()))
+            rules[f"ratio {r}, margin {margin}"] = right
+    return {"ratios": list(ratios), "counts": c.tolist(), "right": rules}
+
+
+def main(argv=None) -> int:
+    from fmrt_sfm.training.validation import validate_real, validation_pairs
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--labels", type=Path, required=True)
+    ap.add_argument("--images", type=Path, required=True)
+    ap.add_argument("--pairs", type=int, default=48)
+    ap.add_argument("--thresholds", default="0.1,0.2,0.3")
+    ap.add_argument("--resizes", default="640,840")
+    ap.add_argument("--weights", type=Path, help="weight file (default: the shipped weights)")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--rotation-search", action="store_true", help="match with the fmrt-rot conf's search")
+    ap.add_argument("--turn-check", action="store_true", help="measure rotation_search's choice instead")
+    ap.add_argument("--json", type=Path)
+    a = ap.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    pairs = validation_pairs(a.labels, a.images, num_pairs=a.pairs)
+    print(f"{len(pairs)} validation pairs from {len({p.labels.scene for p in pairs})} scenes")
+    if a.turn_check:
+        for resize in [int(r) for r in a.resizes.split(",")]:
+            r = turn_check(pairs, resize, a.weights)
+            print(f"resize {resize}: share of pairs whose chosen turn undoes image 1's turn of 0/90/180/270°")
+            for rule, right in r["right"].items():
+                print(f"  {rule:24s} " + " ".join(f"{v:.2f}" for v in right), flush=True)
+            if a.json:
+                a.json.write_text(json.dumps(r) + "\n")
+        return 0
+    print(f"{'rho':>5s} {'resize':>6s}  AUC@5  AUC@10 AUC@20  epi@1px epi@3px matches s/pair")
+    rows = []
+    for resize in [int(r) for r in a.resizes.split(",")]:
+        for thr in [float(t) for t in a.thresholds.split(",")]:
+            t0 = time.perf_counter()
+            s, _ = validate_real(fmrt_fn(thr, resize, a.weights, a.rotation_search), pairs)
+            s.update(match_threshold=thr, resize_max=resize, rotation_search=a.rotation_search,
+                     wall_s=time.perf_counter() - t0)
+            rows.append(s)
+            print(f"{thr:5.2f} {resize:6d}  {s['real_auc@5']:5.1f}  {s['real_auc@10']:5.1f}  {s['real_auc@20']:5.1f}"
+                  f"  {s['real_epi@1px']:7.2f} {s['real_epi@3px']:7.2f} {s['real_matches_per_pair']:7.0f}"
+                  f" {s['real_s_per_pair']:6.2f}", flush=True)
+            if a.json:  # rewritten after every cell, so an interrupted sweep keeps what it measured
+                a.json.write_text(json.dumps(rows, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
