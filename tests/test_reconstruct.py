@@ -223,3 +223,48 @@ def test_reconstruct_decodes_each_image_once_in_full(room, tmp_path, monkeypatch
                     progress=False)
     assert s["images_registered"] == 10
     assert calls == {"full": 10, "reduced": 10}
+
+
+def test_geometric_verification_is_reproducible(tmp_path):
+    """Two verifications of the same matches keep the same inliers on every pair (COLMAP's RANSAC
+    draws afresh by default; with FMRT's matches on these frames two runs differed on most pairs)."""
+    from fmrt_sfm.sfm import colmap as C
+
+    lund = Path(__file__).parent / "data" / "lund_320"
+    try:
+        reconstruct(lund, tmp_path / "r", ReconstructOptions(matcher="fmrt", pairs="exhaustive", resize=320),
+                    progress=False)
+    except StageFailed:
+        pass  # mapping may fail on these small frames; the database is written before it
+    db0 = tmp_path / "r" / "database.db"
+    with pycolmap.Database.open(db0) as db:
+        ids = {im.image_id: im.name for im in db.read_all_images()}
+        pairs = [(ids[a], ids[b]) for a, b in (pycolmap.pair_id_to_image_pair(p) for p in db.read_two_view_geometries()[0])]
+    assert len(pairs) >= 20
+    inliers = []
+    for i in range(2):
+        db_path = tmp_path / f"db{i}" / "database.db"
+        db_path.parent.mkdir()
+        shutil.copy(db0, db_path)
+        with pycolmap.Database.open(db_path) as db:
+            db.clear_two_view_geometries()
+        C.verify(db_path, pairs)
+        with pycolmap.Database.open(db_path) as db:
+            inliers.append({p: np.asarray(g.inlier_matches).tobytes() for p, g in zip(*db.read_two_view_geometries())})
+    assert inliers[0] == inliers[1]
+
+
+def test_single_threaded_mapping_is_bit_reproducible(tmp_path):
+    """`--mapping-threads 1`: two reconstructions of the same matches give the same model."""
+    lund = Path(__file__).parent / "data" / "lund_320"
+    models = []
+    for i in range(2):
+        o = ReconstructOptions(matcher="fmrt", pairs="exhaustive", resize=320, mapping_threads=1,
+                               matches=str(tmp_path / "matches"))
+        try:
+            reconstruct(lund, tmp_path / f"r{i}", o, progress=False)
+        except StageFailed:
+            pass
+        sparse = tmp_path / f"r{i}" / "sparse"
+        models.append({str(p.relative_to(sparse)): p.read_bytes() for p in sorted(sparse.rglob("*.bin"))})
+    assert models[0] and models[0] == models[1]

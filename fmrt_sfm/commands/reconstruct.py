@@ -19,6 +19,9 @@ def add_parser(sub):
                    help="auto (exhaustive up to 40 images, else retrieval:20) | exhaustive | sequential:K[:P] | "
                         "retrieval:K | file:PATH | covisibility:MODEL[:K]")
     p.add_argument("--mapper", choices=["incremental", "global"], default="incremental")
+    p.add_argument("--mapping-threads", type=int, default=-1, metavar="N",
+                   help="COLMAP threads for mapping (default -1: all cores; multi-threaded mapping can differ "
+                        "from run to run, 1 makes the reconstruction bit-reproducible)")
     p.add_argument("--camera-mode", choices=["auto", "single", "per_image", "per_folder"], default="auto",
                    help="how images share cameras (auto: by EXIF and size)")
     p.add_argument("--camera-model", help="COLMAP camera model for EXIF-inferred cameras (e.g. SIMPLE_RADIAL, PINHOLE)")
@@ -55,6 +58,7 @@ def run(args) -> int:
                               matches=str(args.matches.resolve()) if args.matches else None,
                               weights=str(args.weights) if args.weights else None, resize=args.resize,
                               min_num_inliers=args.min_inliers, plots=args.plots, device=args.device,
+                              mapping_threads=args.mapping_threads,
                               verbose=args.verbose)
     with cluster_client(args) as client:
         summary = reconstruct(args.images, out, opts, overwrite=args.overwrite, progress=not args.no_progress,

@@ -143,12 +143,15 @@ VERIFY_OPTIONS = {"min_inlier_ratio": 0.25, "max_num_trials": 10000}
 
 
 def verify(db_path: Path, pairs: Sequence[Tuple[str, str]], min_num_inliers: int = 15,
-           max_error: float = 4.0, ransac: Optional[Dict[str, float]] = None) -> int:
+           max_error: float = 4.0, ransac: Optional[Dict[str, float]] = None, seed: int = 0) -> int:
     """pycolmap geometric verification of the given pairs; returns the number of verified pairs.
-    ``ransac``: RANSAC options (default :data:`VERIFY_OPTIONS`, hloc's)."""
+    ``ransac``: RANSAC options (default :data:`VERIFY_OPTIONS`, hloc's). ``seed`` fixes RANSAC's
+    draws (COLMAP's default, −1, draws afresh on every run: on 8 frames matched with fmrt, two runs
+    kept different inliers on 20 of 28 pairs, and the cameras differed with them)."""
     opts = pycolmap.TwoViewGeometryOptions()
     opts.min_num_inliers = min_num_inliers
     opts.ransac.max_error = max_error
+    opts.ransac.random_seed = int(seed)
     for k, v in (VERIFY_OPTIONS if ransac is None else ransac).items():
         setattr(opts.ransac, k, v)
     # a fixed name in the stage's folder (listed among its outputs), not a random temporary file

@@ -64,6 +64,9 @@ class ReconstructOptions:
     verify_max_num_trials: int = C.VERIFY_OPTIONS["max_num_trials"]
     plots: int = 0  # match plots of this many pairs
     device: Optional[str] = None
+    # COLMAP threads for mapping (−1: all cores). Verification is seeded, so only multi-threaded
+    # mapping differs from run to run; 1 makes the whole reconstruction bit-reproducible
+    mapping_threads: int = -1
     auto_exhaustive_max: int = 40  # "auto" pairs: exhaustive up to this many images, else retrieval:20
     verbose: bool = False
 
@@ -189,7 +192,7 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
     if len(names) < 2:
         raise UserError(f"{image_dir}: found {len(names)} image; a reconstruction needs at least 2")
     conf = _matcher_conf(opts)
-    options_fp = {k: v for k, v in asdict(opts).items() if k not in ("plots", "verbose", "device")}
+    options_fp = {k: v for k, v in asdict(opts).items() if k not in ("plots", "verbose", "device", "mapping_threads")}
     options_fp.update(images=sorted(names), version=__version__, image_dir=str(image_dir.resolve()))
     inputs: List[Path] = [image_dir]
     ref = None
@@ -278,7 +281,7 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
             else:
                 attempts: List[Dict[str, Any]] = []
                 models = C.map_scene(db_path, image_dir, sparse, opts.mapper, fixed_cameras=intr is not None,
-                                     attempts_log=attempts)
+                                     num_threads=opts.mapping_threads, attempts_log=attempts)
                 run.save(mapping_attempts=attempts)
             rec = C.largest(models)
             if rec is None or rec.num_reg_images() < 2:
