@@ -22,7 +22,23 @@ from pathlib import Path
 import torch
 
 
-def fmrt_fn(threshold: float, resize: int, weights=None, rotation_search: bool = False):
+def unturn(k1, turns: int, size_wh):
+    """Points of ``np.rot90(image, turns)`` → the unturned image of size (W, H), pixel centres."""
+    import numpy as np
+
+    w, h = size_wh
+    x, y = k1[:, 0], k1[:, 1]
+    t = turns % 4
+    if t == 1:
+        return np.stack([w - 1 - y, x], -1)
+    if t == 2:
+        return np.stack([w - 1 - x, h - 1 - y], -1)
+    if t == 3:
+        return np.stack([y, h - 1 - x], -1)
+    return k1
+
+
+def fmrt_fn(threshold: float, resize: int, weights=None, rotation_search: bool = False, turn: int = 0):
     from fmrt_sfm.matchers.registry import conf_for, load_matcher
 
     conf = conf_for("fmrt", weights=weights, resize=resize)
@@ -31,9 +47,12 @@ def fmrt_fn(threshold: float, resize: int, weights=None, rotation_search: bool =
     m = load_matcher(conf)
 
     def match(im0, im1):
+        import numpy as np
+
+        turned = np.ascontiguousarray(np.rot90(im1, turn)) if turn else im1
         with torch.inference_mode():
-            r = m.match(m.extract(m.prepare(im0)), m.extract(m.prepare(im1)))
-        return r["keypoints0"], r["keypoints1"]
+            r = m.match(m.extract(m.prepare(im0)), m.extract(m.prepare(turned)))
+        return r["keypoints0"], unturn(r["keypoints1"], turn, (im1.shape[1], im1.shape[0]))
 
     return match
 
@@ -86,6 +105,8 @@ def main(argv=None) -> int:
     ap.add_argument("--weights", type=Path, help="weight file (default: the shipped weights)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--rotation-search", action="store_true", help="match with the fmrt-rot conf's search")
+    ap.add_argument("--turn", type=int, default=0, help="turn image 1 of every pair by this many quarter turns "
+                    "(counter-clockwise) before matching; scored in the unturned image")
     ap.add_argument("--turn-check", action="store_true", help="measure rotation_search's choice instead")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
@@ -106,8 +127,8 @@ def main(argv=None) -> int:
     for resize in [int(r) for r in a.resizes.split(",")]:
         for thr in [float(t) for t in a.thresholds.split(",")]:
             t0 = time.perf_counter()
-            s, _ = validate_real(fmrt_fn(thr, resize, a.weights, a.rotation_search), pairs)
-            s.update(match_threshold=thr, resize_max=resize, rotation_search=a.rotation_search,
+            s, _ = validate_real(fmrt_fn(thr, resize, a.weights, a.rotation_search, a.turn), pairs)
+            s.update(match_threshold=thr, resize_max=resize, rotation_search=a.rotation_search, turn=a.turn,
                      wall_s=time.perf_counter() - t0)
             rows.append(s)
             print(f"{thr:5.2f} {resize:6d}  {s['real_auc@5']:5.1f}  {s['real_auc@10']:5.1f}  {s['real_auc@20']:5.1f}"
