@@ -33,7 +33,7 @@ class FMRTMatcher(BaseMatcher):
     * ``max_num_matches``: keep only the most confident matches (None: all);
     * ``preprocessing.resize_max``: longer image side at the network (None/0: original size);
     * ``rotation_search``: also try image 1 turned by 90°, 180° and 270° and match at the turn whose
-      frozen-trunk descriptors agree best with image 0's (mutual nearest neighbours); for photo
+      frozen-trunk descriptors agree best with image 0's (ratio-tested mutual nearest neighbours); for photo
       sets with unknown in-plane orientation (no EXIF, aerial, documents). Off by default: it
       costs three trunk passes per image and one backbone pass per turned pair.
     """
