@@ -22,23 +22,8 @@ from pathlib import Path
 import torch
 
 
-def unturn(k1, turns: int, size_wh):
-    """Points of ``np.rot90(image, turns)`` → the unturned image of size (W, H), pixel centres."""
-    import numpy as np
-
-    w, h = size_wh
-    x, y = k1[:, 0], k1[:, 1]
-    t = turns % 4
-    if t == 1:
-        return np.stack([w - 1 - y, x], -1)
-    if t == 2:
-        return np.stack([w - 1 - x, h - 1 - y], -1)
-    if t == 3:
-        return np.stack([y, h - 1 - x], -1)
-    return k1
-
-
 def fmrt_fn(threshold: float, resize: int, weights=None, rotation_search: bool = False, turn: int = 0):
+    from fmrt_sfm.matchers.fmrt import unturn_points
     from fmrt_sfm.matchers.registry import conf_for, load_matcher
 
     conf = conf_for("fmrt", weights=weights, resize=resize)
@@ -52,7 +37,8 @@ def fmrt_fn(threshold: float, resize: int, weights=None, rotation_search: bool =
         turned = np.ascontiguousarray(np.rot90(im1, turn)) if turn else im1
         with torch.inference_mode():
             r = m.match(m.extract(m.prepare(im0)), m.extract(m.prepare(turned)))
-        return r["keypoints0"], unturn(r["keypoints1"], turn, (im1.shape[1], im1.shape[0]))
+        k1 = unturn_points(torch.from_numpy(r["keypoints1"]), turn, im1.shape[:2]).numpy()
+        return r["keypoints0"], k1
 
     return match
 
@@ -63,7 +49,7 @@ def turn_check(pairs, resize: int, weights=None, ratios=(1.0, 0.9, 0.8)) -> dict
     of choices that undo the turn for each (ratio, upright margin) rule."""
     import numpy as np
 
-    from fmrt_sfm.matchers.fmrt import rotation_descriptors, turn_scores
+    from fmrt_sfm.matchers.fmrt import pick_turn, rotation_descriptors, turn_scores
     from fmrt_sfm.matchers.registry import conf_for, load_matcher
 
     m = load_matcher(conf_for("fmrt", weights=weights, resize=resize))
@@ -85,10 +71,8 @@ def turn_check(pairs, resize: int, weights=None, ratios=(1.0, 0.9, 0.8)) -> dict
         for margin in (1.0, 1.25, 1.5):
             right = []
             for k in range(4):
-                sc = c[:, k, ri]  # pairs × tried
-                best = sc.argmax(1)
-                chosen = np.where(sc[np.arange(len(sc)), best] > margin * sc[:, 0], best, 0)
-                right.append(float((chosen == (4 - k) % 4).mean()))
+                chosen = [pick_turn(sc, margin) for sc in c[:, k, ri]]  # per pair, over the turns tried
+                right.append(float(np.mean([t == (4 - k) % 4 for t in chosen])))
             rules[f"ratio {r}, margin {margin}"] = right
     return {"ratios": list(ratios), "counts": c.tolist(), "right": rules}
 

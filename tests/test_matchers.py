@@ -256,7 +256,7 @@ def test_unturn_points_inverts_torch_rot90():
         b = torch.rot90(a, k, (-2, -1))
         ys, xs = torch.meshgrid(torch.arange(b.shape[0]), torch.arange(b.shape[1]), indexing="ij")
         pts = torch.stack([xs.flatten(), ys.flatten()], -1).float()
-        back = unturn_points(pts, k, (h // 2, w // 2)).round().long()
+        back = unturn_points(pts, k, (h, w)).round().long()
         assert torch.equal(a[back[:, 1], back[:, 0]], b.flatten()), k
 
 

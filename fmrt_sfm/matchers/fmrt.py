@@ -156,7 +156,7 @@ class FMRTMatcher(BaseMatcher):
             return empty_pair()
         kpts1 = out["keypoints1"]
         if turns:
-            kpts1 = unturn_points(kpts1, turns, tuple(feats1["feat_f"].shape[-2:]))
+            kpts1 = unturn_points(kpts1, turns, tuple(feats1["image"].shape[-2:]))
         k0, k1, sc = finalize_matches(to_original(out["keypoints0"], feats0["scale"]).float(),
                                       to_original(kpts1, feats1["scale"]).float(),
                                       out["confidence"].float(), feats1["image_size"],
@@ -207,15 +207,19 @@ def choose_turns(feats0: Dict[str, Any], feats1: Dict[str, Any], ratio: float = 
                  upright_margin: float = 1.0) -> int:
     """Quarter turns of image 1 (0–3) with the most trunk matches (:func:`turn_scores`); a turn
     must beat upright by the factor ``upright_margin``; ties go to the fewest turns."""
-    counts = turn_scores(feats0, feats1, ratio)
+    return pick_turn(turn_scores(feats0, feats1, ratio), upright_margin)
+
+
+def pick_turn(counts, upright_margin: float = 1.0) -> int:
+    """The turn (0–3) with the most matches in ``counts``, if it beats upright's by ``upright_margin``."""
     k = int(np.argmax(counts))
     return k if counts[k] > upright_margin * counts[0] else 0
 
 
 def unturn_points(pts: torch.Tensor, turns: int, size_hw: tuple) -> torch.Tensor:
-    """Points (x, y) in network pixels of ``torch.rot90(image, turns)`` → the same points in the
-    unturned image of fine-map size ``size_hw`` (H/2, W/2); pixel-centre convention."""
-    hp, wp = 2 * size_hw[0], 2 * size_hw[1]  # the padded network image
+    """Points (x, y) of ``torch.rot90(image, turns)`` → the same points in the unturned image of
+    size ``size_hw`` = (H, W); pixel-centre convention (network or original pixels alike)."""
+    hp, wp = size_hw
     x, y = pts[:, 0], pts[:, 1]
     if turns % 4 == 1:  # B[i, j] = A[j, W−1−i]
         return torch.stack([wp - 1 - y, x], -1)
