@@ -182,7 +182,7 @@ def test_train_cli_overwrite_starts_over_and_device_is_checked(tmp_path, capsys)
             f'sources={{"homographic": {{"root": "{PHOTOS}", "weight": 1.0}}}}']
     assert main(args + ["max_steps=2", "--device", "cpu"]) == 0
     (out / "notes.txt").write_text("mine")
-    assert main(args + ["max_steps=3"]) == 0  # resumes: one more step
+    assert main(args + ["--set", "max_steps=3"]) == 0  # resumes: one more step (a second --set adds keys)
     steps = [json.loads(ln)["step"] for ln in (out / "log.jsonl").read_text().splitlines() if '"step"' in ln]
     assert steps[-1] == 3 and steps.count(1) == 1
     assert main(args + ["max_steps=1", "--overwrite"]) == 0
@@ -193,3 +193,29 @@ def test_train_cli_overwrite_starts_over_and_device_is_checked(tmp_path, capsys)
     assert main(args + ["--device", "banana"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--device banana" in err[0]
+
+
+def test_a_trained_trunk_learns_at_its_own_rate_and_keeps_xfeats_statistics(tmp_path):
+    """backbone.freeze = false trains the pretrained trunk's weights at trunk_lr_scale × lr; its
+    batch-norm statistics stay XFeat's; a checkpoint from a frozen-trunk run refuses to resume."""
+    from fmrt_sfm.model.backbone import XFeatTrunk, load_xfeat_trunk
+
+    xfeat = {"backbone": {"type": "xfeat", "freeze": False}}
+    train(_cfg(tmp_path / "t", max_steps=2, model_overrides=xfeat, trunk_lr_scale=0.1))
+    st = torch.load(tmp_path / "t" / "last.pt", weights_only=True)
+    groups = st["optim"]["param_groups"]
+    assert [g["lr_scale"] for g in groups] == [1.0, 0.1]
+    assert groups[1]["lr"] == pytest.approx(0.1 * groups[0]["lr"])
+    ref = XFeatTrunk()
+    load_xfeat_trunk(ref)
+    ref_sd = ref.state_dict()
+    trunk = {k[len("backbone.trunk."):]: v for k, v in st["model"].items() if k.startswith("backbone.trunk.")}
+    weights = [k for k in trunk if k.endswith(".weight")]
+    stats = [k for k in trunk if k.endswith("running_mean") or k.endswith("running_var")]
+    assert weights and stats
+    assert any(not torch.equal(trunk[k], ref_sd[k]) for k in weights)  # the trunk learned
+    assert all(torch.equal(trunk[k], ref_sd[k]) for k in stats)  # its BN statistics did not move
+    frozen = {"backbone": {"type": "xfeat", "freeze": True}}
+    train(_cfg(tmp_path / "f", max_steps=2, model_overrides=frozen))
+    with pytest.raises(RuntimeError, match="backbone.freeze changed"):
+        train(_cfg(tmp_path / "f", max_steps=4, model_overrides=xfeat))

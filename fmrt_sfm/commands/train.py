@@ -13,7 +13,7 @@ def add_parser(sub):
                                    "Multi-process: torchrun --nproc_per_node N -m fmrt_sfm train ...")
     p.add_argument("--config", type=Path, help="training config JSON (keys of fmrt_sfm.training.train.TrainConfig)")
     p.add_argument("--out", help="output folder (checkpoints, log.jsonl, exported weights)")
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+    p.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",
                    help="override config keys, values parsed as JSON (e.g. max_steps=1000 batch_size=4)")
     p.add_argument("--device", help="torch device: cpu, cuda or cuda:N (default: CUDA where available, else CPU)")
     p.add_argument("--overwrite", action="store_true",

@@ -209,8 +209,9 @@ class XFeatFPN(nn.Module):
 
     def train(self, mode: bool = True):
         super().train(mode)
-        if self.freeze:
-            self.trunk.eval()  # frozen BN statistics
+        # the trunk's batch-norm statistics stay XFeat's even when its weights are trained: a batch
+        # of 2 crops is too small to re-estimate them (docs/training.md, v10)
+        self.trunk.eval()
         return self
 
     def forward(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
