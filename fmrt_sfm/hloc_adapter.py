@@ -50,13 +50,23 @@ HLOC_CONFS: Dict[str, Dict[str, Any]] = {
         "max_error": 2,
         "cell_size": 8,
     },
+    # fmrt-sfm's `fmrt-rot`: also tries the query turned by 90°, 180° and 270° (docs/design.md)
+    "fmrt_rot": {
+        "output": "matches-fmrt_rot",
+        "model": {"name": "fmrt", "weights": None, "match_threshold": None, "max_num_matches": None,
+                  "rotation_search": True},
+        "preprocessing": {"grayscale": True, "resize_max": 840, "dfactor": 8},
+        "max_error": 1,
+        "cell_size": 1,
+    },
 }
 
 
 class FMRTHlocMixin:
     """The hloc model body (combined with hloc's BaseModel by :func:`make_hloc_model_class`)."""
 
-    default_conf = {"name": "fmrt", "weights": None, "match_threshold": None, "max_num_matches": None}
+    default_conf = {"name": "fmrt", "weights": None, "match_threshold": None, "max_num_matches": None,
+                    "rotation_search": False}
     required_inputs = ["image0", "image1"]
 
     def _init(self, conf):
@@ -68,6 +78,9 @@ class FMRTHlocMixin:
             stored, _, _ = read_weights(path)
             cfg = stored.replace(match_threshold=float(conf["match_threshold"]))
         self.net = load_model(path, config=cfg)
+        if conf.get("rotation_search") and getattr(self.net.backbone, "trunk", None) is None:
+            raise UserError(f"rotation_search needs weights of a pretrained-trunk preset such as 'cpu'; "
+                            f"{path} is a {self.net.config.name!r} network")
 
     def _forward(self, data):
         img0, img1 = data["image0"], data["image1"]
@@ -76,8 +89,19 @@ class FMRTHlocMixin:
         # swap: hloc's image1 is FMRT's image 0 (grid side), hloc's image0 is FMRT's image 1 (refined)
         a, mask_a = _pad8(img1)
         b, mask_b = _pad8(img0)
-        pred = self.net({"image0": a, "image1": b, "mask0": mask_a, "mask1": mask_b})
+        turns = 0
+        if self.conf.get("rotation_search"):  # turn hloc's image0 (the refined side) as fmrt-rot does
+            from .matchers.fmrt import choose_turns, rotation_descriptors
+
+            turns = choose_turns(rotation_descriptors(self.net, a, mask_a), rotation_descriptors(self.net, b, mask_b))
+        pred = self.net({"image0": a, "image1": torch.rot90(b, turns, (-2, -1)),
+                         "mask0": mask_a, "mask1": torch.rot90(mask_b, turns, (-2, -1))})
         from .model.fmrt import finalize_matches
+
+        if turns:
+            from .matchers.fmrt import unturn_points
+
+            pred["keypoints1"] = unturn_points(pred["keypoints1"], turns, tuple(b.shape[-2:]))
 
         h0, w0 = img0.shape[-2:]
         kp_grid, kp_refined, scores = finalize_matches(pred["keypoints0"], pred["keypoints1"], pred["confidence"],
@@ -111,7 +135,7 @@ def make_hloc_model_class(base_model: type, module_name: str = "hloc.matchers.fm
 
 def register(hloc_package: str = "hloc", weights: Optional[str] = None) -> Dict[str, Dict[str, Any]]:
     """Make ``<hloc_package>.matchers.fmrt`` importable (one call per process) and return the
-    hloc confs (``fmrt``, ``fmrt_aachen``), also added to ``<hloc_package>.match_dense.confs``
+    hloc confs (``fmrt``, ``fmrt_aachen``, ``fmrt_rot``), also added to ``<hloc_package>.match_dense.confs``
     when that imports. ``weights`` sets the FMRT weight file in the returned confs."""
     try:
         matchers = importlib.import_module(f"{hloc_package}.matchers")

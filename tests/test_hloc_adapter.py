@@ -154,3 +154,58 @@ def test_register_without_hloc_is_a_clear_error():
 
     with pytest.raises(UserError, match="not importable.*install hloc"):
         register("hloc_that_is_not_installed")
+
+
+def _load(hloc_pkg, name, **model_conf):
+    import importlib
+
+    from fmrt_sfm.hloc_adapter import register
+
+    conf = register(hloc_pkg)[name]
+    base_model = importlib.import_module(f"{hloc_pkg}.utils.base_model")
+    Model = base_model.dynamic_load(importlib.import_module(f"{hloc_pkg}.matchers"), conf["model"]["name"])
+    return Model({**conf["model"], **model_conf}).eval()
+
+
+def test_fmrt_rot_conf_matches_a_query_turned_by_a_quarter(hloc_pkg, test_data):
+    """hloc's `fmrt_rot` conf (shipped weights) on a query photo turned by 90°: its refined
+    keypoints0, turned back, agree with the upright pair's epipolar geometry, and it finds many
+    more consistent matches than the plain conf on the same turned pair."""
+    import cv2
+
+    def load(name):
+        img = cv2.imread(str(test_data / "lund_320" / name), cv2.IMREAD_GRAYSCALE)
+        return img
+
+    q, ref = load("02.jpg"), load("01.jpg")
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).float()[None, None] / 255.0  # noqa: E731
+    turned = np.rot90(q, 1)  # 90° counter-clockwise
+    rot, plain = _load(hloc_pkg, "fmrt_rot"), _load(hloc_pkg, "fmrt")
+    with torch.no_grad():
+        up = plain({"image0": t(q), "image1": t(ref)})
+        out = rot({"image0": t(turned), "image1": t(ref)})
+        bad = plain({"image0": t(turned), "image1": t(ref)})
+    k_up0, k_up1 = up["keypoints0"].numpy().astype(np.float64), up["keypoints1"].numpy().astype(np.float64)
+    F, _ = cv2.findFundamentalMat(k_up0, k_up1, cv2.USAC_MAGSAC, 1.0, 0.999, 10000)
+    k0 = out["keypoints0"].numpy()
+    assert len(k0) >= 50 and k0[:, 0].max() <= turned.shape[1] - 0.5 and k0[:, 1].max() <= turned.shape[0] - 0.5
+    # a point (x, y) of rot90(A) is (W−1−y, x) in A
+    k0_up = np.stack([q.shape[1] - 1 - k0[:, 1], k0[:, 0]], -1)
+    lines = cv2.computeCorrespondEpilines(k0_up.reshape(-1, 1, 2).astype(np.float32), 1, F).reshape(-1, 3)
+    k1 = out["keypoints1"].numpy()
+    dist = np.abs((lines[:, :2] * k1).sum(1) + lines[:, 2]) / np.linalg.norm(lines[:, :2], axis=1)
+    assert np.median(dist) < 2.0, np.median(dist)
+
+    def consistent(p):
+        a, b = p["keypoints0"].numpy().astype(np.float64), p["keypoints1"].numpy().astype(np.float64)
+        if len(a) < 8:
+            return 0
+        _, inl = cv2.findFundamentalMat(a, b, cv2.USAC_MAGSAC, 1.0, 0.999, 10000)
+        return 0 if inl is None else int(inl.sum())
+
+    assert consistent(bad) < 0.5 * consistent(out)
+
+
+def test_rotation_search_in_hloc_needs_a_trunk_preset(hloc_pkg, tiny_weights):
+    with pytest.raises(UserError, match="rotation_search needs"):
+        _load(hloc_pkg, "fmrt_rot", weights=str(tiny_weights))
