@@ -78,9 +78,6 @@ class FMRTHlocMixin:
             stored, _, _ = read_weights(path)
             cfg = stored.replace(match_threshold=float(conf["match_threshold"]))
         self.net = load_model(path, config=cfg)
-        if conf.get("rotation_search") and getattr(self.net.backbone, "trunk", None) is None:
-            raise UserError(f"rotation_search needs weights of a pretrained-trunk preset such as 'cpu'; "
-                            f"{path} is a {self.net.config.name!r} network")
 
     def _forward(self, data):
         img0, img1 = data["image0"], data["image1"]

@@ -22,13 +22,15 @@ from pathlib import Path
 import torch
 
 
-def fmrt_fn(threshold: float, resize: int, weights=None, rotation_search: bool = False, turn: int = 0):
+def fmrt_fn(threshold: float, resize: int, weights=None, rotation_search: bool = False, turn: int = 0,
+            scale_search: bool = False):
     from fmrt_sfm.matchers.fmrt import unturn_points
     from fmrt_sfm.matchers.registry import conf_for, load_matcher
 
     conf = conf_for("fmrt", weights=weights, resize=resize)
     conf["model"]["match_threshold"] = threshold
     conf["model"]["rotation_search"] = rotation_search
+    conf["model"]["scale_search"] = scale_search
     m = load_matcher(conf)
 
     def match(im0, im1):
@@ -89,6 +91,8 @@ def main(argv=None) -> int:
     ap.add_argument("--weights", type=Path, help="weight file (default: the shipped weights)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--rotation-search", action="store_true", help="match with the fmrt-rot conf's search")
+    ap.add_argument("--scale-search", action="store_true", help="also search scale (the fmrt-rs conf with "
+                    "--rotation-search)")
     ap.add_argument("--turn", type=int, default=0, help="turn image 1 of every pair by this many quarter turns "
                     "(counter-clockwise) before matching; scored in the unturned image")
     ap.add_argument("--turn-check", action="store_true", help="measure rotation_search's choice instead")
@@ -111,8 +115,9 @@ def main(argv=None) -> int:
     for resize in [int(r) for r in a.resizes.split(",")]:
         for thr in [float(t) for t in a.thresholds.split(",")]:
             t0 = time.perf_counter()
-            s, _ = validate_real(fmrt_fn(thr, resize, a.weights, a.rotation_search, a.turn), pairs)
+            s, _ = validate_real(fmrt_fn(thr, resize, a.weights, a.rotation_search, a.turn, a.scale_search), pairs)
             s.update(match_threshold=thr, resize_max=resize, rotation_search=a.rotation_search, turn=a.turn,
+                     scale_search=a.scale_search,
                      wall_s=time.perf_counter() - t0)
             rows.append(s)
             print(f"{thr:5.2f} {resize:6d}  {s['real_auc@5']:5.1f}  {s['real_auc@10']:5.1f}  {s['real_auc@20']:5.1f}"

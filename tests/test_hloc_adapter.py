@@ -204,8 +204,3 @@ def test_fmrt_rot_conf_matches_a_query_turned_by_a_quarter(hloc_pkg, test_data):
         return 0 if inl is None else int(inl.sum())
 
     assert consistent(bad) < 0.5 * consistent(out)
-
-
-def test_rotation_search_in_hloc_needs_a_trunk_preset(hloc_pkg, tiny_weights):
-    with pytest.raises(UserError, match="rotation_search needs"):
-        _load(hloc_pkg, "fmrt_rot", weights=str(tiny_weights))

@@ -302,6 +302,42 @@ def test_rotation_search_through_the_stage(tmp_path):
             assert inl.mean() > 0.5, (a, b, inl.mean())
 
 
-def test_rotation_search_needs_a_trunk_preset(tiny_weights):
-    with pytest.raises(UserError, match="frozen-trunk preset"):
-        FMRTMatcher({"weights": str(tiny_weights), "rotation_search": True})
+def test_scale_search_through_the_stage(tmp_path):
+    """fmrt-rs in the stage: a 2× zoom of a frame is matched at the right scale (its points land
+    in its own pixels), and spilling the per-image features (with the shrunk-view descriptors)
+    to disk changes nothing."""
+    import cv2
+
+    root = tmp_path / "imgs"
+    root.mkdir()
+    for i in (2, 3):
+        shutil.copy(LUND / f"{i:02d}.jpg", root / f"{i:02d}.jpg")
+    img = cv2.imread(str(LUND / "03.jpg"))
+    cv2.imwrite(str(root / "04_zoom.jpg"), cv2.resize(img[60:180, 80:240], (320, 240), interpolation=cv2.INTER_CUBIC))
+    c = {"model": {"name": "fmrt", "rotation_search": True, "scale_search": True}, "preprocessing": {"resize_max": 320}}
+    for label, cache_mb in (("memory", 512), ("spill", 0.05)):
+        run_match_stage(root, "exhaustive", c, tmp_path / label, cache_mb=cache_mb, progress=False)
+    for name in ("features.h5", "matches.h5"):
+        assert (tmp_path / "spill" / name).read_bytes() == (tmp_path / "memory" / name).read_bytes()
+    with h5py.File(tmp_path / "memory" / "features.h5") as f, h5py.File(tmp_path / "memory" / "matches.h5") as m:
+        g = m["03.jpg"]["04_zoom.jpg"] if "03.jpg" in m and "04_zoom.jpg" in m["03.jpg"] else None
+        a, b = ("03.jpg", "04_zoom.jpg") if g is not None else ("04_zoom.jpg", "03.jpg")
+        g = m[a][b]
+        m0 = g["matches0"][()]
+        i = np.flatnonzero(m0 >= 0)
+        k = {a: f[a]["keypoints"][()][i], b: f[b]["keypoints"][()][m0[i]]}
+        want = 2 * (k["03.jpg"] + 0.5 - np.array([80, 60])) - 0.5  # the zoom's pixel-centre mapping
+        err = np.linalg.norm(k["04_zoom.jpg"] - want, axis=1)
+        assert len(i) >= 30 and np.mean(err < 4) > 0.6, (len(i), np.mean(err < 4))
+
+
+def test_searches_run_on_a_preset_without_a_pretrained_trunk(tiny_weights):
+    """The default `fmrt` conf searches scale; a weight file of a trunk-less preset (tiny, like
+    paper: ResNet-FPN) searches with its backbone's coarse map and still gives the usual schema."""
+    import cv2
+
+    m = FMRTMatcher({"weights": str(tiny_weights), "rotation_search": True, "scale_search": True,
+                     "preprocessing": {"resize_max": 160}})
+    img = cv2.imread(str(LUND / "01.jpg"), cv2.IMREAD_GRAYSCALE)
+    out = m({"image0": img, "image1": img[::-1, ::-1].copy()})
+    assert set(out) == {"keypoints0", "keypoints1", "scores"} and out["keypoints0"].shape[1] == 2

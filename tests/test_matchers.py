@@ -260,6 +260,56 @@ def test_unturn_points_inverts_torch_rot90():
         assert torch.equal(a[back[:, 1], back[:, 0]], b.flatten()), k
 
 
+def test_rescaled_maps_points_back_through_the_preprocessed_scale():
+    """A bright pixel of a shrunk image, taken back with the returned factor in the pixel-centre
+    convention, lands where it was (within the antialiasing blur)."""
+    from fmrt_sfm.matchers.fmrt import rescaled
+
+    img = torch.zeros(1, 1, 240, 320)
+    img[..., 101:103, 201:203] = 1.0  # a 2×2 dot centred at (201.5, 101.5)
+    mask = torch.zeros(1, 30, 40, dtype=torch.bool)
+    mask[:, :, :] = True
+    for f in (2 ** -0.5, 0.5, 2.0):
+        out, m, s = rescaled(img, mask, f)
+        assert out.shape[-2] % 8 == 0 and out.shape[-1] % 8 == 0 and m.shape[-2:] == (out.shape[-2] // 8,
+                                                                                    out.shape[-1] // 8)
+        w = out[0, 0]
+        ys, xs = torch.meshgrid(torch.arange(w.shape[0]), torch.arange(w.shape[1]), indexing="ij")
+        c = torch.stack([(w * xs).sum() / w.sum(), (w * ys).sum() / w.sum()])
+        back = (c + 0.5) * s[0] - 0.5
+        assert torch.allclose(back, torch.tensor([201.5, 101.5]), atol=0.3), (f, back)
+
+
+def test_fmrt_scale_search_matches_a_photo_zoomed_by_two(test_data):
+    """Image 1 a 2× zoom of image 0's centre: fmrt-rs picks the 2× view (and no rescale for two
+    same-scale frames), whichever side the zoom is on, and its matches follow the true
+    homography; plain fmrt finds far fewer correct ones."""
+    from fmrt_sfm.matchers.fmrt import choose_view
+
+    img0 = cv2.imread(str(test_data / "lund_320" / "01.jpg"), cv2.IMREAD_GRAYSCALE)
+    zoom = cv2.resize(img0[60:180, 80:240], (320, 240), interpolation=cv2.INTER_CUBIC)
+    conf = {"preprocessing": {"resize_max": 320}}
+    rs = FMRTMatcher({**conf, "rotation_search": True, "scale_search": True})
+    f0, fz = rs.extract(rs.prepare(img0)), rs.extract(rs.prepare(zoom))
+    assert choose_view(f0, fz) == (0, 0, 2)  # image 1 shows the scene 2× larger
+    assert choose_view(fz, f0) == (0, 2, 0)
+    f1 = rs.extract(rs.prepare(cv2.imread(str(test_data / "lund_320" / "02.jpg"), cv2.IMREAD_GRAYSCALE)))
+    assert choose_view(f0, f1) == (0, 0, 0)
+
+    def correct(k0, k1):  # k0 in img0, k1 in the zoom; pixel centres: x1 = 2·(x0 + 0.5 − 80) − 0.5
+        want = 2 * (k0 + 0.5 - np.array([80, 60])) - 0.5
+        return int((np.linalg.norm(k1 - want, axis=1) < 3).sum())
+
+    out = rs({"image0": img0, "image1": zoom})
+    check_schema(out, n_min=30)
+    assert correct(out["keypoints0"], out["keypoints1"]) > 0.7 * len(out["scores"])
+    plain = FMRTMatcher(conf)({"image0": img0, "image1": zoom})
+    assert correct(plain["keypoints0"], plain["keypoints1"]) < 0.5 * correct(out["keypoints0"], out["keypoints1"])
+    swapped = rs({"image0": zoom, "image1": img0})  # image 0 is the one shrunk now
+    check_schema(swapped, n_min=10)
+    assert correct(swapped["keypoints1"], swapped["keypoints0"]) > 0.5 * len(swapped["scores"])
+
+
 def test_fmrt_rotation_search_matches_a_photo_turned_by_a_quarter(test_data):
     """Turned image 1: the search picks the turn that undoes it, and the matches (in the turned
     image's pixels, as given) agree with the upright pair's geometry; without the search the

@@ -17,7 +17,10 @@ perspective jitter and mild photometric change — the changes real photo pairs 
 HPatches' viewpoint sequences rarely reach.
 
 Sources are the eval/ photographs only (never the training pool ``photos/``): eval/scannet/images,
-eval/multiview/sceaux, eval/rgbd/7scenes_stairs colour frames. Each source photo becomes one
+eval/multiview/sceaux, eval/rgbd/7scenes_stairs colour frames. ``sources="validation"`` builds the
+same kind of set from the photos of the declared *validation* scenes of train_multiview/
+(fmrt_sfm.datasets.sfm_labels.VALIDATION_SCENES) instead: the set designs are chosen on, never a
+test set. Each source photo becomes one
 sequence; the reference is the central 80 % crop of the source (resized to a longer side of at
 most 1000 px), and targets are rendered from the *whole* source so that moderate warps keep image
 content up to the borders (regions warped from outside the source are black, as in any warp).
@@ -59,15 +62,29 @@ class Sequence:
     seed: int  # per-sequence seed
 
 
-def find_sources(root: Path) -> List[str]:
-    """Relative paths (sorted) of the eval photos used as sources; error if none are there."""
+SOURCE_SETS = ("eval", "validation")
+
+
+def source_globs(sources: str = "eval") -> Tuple[str, ...]:
+    if sources not in SOURCE_SETS:
+        raise UserError(f"hpatches-synth sources must be one of {', '.join(SOURCE_SETS)}, got {sources!r}")
+    if sources == "eval":
+        return SOURCE_GLOBS
+    from ..datasets.sfm_labels import VALIDATION_SCENES
+
+    return tuple(f"train_multiview/{s}/images/*.jpg" for s in VALIDATION_SCENES)
+
+
+def find_sources(root: Path, sources: str = "eval") -> List[str]:
+    """Relative paths (sorted) of the photos used as sources; error if none are there."""
     root = Path(root)
+    globs = source_globs(sources)
     out: List[str] = []
-    for g in SOURCE_GLOBS:
+    for g in globs:
         out += sorted(str(p.relative_to(root).as_posix()) for p in root.glob(g))
     if not out:
-        raise UserError(f"{root}: no evaluation photos found for hpatches-synth (expected e.g. "
-                        f"{root / SOURCE_GLOBS[0]}); pass the shared data root (../shared/data)")
+        raise UserError(f"{root}: no {sources} photos found for hpatches-synth (expected e.g. "
+                        f"{root / globs[0]}); pass the shared data root (../shared/data)")
     if any(s.startswith("photos/") for s in out):  # never the training pool
         raise AssertionError("hpatches-synth must not use training photos")
     return out
@@ -81,6 +98,8 @@ def _short_name(rel: str) -> str:
         return "sceaux_" + p.stem
     if rel.startswith("eval/rgbd/"):
         return "7scenes_" + p.parent.name + "_" + p.name.split(".")[0]
+    if rel.startswith("train_multiview/"):
+        return p.parent.parent.name + "_" + p.stem.replace(".", "_")
     return p.stem
 
 
@@ -93,14 +112,15 @@ VARIANTS = ("hpatches", "rotation-scale")
 
 
 def plan(root: Path, seed: int = DEFAULT_SEED, max_sequences: Optional[int] = None,
-         variant: str = "hpatches") -> List[Sequence]:
+         variant: str = "hpatches", sources: str = "eval") -> List[Sequence]:
     """The sequence list: sources shuffled by ``seed``, splits alternating illumination /
     viewpoint in that order (so any prefix is balanced), truncated to ``max_sequences``; the
     ``rotation-scale`` variant has only rotation-scale sequences."""
     if variant not in VARIANTS:
         raise UserError(f"hpatches-synth variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
-    sources = find_sources(root)
-    order = np.random.default_rng(_int_seed("order", seed, GENERATOR_VERSION)).permutation(len(sources))
+    source_set, sources = sources, find_sources(root, sources)
+    order = np.random.default_rng(_int_seed("order", seed, GENERATOR_VERSION,
+                                            *([source_set] if source_set != "eval" else []))).permutation(len(sources))
     seqs = []
     for rank, i in enumerate(order):
         split = "illumination" if rank % 2 == 0 else "viewpoint"
@@ -235,16 +255,17 @@ class HPatchesSynthDataset:
     format = "hpatches-synth"
 
     def __init__(self, root, seed: int = DEFAULT_SEED, max_sequences: Optional[int] = None,
-                 variant: str = "hpatches"):
+                 variant: str = "hpatches", sources: str = "eval"):
         self.root = Path(root)
         if not self.root.is_dir():
             raise UserError(f"{self.root}: hpatches-synth root is not a directory; pass the shared data "
                             "root that holds eval/ (e.g. ../shared/data)")
         self.seed = seed
         self.variant = variant
+        self.sources = sources
         if variant == "rotation-scale":
             self.format = "hpatches-rs"
-        self.sequences = plan(self.root, seed, max_sequences, variant)
+        self.sequences = plan(self.root, seed, max_sequences, variant, sources)
         self.items = [(s, k) for s in self.sequences for k in TARGETS]
         self._cache: Tuple[Optional[str], object] = (None, None)
 
@@ -265,7 +286,8 @@ class HPatchesSynthDataset:
         return {"name0": f"{seq.name}/1.png", "name1": f"{seq.name}/{k}.png", "image0": ref, "image1": tgt,
                 "H_0to1": H.copy(),
                 "meta": {"format": self.format, "scene": seq.name, "split": seq.split, "source": seq.source,
-                         "seed": self.seed, "version": GENERATOR_VERSION, "variant": self.variant}}
+                         "seed": self.seed, "version": GENERATOR_VERSION, "variant": self.variant,
+                         "sources": self.sources}}
 
     def __iter__(self) -> Iterator[Dict]:
         for i in range(len(self)):

@@ -69,10 +69,12 @@ def open_dataset(fmt: str, root: Path, synth_seed: int = 0, synth_sequences: Opt
     if fmt in SYNTHS:
         from .hpatches_synth import HPatchesSynthDataset
 
-        if options:
-            raise UserError(f"--reader-opt {sorted(options)}: {fmt} takes no reader options "
-                            "(use --synth-seed / --synth-sequences)")
-        return HPatchesSynthDataset(root, seed=synth_seed, max_sequences=synth_sequences, variant=SYNTHS[fmt])
+        unknown = sorted(set(options or {}) - {"sources"})
+        if unknown:
+            raise UserError(f"--reader-opt {unknown}: {fmt} takes only sources=eval|validation "
+                            "(and --synth-seed / --synth-sequences)")
+        return HPatchesSynthDataset(root, seed=synth_seed, max_sequences=synth_sequences, variant=SYNTHS[fmt],
+                                    sources=(options or {}).get("sources", "eval"))
     from ..datasets.registry import READERS, open_dataset as _open
 
     known = list(READERS) + list(SYNTHS)
