@@ -88,7 +88,7 @@ class FMRTHlocMixin:
         b, mask_b = _pad8(img0)
         turns = 0
         if self.conf.get("rotation_search"):  # turn hloc's image0 (the refined side) as fmrt-rot does
-            from .matchers.fmrt import choose_turns, rotation_descriptors
+            from .model.search import choose_turns, rotation_descriptors
 
             turns = choose_turns(rotation_descriptors(self.net, a, mask_a), rotation_descriptors(self.net, b, mask_b))
         pred = self.net({"image0": a, "image1": torch.rot90(b, turns, (-2, -1)),
@@ -96,7 +96,7 @@ class FMRTHlocMixin:
         from .model.fmrt import finalize_matches
 
         if turns:
-            from .matchers.fmrt import unturn_points
+            from .model.search import unturn_points
 
             pred["keypoints1"] = unturn_points(pred["keypoints1"], turns, tuple(b.shape[-2:]))
 

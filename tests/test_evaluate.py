@@ -289,7 +289,7 @@ def test_cli_resume_reuses_finished_pairs(shared_data, tmp_path, capsys):
     (["pose", "--dataset", "scannet:/nonexistent/scannet"], "/nonexistent/scannet"),
     (["pose", "--dataset", "scannet:.", "--matchers", "nosuch"], "unknown matcher"),
     (["pose", "--dataset", "scannet:.", "--reader-opt", "pairs"], "KEY=VALUE"),
-    (["homography", "--dataset", "hpatches-synth:.", "--reader-opt", "a=1"], "no reader options"),
+    (["homography", "--dataset", "hpatches-synth:.", "--reader-opt", "a=1"], "takes only sources"),
 ])
 def test_cli_bad_input_is_one_clear_error(argv, needle, tmp_path, capsys):
     rc = _cli(["evaluate"] + argv + ["--out", str(tmp_path / "o"), "--no-progress"])
