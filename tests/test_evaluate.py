@@ -36,6 +36,21 @@ def test_synth_is_deterministic_balanced_and_eval_only(shared_data):
     assert a.names() != c.names() or not np.array_equal(a[7]["image1"], c[7]["image1"])
 
 
+def test_synth_validation_sources_are_the_declared_validation_scenes_only(shared_data):
+    """sources=validation builds the set from the validation scenes' photos: never eval/ (the
+    test sets), never a training scene; an unknown source set is one clear error."""
+    from fmrt_sfm.datasets.sfm_labels import VALIDATION_SCENES
+    from fmrt_sfm.errors import UserError
+
+    plan = S.plan(shared_data, variant="rotation-scale", sources="validation")
+    assert len(plan) >= 20
+    assert all(s.source.split("/")[1] in VALIDATION_SCENES and s.source.startswith("train_multiview/") for s in plan)
+    assert {s.source.split("/")[1] for s in plan} == set(VALIDATION_SCENES)
+    assert not {s.name for s in plan} & {s.name for s in S.plan(shared_data, variant="rotation-scale")}
+    with pytest.raises(UserError, match="sources must be one of"):
+        S.plan(shared_data, sources="train")
+
+
 def test_synth_geometry_and_photometry(shared_data):
     ds = S.HPatchesSynthDataset(shared_data, seed=0, max_sequences=4)
     seen = set()

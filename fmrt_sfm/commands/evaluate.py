@@ -37,7 +37,8 @@ def add_parser(sub):
     p.add_argument("--reader-opt", action="append", default=[], metavar="KEY=VALUE",
                    help="option for the dataset reader(s), value parsed as JSON when it can be; KEY=VALUE applies "
                         "to every --dataset, FORMAT.KEY=VALUE only to that format (e.g. multiview.pairs=sequential); "
-                        "see datasets_spec/<format>.json")
+                        "see datasets_spec/<format>.json; hpatches-synth / hpatches-rs take sources=validation "
+                        "(built from the declared validation scenes' photos instead of eval/)")
     p.add_argument("--matchers", default=DEFAULT_MATCHERS,
                    help=f"comma-separated matcher confs (default {DEFAULT_MATCHERS}); see fmrt_sfm.matchers")
     p.add_argument("--resize", type=int, default=840,
