@@ -71,21 +71,26 @@ def _descs(feats: Dict[str, Any], shrink: int):
     return feats[f"scale_desc_{shrink}"], feats[f"scale_mask_{shrink}"]
 
 
-def _symmetric_count(d0, m0, d1, m1, ratio: float) -> int:
-    """Mutual nearest neighbours that pass the ratio test in both directions: a one-sided test
-    is easier for the side with fewer candidates, which would bias the count by image size."""
+def _ratio_mnn_count(d0, m0, d1, m1, ratio: float, both_ways: bool) -> int:
+    """Mutual nearest neighbours of unit descriptors d0 (C×N0) and d1 (C×N1), valid where m0 /
+    m1, that pass Lowe's ratio test from image 0's side, and with ``both_ways`` from image 1's
+    side too: a one-sided test is easier for the side with fewer candidates, which would bias
+    a count across image sizes (the scale search); the rotation search compares equal sizes."""
     sim = d0.T @ d1
     sim[~m0] = -2
     sim[:, ~m1] = -2
     if min(sim.shape) < 2:
         return 0
-    dist = lambda v: (2 - 2 * v.clamp(-1, 1)).clamp(min=0).sqrt()  # noqa: E731 (unit vectors)
-    r, c = sim.topk(2, dim=1), sim.topk(2, dim=0)
+    dist = lambda v: (2 - 2 * v.clamp(-1, 1)).clamp(min=0).sqrt()  # noqa: E731 (unit vectors: ‖a − b‖² = 2 − 2·a·b)
+    r = sim.topk(2, dim=1)
     j = r.indices[:, 0]
     i = torch.arange(sim.shape[0], device=sim.device)
-    mutual = c.indices[0][j] == i
-    d_r, d_c = dist(r.values), dist(c.values)
-    ok = mutual & (d_r[:, 0] < ratio * d_r[:, 1]) & (d_c[0][j] < ratio * d_c[1][j]) & m0 & m1[j]
+    d_r = dist(r.values)
+    ok = (sim.argmax(0)[j] == i) & (d_r[:, 0] < ratio * d_r[:, 1]) & m0 & m1[j]
+    if both_ways:
+        c = sim.topk(2, dim=0)
+        d_c = dist(c.values)
+        ok &= d_c[0][j] < ratio * d_c[1][j]
     return int(ok.sum())
 
 
@@ -102,7 +107,7 @@ def view_scores(feats0: Dict[str, Any], feats1: Dict[str, Any], ratio: float = 0
         d1, m1 = _descs(feats1, s1)
         norm = float(min(int(m0[0].sum()), int(m1[0].sum()))) ** 0.5
         for k in range(n_turns):
-            out[(k, s0, s1)] = _symmetric_count(d0[0], m0[0], d1[k], m1[k], ratio) / max(norm, 1.0)
+            out[(k, s0, s1)] = _ratio_mnn_count(d0[0], m0[0], d1[k], m1[k], ratio, both_ways=True) / max(norm, 1.0)
     return out
 
 
@@ -141,18 +146,8 @@ def turn_scores(feats0: Dict[str, Any], feats1: Dict[str, Any], ratio: float = 0
     turn from the wrong ones (on the validation pairs the right one scores a median 1.19× the best
     wrong one; with the ratio test 2.0×), docs/design.md "Rotation search"."""
     d0, m0 = feats0["rot_desc"][0], feats0["rot_mask"][0]
-    counts = []
-    for k in range(turns):
-        sim = d0.T @ feats1["rot_desc"][k]
-        sim[~m0] = -2
-        sim[:, ~feats1["rot_mask"][k]] = -2
-        top = sim.topk(2, dim=1)
-        j = top.indices[:, 0]
-        i = torch.arange(sim.shape[0], device=sim.device)
-        dist = (2 - 2 * top.values.clamp(-1, 1)).clamp(min=0).sqrt()  # unit vectors: ‖a − b‖² = 2 − 2·a·b
-        ok = (sim.argmax(0)[j] == i) & (dist[:, 0] < ratio * dist[:, 1]) & m0
-        counts.append(int(ok.sum()))
-    return counts
+    return [_ratio_mnn_count(d0, m0, feats1["rot_desc"][k], feats1["rot_mask"][k], ratio, both_ways=False)
+            for k in range(turns)]
 
 
 def choose_turns(feats0: Dict[str, Any], feats1: Dict[str, Any], ratio: float = 0.9,
