@@ -67,7 +67,7 @@ def measure(scene: Path, pairs: str, weights, resize: int) -> Dict[str, object]:
     fmb = m.model.fmb
     errs: Dict[str, List[np.ndarray]] = {}
     std, conf = [], []
-    keys = ("feat_c", "feat_f", "mask_c")
+    keys = ("feat_c", "seq_c", "feat_f", "mask_c")
     for i in range(len(ds)):
         s = ds[i]
         with torch.inference_mode():

@@ -175,6 +175,28 @@ def test_chunked_equals_dense_medium_size():
     assert len(planted & _as_set(chunked)) >= 0.95 * len(planted)
 
 
+@pytest.mark.parametrize("chunk", [7, 4096])
+def test_chunked_finds_a_pair_scored_far_below_the_best(chunk):
+    """Two cells that only resemble each other, scored 130 below the best pair: the one-exp first
+    pass loses their column (exp underflows to 0) and the exact log-sum-exp must take over; G of
+    that pair is still ≈ 1, so dense and chunked both match it."""
+    g = torch.Generator().manual_seed(3)
+    n, c = 60, 32
+    fb = torch.nn.functional.normalize(torch.randn(1, n, c, generator=g), dim=-1) * 22
+    fb[..., 0] = 0
+    fa = fb.clone()  # diagonal pairs score 22²/(C·τ) ≈ 151
+    fa[0, 0], fb[0, 0] = 0, 0
+    fa[0, 0, 0] = fb[0, 0, 0] = 8.0  # pair (0, 0) scores 8²/3.2 = 20 and 0 against everything else
+    s = score_matrix(fa, fb, 0.1)
+    assert s.max() > 150 and s[0, 0, 0] == pytest.approx(20, abs=1e-3)
+    allsel = torch.ones(1, n, dtype=torch.bool)
+    dense = mutual_nn_matches(dual_softmax(s), 0.2, allsel, allsel)
+    chunked = chunked_coarse_matches(fa, fb, allsel, allsel, allsel, allsel, 0.1, 0.2, chunk)
+    assert (0, 0, 0) in _as_set(dense)
+    assert _as_set(chunked) == _as_set(dense) == {(0, i, i) for i in range(n)}
+    torch.testing.assert_close(chunked["mconf"], dense["mconf"], rtol=1e-4, atol=1e-6)
+
+
 def test_padding_cells_never_match():
     """Padding cells holding perfect copies of each other still never match, in both code paths."""
     b, h, w = 1, 6, 8

@@ -284,6 +284,39 @@ def test_one_mask_alone_is_honoured():
     assert not ((out["i_ids"] % 12) >= 8).any()
 
 
+def test_first_self_attention_step_runs_once_per_image_and_changes_nothing():
+    """The RTB's first self-attention step depends on one image only: ``extract`` runs it, the pair
+    stage starts after it, and the matches are those of the whole stack run per pair."""
+    from fmrt_sfm.model.recformer import i2s
+
+    m = _unzero(_tiny(match_threshold=0.0, border_rm=0), seed=3)
+    i0, i1, _ = _pair(64, 96, seed=4)
+    mask0 = torch.ones(1, 8, 12, dtype=torch.bool)
+    mask0[..., 10:] = False  # padding on one side only
+    calls = []
+    hook = m.coarse_transformer.self_layers[0].register_forward_hook(lambda *a: calls.append(1))
+    with torch.inference_mode():
+        x0, x1 = m.extract(i0, mask0), m.extract(i1)
+        assert len(calls) == 2
+        out = m.match_extracted(x0, x1)
+        assert len(calls) == 2  # not again per pair
+        # the same dicts without the per-image step: the pair stage computes it itself
+        strip = lambda x: {k: v for k, v in x.items() if k != "seq_c"}  # noqa: E731
+        again = m.match_extracted(strip(x0), strip(x1))
+        for k in ("i_ids", "j_ids", "keypoints1", "confidence"):
+            assert torch.equal(out[k], again[k]), k
+        # and the stack run whole on the AWPE features gives the same coarse features
+        hw0, hw1 = tuple(x0["feat_c"].shape[-2:]), tuple(x1["feat_c"].shape[-2:])
+        ma, mb = x0["mask_c"].flatten(1), x1["mask_c"].flatten(1)
+        whole = m.coarse_transformer(i2s(x0["feat_c"]), i2s(x1["feat_c"]), hw0, hw1, ma, mb)
+        split = m.coarse_transformer(x0["seq_c"], x1["seq_c"], hw0, hw1, ma, mb, first_self_done=True)
+    hook.remove()
+    assert out["i_ids"].numel() > 0
+    for w, s_ in zip(whole, split):
+        assert w[torch.isfinite(w)].abs().max() > 0.1
+        torch.testing.assert_close(s_, w, rtol=1e-5, atol=1e-5)
+
+
 def test_padding_tokens_cannot_leak_into_valid_tokens():
     """RecFormer stack: changing the features of padded cells changes no valid cell's output."""
     torch.manual_seed(0)

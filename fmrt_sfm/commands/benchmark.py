@@ -90,24 +90,32 @@ def _load_pair(paths: List[str], w: int, h: int):
 
 
 class _StageTimer:
-    """Wall time spent inside given sub-modules (forward pre/post hooks)."""
+    """Wall time spent inside given sub-modules (forward pre/post hooks); a stage's module that
+    runs inside another of the same stage is not counted twice."""
 
     def __init__(self, stages: Dict[str, List[Any]]):
         self.stages = stages
         self.acc: Dict[str, float] = {k: 0.0 for k in stages}
-        self._t0: Dict[int, float] = {}
+        self._t0: Dict[str, float] = {}
+        self._depth: Dict[str, int] = {k: 0 for k in stages}
         self._handles = []
         for name, mods in stages.items():
             for m in mods:
-                self._handles.append(m.register_forward_pre_hook(self._pre))
+                self._handles.append(m.register_forward_pre_hook(self._make_pre(name)))
                 self._handles.append(m.register_forward_hook(self._make_post(name)))
 
-    def _pre(self, mod, args):
-        self._t0[id(mod)] = time.perf_counter()
+    def _make_pre(self, name):
+        def pre(mod, args):
+            if self._depth[name] == 0:
+                self._t0[name] = time.perf_counter()
+            self._depth[name] += 1
+        return pre
 
     def _make_post(self, name):
         def post(mod, args, out):
-            self.acc[name] += time.perf_counter() - self._t0.pop(id(mod))
+            self._depth[name] -= 1
+            if self._depth[name] == 0:
+                self.acc[name] += time.perf_counter() - self._t0.pop(name)
         return post
 
     def reset(self):
@@ -204,7 +212,9 @@ def _build(name: str):
     from ..model import FMRT
 
     model = FMRT(get_config(name)).eval()
-    stages = {"backbone": [model.backbone, model.pos_encoding], "coarse_tf": [model.coarse_transformer]}
+    # the RTB's first self-attention step runs in FMRT.extract (once per image), the rest per pair
+    stages = {"backbone": [model.backbone, model.pos_encoding],
+              "coarse_tf": [model.coarse_transformer.self_layers[0], model.coarse_transformer]}
     if model.fmb is not None:
         stages["fine"] = [model.fmb]
     return model, stages, lambda k, size=None: _ForceFMRT(model, k, size)

@@ -174,7 +174,7 @@ class FMRTMatcher(BaseMatcher):
     def _match_view(self, feats0, feats1, turns: int, shrink0: int, shrink1: int, turned: Optional[dict] = None):
         """(matches, the smaller image's valid coarse-cell count) for one view of the pair;
         ``turned`` caches image 1's turned features between the views of one pair."""
-        keys = ("feat_c", "feat_f", "mask_c")
+        keys = ("feat_c", "seq_c", "feat_f", "mask_c")
         x0, scale0 = {k: feats0[k] for k in keys}, feats0["scale"]
         # a shrink of image 1 is done as the inverse enlargement of image 0: image 1 carries the
         # refined points, and shrinking it would coarsen them (docs/design.md "Scale search")

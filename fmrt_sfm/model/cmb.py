@@ -10,6 +10,7 @@ O(chunk·N) (a 1600 px image pair has N ≈ 30 000 cells: a full fp32 matrix wou
 """
 from __future__ import annotations
 
+import math
 from typing import Dict, Optional
 
 import torch
@@ -106,27 +107,54 @@ def chunked_coarse_matches(fa: torch.Tensor, fb: torch.Tensor, mask_a: torch.Ten
     b1 = torch.cat([fb, ones_b, pen_b], -1).transpose(1, 2)
     row_lse = torch.empty(bsz, l, device=dev)
     col_lse = torch.full((bsz, s), float("-inf"), device=dev)
-    # pass 1: S with padded rows/columns pushed to -BIG; row lse exact per chunk, column lse accumulated
+    top = torch.full((bsz, 1), float("-inf"), device=dev)
+    # pass 1: S with padded rows/columns pushed to -BIG; one exp() per entry serves both sums:
+    # E = exp(S − row max) gives the chunk's row lse, and Σ_i E_ij·exp(row max_i − chunk max)
+    # (a matrix-vector product) its column sums, accumulated over chunks in log space
     for a0 in range(0, l, chunk):
         sim = torch.bmm(a1[:, a0:a0 + chunk], b1)
-        row_lse[:, a0:a0 + chunk] = torch.logsumexp(sim, 2)
-        col_lse = torch.logaddexp(col_lse, torch.logsumexp(sim, 1))
+        r_max = sim.amax(2, keepdim=True)
+        e = sim.sub_(r_max).exp_()
+        row_lse[:, a0:a0 + chunk] = r_max[..., 0] + e.sum(2).log()
+        c_max = r_max.amax(1, keepdim=True)
+        c_sum = torch.bmm((r_max - c_max).transpose(1, 2).exp(), e)[:, 0]
+        col_lse = torch.logaddexp(col_lse, c_max[:, 0] + c_sum.log())
+        top = torch.maximum(top, c_max[:, 0])
+    # exp() loses the terms more than 87.3 below their chunk's maximum (float32's smallest normal
+    # number), at most l of them per column: a column whose sum lies within
+    # 87.3 − ln(l) − ln(10⁴) of the largest entry is exact to 10⁻⁴ relative; the others get the
+    # two-sided log-sum-exp, chunk by chunk
+    margin = 87.3 - math.log(max(l, 1)) - math.log(1e4)
+    for b in range(bsz):
+        cols = (mask_b[b] & ~(col_lse[b] >= top[b] - margin)).nonzero()[:, 0]
+        if len(cols):
+            acc = torch.full((len(cols),), float("-inf"), device=dev)
+            for a0 in range(0, l, chunk):
+                acc = torch.logaddexp(acc, (a1[b, a0:a0 + chunk] @ b1[b][:, cols]).logsumexp(0))
+            col_lse[b, cols] = acc
     # pass 2: log G with non-selectable rows/columns (padding, border) at -BIG, running arg-maxima
     t_a = torch.where(sel_a & mask_a, -row_lse, BIG)[..., None]
     t_b = torch.where(sel_b & mask_b, -col_lse, BIG)[..., None]
     a2 = torch.cat([2 * fa, t_a, ones_a], -1)
     b2 = torch.cat([fb, ones_b, t_b], -1).transpose(1, 2)
+    # only rows whose best G can pass ρ need their arg-maximum (a few hundred of thousands), and only
+    # their columns a column arg-maximum: maxima without indices are 6× cheaper on CPU than with
+    log_cut = math.log(threshold) - 1e-3 if threshold > 0 else float("-inf")  # exp() rounding margin
     row_max = torch.empty(bsz, l, device=dev)
-    row_arg = torch.empty(bsz, l, dtype=torch.long, device=dev)
-    col_max = torch.full((bsz, s), float("-inf"), device=dev)
-    col_arg = torch.zeros(bsz, s, dtype=torch.long, device=dev)
+    row_arg = torch.zeros(bsz, l, dtype=torch.long, device=dev)
     for a0 in range(0, l, chunk):
         log_g = torch.bmm(a2[:, a0:a0 + chunk], b2)
-        rm, ra = log_g.max(2)
+        rm = log_g.amax(2)
         row_max[:, a0:a0 + chunk] = rm
-        row_arg[:, a0:a0 + chunk] = ra
-        cm, ca = log_g.max(1)
-        better = cm > col_max
-        col_max = torch.where(better, cm, col_max)
-        col_arg = torch.where(better, ca + a0, col_arg)
+        bi, ri = (rm > log_cut).nonzero(as_tuple=True)
+        if len(bi):
+            row_arg[bi, a0 + ri] = log_g[bi, ri].argmax(1)
+    # the candidates' columns, recomputed whole from the factors: first maximum, as torch.max
+    col_arg = torch.full((bsz, s), -1, dtype=torch.long, device=dev)  # -1: no row
+    per = max(1, chunk * s // max(l, 1))
+    for b in range(bsz):
+        cols = torch.unique(row_arg[b][row_max[b] > log_cut])
+        for c0 in range(0, len(cols), per):
+            js = cols[c0:c0 + per]
+            col_arg[b, js] = (a2[b] @ b2[b][:, js]).argmax(0)
     return _mutual(row_max.exp(), row_arg, col_arg, threshold)

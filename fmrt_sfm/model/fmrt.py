@@ -38,7 +38,9 @@ class FMRT(nn.Module):
     def extract(self, image: torch.Tensor, mask: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
         """image: B×1×H×W, H and W multiples of 8; mask: B×H/8×W/8 bool (True = real pixels).
 
-        Returns ``feat_c`` (B×C̄×H/8×W/8, positional encoding added), ``feat_f`` (B×C̃×H/2×W/2),
+        Returns ``feat_c`` (B×C̄×H/8×W/8, positional encoding added), ``seq_c`` (B×N×C̄: ``feat_c``
+        after the RTB's first self-attention step, which depends on this image only and so is
+        computed here once per image instead of once per pair), ``feat_f`` (B×C̃×H/2×W/2),
         ``mask_c`` (B×H/8×W/8 bool).
         """
         b, _, h, w = image.shape
@@ -48,7 +50,11 @@ class FMRT(nn.Module):
         if mask is None:
             mask = torch.ones(b, h // 8, w // 8, dtype=torch.bool, device=image.device)
         feat_c = self.pos_encoding(feat_c, mask.bool())  # eq. 1: F^p = F + F^pos
-        return {"feat_c": feat_c, "feat_f": feat_f, "mask_c": mask.bool()}
+        return {"feat_c": feat_c, "seq_c": self._first_self(feat_c, mask.bool()), "feat_f": feat_f,
+                "mask_c": mask.bool()}
+
+    def _first_self(self, feat_c: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        return self.coarse_transformer.first_self(i2s(feat_c), tuple(feat_c.shape[-2:]), mask.flatten(1))
 
     def _extract_pair(self, data):
         img0, img1 = data["image0"], data["image1"]
@@ -77,10 +83,13 @@ class FMRT(nn.Module):
         cfg = self.config
         h0, w0 = x0["feat_c"].shape[-2:]
         h1, w1 = x1["feat_c"].shape[-2:]
-        fa, fb = i2s(x0["feat_c"]), i2s(x1["feat_c"])
+        # per-image part of the RTB (its first self-attention step): from extract, or computed here
+        # for feature dicts that lack it
+        fa = x0["seq_c"] if "seq_c" in x0 else self._first_self(x0["feat_c"], x0["mask_c"])
+        fb = x1["seq_c"] if "seq_c" in x1 else self._first_self(x1["feat_c"], x1["mask_c"])
         ma, mb = x0["mask_c"].flatten(1), x1["mask_c"].flatten(1)
         # 2. RTB: RecFormer × L1 (eq. 9's four steps per repetition)
-        fa, fb = self.coarse_transformer(fa, fb, (h0, w0), (h1, w1), ma, mb)
+        fa, fb = self.coarse_transformer(fa, fb, (h0, w0), (h1, w1), ma, mb, first_self_done=True)
         # 3. CMB
         sel_a = border_mask(x0["mask_c"], cfg.border_rm)
         sel_b = border_mask(x1["mask_c"], cfg.border_rm)

@@ -37,6 +37,12 @@ def _masked(x: torch.Tensor, mask: Optional[torch.Tensor]) -> torch.Tensor:
     return x if mask is None else x * mask[..., None].to(x.dtype)
 
 
+def _needed(mask: Optional[torch.Tensor]) -> Optional[torch.Tensor]:
+    """None for a mask without padding: multiplying by it would change nothing, and costs a pass
+    over every map it touches (most pairs have none)."""
+    return None if mask is None or bool(mask.all()) else mask
+
+
 def elu_feature_map(x: torch.Tensor) -> torch.Tensor:
     return F.elu(x) + 1.0
 
@@ -254,11 +260,24 @@ class RecFormerStack(nn.Module):
         for layer in list(self.self_layers) + list(self.cross_layers):
             nn.init.zeros_(layer.lpffn.mlp[-1].weight)
 
-    def forward(self, fa, fb, hw_a, hw_b, mask_a=None, mask_b=None):
-        """fa: B×Na×C, fb: B×Nb×C sequences of maps hw_a, hw_b; masks B×Na / B×Nb. → (fa, fb) updated."""
+    def first_self(self, f, hw, mask=None):
+        """The first repetition's self-attention step, RecF(F, F): it depends on one image only, so
+        :meth:`FMRT.extract` runs it once per image and :meth:`forward` starts after it."""
+        mask = _needed(mask)
+        return self.self_layers[0](f, f, hw, mask, mask)
+
+    def forward(self, fa, fb, hw_a, hw_b, mask_a=None, mask_b=None, first_self_done: bool = False):
+        """fa: B×Na×C, fb: B×Nb×C sequences of maps hw_a, hw_b; masks B×Na / B×Nb. → (fa, fb) updated.
+        ``first_self_done``: fa and fb are already :meth:`first_self`'s outputs."""
         same = hw_a == hw_b and fa.shape == fb.shape
-        for self_l, cross_l in zip(self.self_layers, self.cross_layers):
-            if same:  # self-attention of A and B in one batched call (identical maths)
+        mask_a, mask_b = _needed(mask_a), _needed(mask_b)
+        if same and (mask_a is None) != (mask_b is None):
+            full = torch.ones(fa.shape[:2], dtype=torch.bool, device=fa.device)
+            mask_a, mask_b = (full if mask_a is None else mask_a), (full if mask_b is None else mask_b)
+        for rep, (self_l, cross_l) in enumerate(zip(self.self_layers, self.cross_layers)):
+            if rep == 0 and first_self_done:
+                pass
+            elif same:  # self-attention of A and B in one batched call (identical maths)
                 x = torch.cat([fa, fb], 0)
                 m = None if mask_a is None else torch.cat([mask_a, mask_b], 0)
                 fa, fb = self_l(x, x, hw_a, m, m).chunk(2, 0)
