@@ -233,6 +233,12 @@ def test_fmrt_split_equals_the_models_forward(tiny_weights):
     empty = FMRTMatcher({"weights": str(tiny_weights), "match_threshold": 1.0,
                          "preprocessing": {"resize_max": 128}})({"image0": img0, "image1": img1})
     assert check_schema(empty) == 0
+    # features cached (spilled) by a release whose extract had no per-image RTB step still match
+    with torch.inference_mode():
+        f0, f1 = m.extract(m.prepare(img0)), m.extract(m.prepare(img1))
+        old = m.match({k: v for k, v in f0.items() if k != "seq_c"}, {k: v for k, v in f1.items() if k != "seq_c"})
+    for k in ("keypoints0", "keypoints1", "scores"):
+        np.testing.assert_array_equal(old[k], out[k])
 
 
 def test_fmrt_fingerprint_follows_the_weights(tiny_weights, tmp_path):

@@ -174,15 +174,17 @@ class FMRTMatcher(BaseMatcher):
     def _match_view(self, feats0, feats1, turns: int, shrink0: int, shrink1: int, turned: Optional[dict] = None):
         """(matches, the smaller image's valid coarse-cell count) for one view of the pair;
         ``turned`` caches image 1's turned features between the views of one pair."""
+        # seq_c may be missing from features spilled by an older release (the pair stage then
+        # computes it)
         keys = ("feat_c", "seq_c", "feat_f", "mask_c")
-        x0, scale0 = {k: feats0[k] for k in keys}, feats0["scale"]
+        x0, scale0 = {k: feats0[k] for k in keys if k in feats0}, feats0["scale"]
         # a shrink of image 1 is done as the inverse enlargement of image 0: image 1 carries the
         # refined points, and shrinking it would coarsen them (docs/design.md "Scale search")
         f0 = SEARCH_SCALES[shrink0] if shrink0 else 1.0 / SEARCH_SCALES[shrink1] if shrink1 else 1.0
         if f0 != 1.0:
             img0, mask0, f = rescaled(feats0["image"], feats0["mask"], f0)
             x0, scale0 = self.model.extract(img0, mask0), feats0["scale"] * f
-        x1 = {k: feats1[k] for k in keys}
+        x1 = {k: feats1[k] for k in keys if k in feats1}
         turned = {} if turned is None else turned
         if turns and turns not in turned:  # image 1 turned by turns·90° counter-clockwise, through the whole network
             turned[turns] = self.model.extract(torch.rot90(feats1["image"], turns, (-2, -1)),
