@@ -225,3 +225,27 @@ def test_a_trained_trunk_learns_at_its_own_rate_and_keeps_xfeats_statistics(tmp_
     train(_cfg(tmp_path / "f", max_steps=2, model_overrides=frozen, init_xfeat=str(init)))
     with pytest.raises(RuntimeError, match="backbone.freeze changed"):
         train(_cfg(tmp_path / "f", max_steps=4, model_overrides=xfeat, init_xfeat=str(init)))
+
+
+def test_real_validation_can_score_the_shipped_conf_and_rejects_unknown_keys(test_data):
+    """``val_real.scale_search`` validates through the shipped ``fmrt`` conf's scale search (a 2×
+    zoom is matched, as users get it); a misspelt val_real key is an error, not ignored."""
+    import cv2
+    import numpy as np
+
+    from fmrt_sfm.training.validation import fmrt_match_fn
+    from fmrt_sfm.weights import DEFAULT_WEIGHTS, load_model
+
+    model = load_model(DEFAULT_WEIGHTS).eval()
+    img0 = cv2.imread(str(test_data / "lund_320" / "01.jpg"), cv2.IMREAD_GRAYSCALE)
+    zoom = cv2.resize(img0[60:180, 80:240], (320, 240), interpolation=cv2.INTER_CUBIC)
+
+    def correct(k0, k1):
+        return int((np.linalg.norm(k1 - (2 * (k0 + 0.5 - np.array([80, 60])) - 0.5), axis=1) < 3).sum())
+
+    with torch.inference_mode():
+        shipped = correct(*fmrt_match_fn(model, 320, scale_search=True)(img0, zoom))
+        plain = correct(*fmrt_match_fn(model, 320)(img0, zoom))
+    assert shipped > 30 and plain < 0.5 * shipped
+    with pytest.raises(KeyError, match="scale_serch"):
+        TrainConfig.from_dict({"val_real": {"labels": "L", "images": "I", "scale_serch": True}})

@@ -74,7 +74,8 @@ class TrainConfig:
     trunk_lr_scale: float = 1.0
     export_name: str = "fmrt_cpu.pt"  # fp16 weights written into OUT at each checkpoint
     # validation on held-out real scenes (fmrt_sfm.training.validation), every val_every steps:
-    # {"labels": DIR, "images": ROOT, "pairs": 48, "resize": 640}; the best checkpoint by
+    # {"labels": DIR, "images": ROOT, "pairs": 48, "resize": 640, "split": "val", "scale_search":
+    # false (true: as the shipped ``fmrt`` conf)}; the best checkpoint by
     # ``select_on`` is also exported as OUT/best_<export_name>
     val_real: Dict[str, Any] = field(default_factory=dict)
     select_on: str = "real_auc@10"
@@ -85,7 +86,13 @@ class TrainConfig:
         unknown = set(d) - known
         if unknown:
             raise KeyError(f"unknown training config keys: {sorted(unknown)}")
+        bad = set(d.get("val_real") or {}) - VAL_REAL_KEYS
+        if bad:
+            raise KeyError(f"unknown val_real keys: {sorted(bad)} (known: {sorted(VAL_REAL_KEYS)})")
         return cls(**d)
+
+
+VAL_REAL_KEYS = {"labels", "images", "pairs", "resize", "split", "scale_search"}
 
 
 def lr_at(step: int, cfg: TrainConfig, base_lr: float) -> float:
@@ -291,7 +298,8 @@ def train(cfg: TrainConfig) -> Path:
 
                     model.eval()
                     with torch.inference_mode():
-                        last_val.update(validate_real(fmrt_match_fn(model, int(cfg.val_real.get("resize", 640))),
+                        last_val.update(validate_real(fmrt_match_fn(model, int(cfg.val_real.get("resize", 640)),
+                                                                    bool(cfg.val_real.get("scale_search", False))),
                                                       val_real)[0])
                     model.train()
                 log_f.write(json.dumps({"step": step, **last_val}) + "\n")

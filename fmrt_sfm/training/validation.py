@@ -138,11 +138,12 @@ def validate_real(match: MatchFn, pairs: Sequence[RealPair], grayscale: bool = F
     return summarize(records, time.perf_counter() - t0), records
 
 
-def fmrt_match_fn(model, resize: int = 640) -> MatchFn:
-    """``match`` for an FMRT model through the shipped matcher plugin (its preprocessing)."""
+def fmrt_match_fn(model, resize: int = 640, scale_search: bool = False) -> MatchFn:
+    """``match`` for an FMRT model through the shipped matcher plugin (its preprocessing);
+    ``scale_search`` as the shipped ``fmrt`` conf, so that a checkpoint is chosen on what ships."""
     from ..matchers.fmrt import FMRTMatcher
 
-    m = FMRTMatcher.from_model(model, {"preprocessing": {"resize_max": resize}})
+    m = FMRTMatcher.from_model(model, {"preprocessing": {"resize_max": resize}, "scale_search": scale_search})
 
     def match(im0, im1):
         r = m.match(m.extract(m.prepare(im0)), m.extract(m.prepare(im1)))
