@@ -45,10 +45,11 @@ def fmrt_fn(threshold: float, resize: int, weights=None, rotation_search: bool =
     return match
 
 
-def turn_check(pairs, resize: int, weights=None, ratios=(1.0, 0.9, 0.8)) -> dict:
+def turn_check(pairs, resize: int, weights=None, ratios=(1.0, 0.9, 0.8), both_ways: bool = False) -> dict:
     """Trunk match counts (:func:`turn_scores`, for several ratio-test thresholds; 1.0 = plain
-    mutual NN) of every validation pair with image 1 turned by 0–3 quarter turns, and the share
-    of choices that undo the turn for each (ratio, upright margin) rule."""
+    mutual NN; ``both_ways``: the two-sided ratio test of the scale search) of every validation
+    pair with image 1 turned by 0–3 quarter turns, and the share of choices that undo the turn for
+    each (ratio, upright margin) rule."""
     import numpy as np
 
     from fmrt_sfm.matchers.fmrt import pick_turn, rotation_descriptors, turn_scores
@@ -65,7 +66,7 @@ def turn_check(pairs, resize: int, weights=None, ratios=(1.0, 0.9, 0.8)) -> dict
             for k in range(4):
                 x1 = m.prepare(np.ascontiguousarray(np.rot90(im1, k)))
                 f1 = rotation_descriptors(m.model, x1.image, x1.mask)
-                per.append([turn_scores(f0, f1, r) for r in ratios])
+                per.append([turn_scores(f0, f1, r, both_ways=both_ways) for r in ratios])
             counts.append(per)
     c = np.asarray(counts, dtype=float)
     rules = {}
@@ -76,7 +77,7 @@ def turn_check(pairs, resize: int, weights=None, ratios=(1.0, 0.9, 0.8)) -> dict
                 chosen = [pick_turn(sc, margin) for sc in c[:, k, ri]]  # per pair, over the turns tried
                 right.append(float(np.mean([t == (4 - k) % 4 for t in chosen])))
             rules[f"ratio {r}, margin {margin}"] = right
-    return {"ratios": list(ratios), "counts": c.tolist(), "right": rules}
+    return {"ratios": list(ratios), "both_ways": both_ways, "counts": c.tolist(), "right": rules}
 
 
 def main(argv=None) -> int:
@@ -96,6 +97,8 @@ def main(argv=None) -> int:
     ap.add_argument("--turn", type=int, default=0, help="turn image 1 of every pair by this many quarter turns "
                     "(counter-clockwise) before matching; scored in the unturned image")
     ap.add_argument("--turn-check", action="store_true", help="measure rotation_search's choice instead")
+    ap.add_argument("--both-ways", action="store_true", help="--turn-check with the two-sided ratio test "
+                    "(the scale search's count)")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -103,7 +106,7 @@ def main(argv=None) -> int:
     print(f"{len(pairs)} validation pairs from {len({p.labels.scene for p in pairs})} scenes")
     if a.turn_check:
         for resize in [int(r) for r in a.resizes.split(",")]:
-            r = turn_check(pairs, resize, a.weights)
+            r = turn_check(pairs, resize, a.weights, both_ways=a.both_ways)
             print(f"resize {resize}: share of pairs whose chosen turn undoes image 1's turn of 0/90/180/270°")
             for rule, right in r["right"].items():
                 print(f"  {rule:24s} " + " ".join(f"{v:.2f}" for v in right), flush=True)

@@ -139,14 +139,16 @@ def _best_view(scores: Dict[tuple, float], n_turns: int, scale_margin: float) ->
     return (full, 0, 0)
 
 
-def turn_scores(feats0: Dict[str, Any], feats1: Dict[str, Any], ratio: float = 0.9, turns: int = 4) -> list:
+def turn_scores(feats0: Dict[str, Any], feats1: Dict[str, Any], ratio: float = 0.9, turns: int = 4,
+                both_ways: bool = False) -> list:
     """For 0–3 quarter turns of image 1: the number of its trunk descriptors' mutual nearest
     neighbours with image 0's upright ones that also pass Lowe's ratio test (distance to the
     nearest / to the second nearest < ``ratio``). Plain mutual-NN counts hardly separate the right
     turn from the wrong ones (on the validation pairs the right one scores a median 1.19× the best
-    wrong one; with the ratio test 2.0×), docs/design.md "Rotation search"."""
+    wrong one; with the ratio test 2.0×), docs/design.md "Rotation search". ``both_ways``: the
+    ratio test from both sides, as :func:`view_scores` (the scale search) counts."""
     d0, m0 = feats0["rot_desc"][0], feats0["rot_mask"][0]
-    return [_ratio_mnn_count(d0, m0, feats1["rot_desc"][k], feats1["rot_mask"][k], ratio, both_ways=False)
+    return [_ratio_mnn_count(d0, m0, feats1["rot_desc"][k], feats1["rot_mask"][k], ratio, both_ways)
             for k in range(turns)]
 
 
