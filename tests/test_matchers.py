@@ -344,3 +344,18 @@ def test_fmrt_rotation_search_matches_a_photo_turned_by_a_quarter(test_data):
     plain = FMRTMatcher(conf)({"image0": img0, "image1": turned})
     assert inlier_ratio(plain["keypoints0"], plain["keypoints1"]) * len(plain["scores"]) < \
         0.5 * inlier_ratio(out["keypoints0"], out["keypoints1"]) * n
+
+
+def test_two_sided_turn_counts_are_the_scale_searchs_and_stricter(test_data):
+    """turn_scores(both_ways=True) is the count behind view_scores' upright-size views (times its
+    normalisation), and never above the one-sided count."""
+    from fmrt_sfm.matchers.fmrt import turn_scores, view_scores
+
+    root = test_data / "lund_320"
+    m = FMRTMatcher({"preprocessing": {"resize_max": 320}, "rotation_search": True, "scale_search": True})
+    f0, f1 = (m.extract(m.prepare(cv2.imread(str(root / n), cv2.IMREAD_GRAYSCALE))) for n in ("01.jpg", "02.jpg"))
+    one, two = turn_scores(f0, f1), turn_scores(f0, f1, both_ways=True)
+    norm = min(int(f0["rot_mask"][0].sum()), int(f1["rot_mask"][0].sum())) ** 0.5
+    vs = view_scores(f0, f1)
+    assert [round(vs[(k, 0, 0)] * norm) for k in range(4)] == two
+    assert all(t <= o for t, o in zip(two, one)) and two[0] > 10 and two[0] == max(two)
