@@ -21,9 +21,9 @@ import torch
 
 from ..image import Preprocessed, preprocess, read_image
 from ..model.fmrt import FMRT, finalize_matches, to_original
-from ..model.search import (SEARCH_SCALES, candidate_views, choose_turns, choose_view, pick_turn,  # noqa: F401
-                            rescaled, rotation_descriptors, scale_descriptors, turn_scores, unturn_points,
-                            view_scores)
+from ..model.search import (SEARCH_SCALES, candidate_views, choose_turns, choose_view, match_views,  # noqa: F401
+                            pick_turn, rescaled, rotation_descriptors, scale_descriptors, search_descriptors,
+                            search_views, turn_scores, unturn_points, view_scores)
 from .base import BaseMatcher, empty_pair, file_sha256, state_dict_sha256
 
 
@@ -143,9 +143,7 @@ class FMRTMatcher(BaseMatcher):
         rot, scl = self.conf["rotation_search"], self.conf["scale_search"]
         if rot or scl:
             img, mask = image_data.image.to(dev), image_data.mask.to(dev)
-            x.update(rotation_descriptors(self.model, img, mask, turns=4 if rot else 1))
-            if scl:
-                x.update(scale_descriptors(self.model, img, mask, turns=4 if rot else 1))
+            x.update(search_descriptors(self.model, img, mask, rot, scl))
             x["image"], x["mask"] = img, mask
         return x
 
@@ -155,53 +153,24 @@ class FMRTMatcher(BaseMatcher):
         """Pair stage on two :meth:`extract` outputs → unified schema (original pixels).
 
         ``keypoints0`` are coarse-cell centres of image 0 (unrefined); ``keypoints1`` are refined.
+        With a search on, the trunk proposes views and the network decides (:func:`match_views`).
         """
-        if self.conf["scale_search"]:
-            # the trunk proposes a rescaled view; the network decides: a proposal is kept only
-            # if more of the coarse cells that could match do (matches / the smaller image's
-            # cell count), docs/design.md "Scale search"
-            views = candidate_views(feats0, feats1)
-        else:
-            views = [(choose_turns(feats0, feats1) if self.conf["rotation_search"] else 0, 0, 0)]
-        best, best_share, turned = None, -1.0, {}
-        for view in views:
-            out, cells = self._match_view(feats0, feats1, *view, turned=turned)
-            share = out["keypoints0"].shape[0] / max(cells, 1)
-            if share > best_share:
-                best, best_share = out, share
-        return best
-
-    def _match_view(self, feats0, feats1, turns: int, shrink0: int, shrink1: int, turned: Optional[dict] = None):
-        """(matches, the smaller image's valid coarse-cell count) for one view of the pair;
-        ``turned`` caches image 1's turned features between the views of one pair."""
+        rot, scl = self.conf["rotation_search"], self.conf["scale_search"]
+        views = search_views(feats0, feats1, rot, scl) if rot or scl else [(0, 0, 0)]
         # seq_c may be missing from features spilled by an older release (the pair stage then
         # computes it)
         keys = ("feat_c", "seq_c", "feat_f", "mask_c")
-        x0, scale0 = {k: feats0[k] for k in keys if k in feats0}, feats0["scale"]
-        # a shrink of image 1 is done as the inverse enlargement of image 0: image 1 carries the
-        # refined points, and shrinking it would coarsen them (docs/design.md "Scale search")
-        f0 = SEARCH_SCALES[shrink0] if shrink0 else 1.0 / SEARCH_SCALES[shrink1] if shrink1 else 1.0
-        if f0 != 1.0:
-            img0, mask0, f = rescaled(feats0["image"], feats0["mask"], f0)
-            x0, scale0 = self.model.extract(img0, mask0), feats0["scale"] * f
+        x0 = {k: feats0[k] for k in keys if k in feats0}
         x1 = {k: feats1[k] for k in keys if k in feats1}
-        turned = {} if turned is None else turned
-        if turns and turns not in turned:  # image 1 turned by turns·90° counter-clockwise, through the whole network
-            turned[turns] = self.model.extract(torch.rot90(feats1["image"], turns, (-2, -1)),
-                                               torch.rot90(feats1["mask"], turns, (-2, -1)))
-        if turns:
-            x1 = turned[turns]
-        cells = min(int(x0["mask_c"].sum()), int(x1["mask_c"].sum()))
-        out = self.model.match_extracted(x0, x1)
-        if out["keypoints0"].shape[0] == 0:
-            return empty_pair(), cells
-        kpts1 = out["keypoints1"]
-        if turns:
-            kpts1 = unturn_points(kpts1, turns, tuple(feats1["image"].shape[-2:]))
+        out, f0 = match_views(self.model, x0, x1, (feats0.get("image"), feats0.get("mask")),
+                              (feats1.get("image"), feats1.get("mask")), views, self.conf["max_num_matches"])
+        if out is None:
+            return empty_pair()
+        scale0 = feats0["scale"] if f0 is None else feats0["scale"] * f0
         k0, k1, sc = finalize_matches(to_original(out["keypoints0"], scale0).float(),
-                                      to_original(kpts1, feats1["scale"]).float(),
+                                      to_original(out["keypoints1"], feats1["scale"]).float(),
                                       out["confidence"].float(), feats1["image_size"],
                                       self.conf["max_num_matches"])
         k0, k1, sc = k0.cpu().numpy(), k1.cpu().numpy(), sc.cpu().numpy()
         return {"keypoints0": k0.astype(np.float32), "keypoints1": k1.astype(np.float32),
-                "scores": sc.astype(np.float32)}, cells
+                "scores": sc.astype(np.float32)}

@@ -65,6 +65,61 @@ def scale_descriptors(model: FMRT, image: torch.Tensor, mask: torch.Tensor, turn
     return out
 
 
+def search_descriptors(model: FMRT, image: torch.Tensor, mask: torch.Tensor, rotation: bool,
+                       scale: bool) -> Dict[str, torch.Tensor]:
+    """The trunk descriptors one image needs for the searches that are on (per image, cached
+    with its features by the matcher plugin)."""
+    out = rotation_descriptors(model, image, mask, turns=4 if rotation else 1)
+    if scale:
+        out.update(scale_descriptors(model, image, mask, turns=4 if rotation else 1))
+    return out
+
+
+def search_views(feats0: Dict[str, Any], feats1: Dict[str, Any], rotation: bool, scale: bool) -> list:
+    """The views (turns, shrink0, shrink1) to run the network on for the searches that are on."""
+    if scale:
+        return candidate_views(feats0, feats1)
+    return [(choose_turns(feats0, feats1) if rotation else 0, 0, 0)]
+
+
+def match_views(model: FMRT, x0: Dict[str, torch.Tensor], x1: Dict[str, torch.Tensor],
+                view0: tuple, view1: tuple, views: list, max_num_matches=None):
+    """Run the network on each of ``views`` and keep the one where the larger share of the coarse
+    cells that could match does (matches / the smaller image's valid cell count): the trunk only
+    proposes a view, the network decides (docs/design.md "Scale search").
+
+    ``x0`` / ``x1``: :meth:`FMRT.extract` outputs of the two images as given; ``view0`` /
+    ``view1``: (image, 1/8 mask) of each, network size, to rescale or turn. Returns (matches, f0):
+    ``keypoints0`` in the pixels of image 0 rescaled by f0 = (x, y) factor (old / new valid size;
+    multiply a Preprocessed ``scale`` by it), ``keypoints1`` in image 1's own network pixels,
+    ``confidence``, ``std``; ``None`` where no view has a match.
+    """
+    best, best_share, turned = None, -1.0, {}
+    for turns, shrink0, shrink1 in views:
+        xa, f0 = x0, None
+        # a shrink of image 1 is done as the inverse enlargement of image 0: image 1 carries the
+        # refined points, and shrinking it would coarsen them
+        f = SEARCH_SCALES[shrink0] if shrink0 else 1.0 / SEARCH_SCALES[shrink1] if shrink1 else 1.0
+        if f != 1.0:
+            img0, mask0, f0 = rescaled(view0[0], view0[1], f)
+            xa = model.extract(img0, mask0)
+        xb = x1
+        if turns:  # image 1 turned by turns·90° counter-clockwise, through the whole network
+            if turns not in turned:
+                turned[turns] = model.extract(torch.rot90(view1[0], turns, (-2, -1)),
+                                              torch.rot90(view1[1], turns, (-2, -1)))
+            xb = turned[turns]
+        cells = min(int(xa["mask_c"].sum()), int(xb["mask_c"].sum()))
+        out = model.match_extracted(xa, xb)
+        n = out["keypoints0"].shape[0]
+        share = min(n, max_num_matches if max_num_matches is not None else n) / max(cells, 1)
+        if share > best_share:
+            if n and turns:
+                out["keypoints1"] = unturn_points(out["keypoints1"], turns, tuple(view1[0].shape[-2:]))
+            best, best_share = ((out if n else None), f0), share
+    return best
+
+
 def _descs(feats: Dict[str, Any], shrink: int):
     if shrink == 0:
         return feats["rot_desc"], feats["rot_mask"]
