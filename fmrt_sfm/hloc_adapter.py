@@ -19,7 +19,11 @@ Which side moves: FMRT refines the points of its **image 1** and keeps image-0 p
 coarse-cell grid. hloc wants the refined points on **image 0** (the query side of its pairs; the
 grid side is the repeatable one), which is why its LoFTR wrapper swaps the images. This adapter
 does the same: it feeds hloc's image1 to FMRT as image 0 and hloc's image0 as image 1, then swaps
-the outputs back, so ``keypoints0`` are refined and ``keypoints1`` lie on image 1's grid.
+the outputs back, so ``keypoints0`` are refined and ``keypoints1`` lie on image 1's grid (or on
+the grid of image 1 rescaled, where the scale search rescales it).
+
+The confs search as fmrt-sfm's matcher confs do (``scale_search`` in all three, plus
+``rotation_search`` in ``fmrt_rot``), through the same functions (:mod:`fmrt_sfm.model.search`).
 """
 from __future__ import annotations
 
@@ -34,18 +38,21 @@ import torch.nn.functional as F
 
 from .errors import UserError
 
-# Mirrors hloc.match_dense.confs["loftr"] / ["loftr_aachen"] (same keys, FMRT's resolution 840).
+# Mirrors hloc.match_dense.confs["loftr"] / ["loftr_aachen"] (same keys, FMRT's resolution 840),
+# with fmrt-sfm's `fmrt` conf's scale search (docs/design.md "Scale search")
 HLOC_CONFS: Dict[str, Dict[str, Any]] = {
     "fmrt": {
         "output": "matches-fmrt",
-        "model": {"name": "fmrt", "weights": None, "match_threshold": None, "max_num_matches": None},
+        "model": {"name": "fmrt", "weights": None, "match_threshold": None, "max_num_matches": None,
+                  "scale_search": True},
         "preprocessing": {"grayscale": True, "resize_max": 840, "dfactor": 8},
         "max_error": 1,  # max error for assigned keypoints (in px)
         "cell_size": 1,  # size of quantization patch (max 1 kp/patch)
     },
     "fmrt_aachen": {
         "output": "matches-fmrt_aachen",
-        "model": {"name": "fmrt", "weights": None, "match_threshold": None, "max_num_matches": None},
+        "model": {"name": "fmrt", "weights": None, "match_threshold": None, "max_num_matches": None,
+                  "scale_search": True},
         "preprocessing": {"grayscale": True, "resize_max": 840, "dfactor": 8},
         "max_error": 2,
         "cell_size": 8,
@@ -54,7 +61,7 @@ HLOC_CONFS: Dict[str, Dict[str, Any]] = {
     "fmrt_rot": {
         "output": "matches-fmrt_rot",
         "model": {"name": "fmrt", "weights": None, "match_threshold": None, "max_num_matches": None,
-                  "rotation_search": True},
+                  "rotation_search": True, "scale_search": True},
         "preprocessing": {"grayscale": True, "resize_max": 840, "dfactor": 8},
         "max_error": 1,
         "cell_size": 1,
@@ -66,7 +73,7 @@ class FMRTHlocMixin:
     """The hloc model body (combined with hloc's BaseModel by :func:`make_hloc_model_class`)."""
 
     default_conf = {"name": "fmrt", "weights": None, "match_threshold": None, "max_num_matches": None,
-                    "rotation_search": False}
+                    "rotation_search": False, "scale_search": False}
     required_inputs = ["image0", "image1"]
 
     def _init(self, conf):
@@ -86,19 +93,23 @@ class FMRTHlocMixin:
         # swap: hloc's image1 is FMRT's image 0 (grid side), hloc's image0 is FMRT's image 1 (refined)
         a, mask_a = _pad8(img1)
         b, mask_b = _pad8(img0)
-        turns = 0
-        if self.conf.get("rotation_search"):  # turn hloc's image0 (the refined side) as fmrt-rot does
-            from .model.search import choose_turns, rotation_descriptors
+        rot, scl = bool(self.conf.get("rotation_search")), bool(self.conf.get("scale_search"))
+        if rot or scl:  # the fmrt matcher's searches: turn / rescale, and the network decides
+            from .model.fmrt import to_original
+            from .model.search import match_views, search_descriptors, search_views
 
-            turns = choose_turns(rotation_descriptors(self.net, a, mask_a), rotation_descriptors(self.net, b, mask_b))
-        pred = self.net({"image0": a, "image1": torch.rot90(b, turns, (-2, -1)),
-                         "mask0": mask_a, "mask1": torch.rot90(mask_b, turns, (-2, -1))})
+            views = search_views(search_descriptors(self.net, a, mask_a, rot, scl),
+                                 search_descriptors(self.net, b, mask_b, rot, scl), rot, scl)
+            pred, f_a = match_views(self.net, self.net.extract(a, mask_a), self.net.extract(b, mask_b),
+                                    (a, mask_a), (b, mask_b), views, self.conf.get("max_num_matches"))
+            if pred is None:
+                empty = img0.new_zeros(0, 2)
+                return {"keypoints0": empty, "keypoints1": empty.clone(), "scores": img0.new_zeros(0)}
+            if f_a is not None:  # grid points of a rescaled hloc image1 → its own network pixels
+                pred["keypoints0"] = to_original(pred["keypoints0"], f_a)
+        else:
+            pred = self.net({"image0": a, "image1": b, "mask0": mask_a, "mask1": mask_b})
         from .model.fmrt import finalize_matches
-
-        if turns:
-            from .model.search import unturn_points
-
-            pred["keypoints1"] = unturn_points(pred["keypoints1"], turns, tuple(b.shape[-2:]))
 
         h0, w0 = img0.shape[-2:]
         kp_grid, kp_refined, scores = finalize_matches(pred["keypoints0"], pred["keypoints1"], pred["confidence"],

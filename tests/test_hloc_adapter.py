@@ -110,7 +110,8 @@ def test_register_makes_fmrt_loadable_like_match_dense(hloc_pkg, tiny_weights):
     assert conf["preprocessing"]["dfactor"] == 8 and conf["preprocessing"]["grayscale"] is True
     Model = base_model.dynamic_load(matchers, conf["model"]["name"])
     assert issubclass(Model, base_model.BaseModel)
-    model = Model({**conf["model"], "match_threshold": 0.0}).eval()
+    assert conf["model"]["scale_search"] is True  # as fmrt-sfm's `fmrt` conf; the contract below is without it
+    model = Model({**conf["model"], "match_threshold": 0.0, "scale_search": False}).eval()
     image0, image1 = _images()
     with torch.no_grad():
         pred = model({"image0": image0, "image1": image1})
@@ -204,3 +205,33 @@ def test_fmrt_rot_conf_matches_a_query_turned_by_a_quarter(hloc_pkg, test_data):
         return 0 if inl is None else int(inl.sum())
 
     assert consistent(bad) < 0.5 * consistent(out)
+
+
+def test_fmrt_conf_searches_scale_as_fmrt_sfms_fmrt_conf(hloc_pkg, test_data):
+    """hloc's `fmrt` conf (shipped weights) on a query that is a 2× zoom of the reference: the
+    scale search finds the zoom (refined keypoints0 in the query, grid keypoints1 in the
+    reference, both in hloc's input pixels), and gives the same matches as fmrt-sfm's `fmrt`
+    conf with the images swapped; without the search far fewer are correct."""
+    import cv2
+
+    from fmrt_sfm.matchers.registry import get_conf, load_matcher
+
+    ref = cv2.imread(str(test_data / "lund_320" / "01.jpg"), cv2.IMREAD_GRAYSCALE)
+    zoom = cv2.resize(ref[60:180, 80:240], (320, 240), interpolation=cv2.INTER_CUBIC)
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).float()[None, None] / 255.0  # noqa: E731
+
+    def correct(k_ref, k_zoom):  # pixel centres: x_zoom = 2·(x_ref + 0.5 − (80, 60)) − 0.5
+        want = 2 * (k_ref + 0.5 - np.array([80, 60])) - 0.5
+        return int((np.linalg.norm(k_zoom - want, axis=1) < 3).sum())
+
+    with torch.no_grad():
+        out = _load(hloc_pkg, "fmrt")({"image0": t(zoom), "image1": t(ref)})
+        plain = _load(hloc_pkg, "fmrt", scale_search=False)({"image0": t(zoom), "image1": t(ref)})
+    n = correct(out["keypoints1"].numpy(), out["keypoints0"].numpy())
+    assert n > 30 and n > 0.7 * len(out["scores"])
+    assert correct(plain["keypoints1"].numpy(), plain["keypoints0"].numpy()) < 0.5 * n
+    conf = get_conf("fmrt")
+    conf["model"]["preprocessing"] = {"resize_max": None}  # hloc resizes before the model; here none
+    ours = load_matcher(conf)({"image0": ref, "image1": zoom})
+    np.testing.assert_allclose(np.sort(ours["keypoints0"], 0), np.sort(out["keypoints1"].numpy(), 0), atol=1e-3)
+    np.testing.assert_allclose(np.sort(ours["keypoints1"], 0), np.sort(out["keypoints0"].numpy(), 0), atol=1e-3)
