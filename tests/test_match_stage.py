@@ -108,6 +108,12 @@ def test_rerun_is_a_no_op_and_different_inputs_need_overwrite(images, tiny_weigh
     before = (f.read_bytes(), m.read_bytes(), f.stat().st_mtime_ns)
     r = run_match_stage(images, pairs, conf(tiny_weights), out, progress=False)
     assert r.stats.get("up_to_date") and f.stat().st_mtime_ns == before[2]
+    # --overwrite with the same inputs starts over (e.g. to re-measure after an upgrade) and
+    # writes the same files again
+    r = run_match_stage(images, pairs, conf(tiny_weights), out, overwrite=True, progress=False)
+    assert not r.stats.get("up_to_date") and r.stats["pairs_matched"] == len(pairs) and r.stats["pairs_done_before"] == 0
+    assert f.stat().st_mtime_ns != before[2] and (f.read_bytes(), m.read_bytes()) == before[:2]
+    before = (f.read_bytes(), m.read_bytes(), f.stat().st_mtime_ns)
     with pytest.raises(OutputExistsError, match="differs in quantization.*--overwrite"):
         match_images_dir(images, pairs, conf(tiny_weights), out, cell_size=8, progress=False)
     with pytest.raises(OutputExistsError, match="pairs_sha256"):

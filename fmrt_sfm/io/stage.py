@@ -10,7 +10,9 @@ depend on (a *fingerprint*: inputs, options, versions) and which paths it wrote.
 
    - no state and none of the stage's output names present → a fresh run;
    - our state with the same fingerprint → resume (or, if it says ``done``, the caller verifies
-     the outputs and either reports "up to date" or redoes what is damaged);
+     the outputs and either reports "up to date" or redoes what is damaged); with ``overwrite``
+     the run starts over instead (e.g. to re-measure after upgrading fmrt-sfm, which the
+     fingerprint does not see);
    - our state with another fingerprint, a damaged state, or output names present without a
      state → refused unless ``overwrite``. A state of a run that stopped before it wrote any
      output (it failed on its input) is replaced silently.
@@ -261,7 +263,7 @@ def _decide(out: Path, stage: str, state_format: str, fingerprint: Dict[str, Any
     protected = [Path(i).resolve() for i in inputs]
     if state_path.is_file():
         ours = isinstance(state, dict) and state.get("format") == state_format
-        if ours and state.get("fingerprint_sha256") == fingerprint_sha(fingerprint):
+        if ours and state.get("fingerprint_sha256") == fingerprint_sha(fingerprint) and not overwrite:
             logger.info("%s: resuming a %s run with the same inputs (%s)", out, stage, state.get("status"))
             return state
         listed = [n for n in (state.get("outputs", []) if ours else []) if isinstance(n, str)]

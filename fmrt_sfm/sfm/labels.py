@@ -15,6 +15,7 @@ from ..datasets.sfm_labels import (DEFAULT_TEACHER, INDEX_FILE, LABEL_FORMAT, MA
                                    write_scene_labels)
 from ..errors import UserError
 from ..io.atomic import file_sha256, write_json_atomic
+from ..io.stage import OutputExistsError
 
 
 def compare_with_gt(poses: Dict[str, np.ndarray], gt: Dict[str, np.ndarray]) -> Dict[str, Any]:
@@ -126,11 +127,14 @@ def label_scenes(root: Path, out: Path, work: Optional[Path] = None, matcher: st
                                       matches=str((work / s / "matches").resolve()), device=device)
             logger.info("%s: reconstructing with %s (camera mode %s)", s, matcher, md)
             try:
-                # work/<scene>/sfm-<mode> is this command's own scratch: a model made with other
-                # teacher options is replaced (the teacher's matches, the expensive part, are reused
-                # or refused by the match stage's own fingerprint)
-                summ = reconstruct(root / s / "images", work / s / f"sfm-{md}", opts, overwrite=True,
-                                   progress=progress)
+                # work/<scene>/sfm-<mode> is this command's own scratch: the same teacher options
+                # reuse it, a model made with other ones is replaced (the teacher's matches, the
+                # expensive part, are reused or refused by the match stage's own fingerprint)
+                try:
+                    summ = reconstruct(root / s / "images", work / s / f"sfm-{md}", opts, progress=progress)
+                except OutputExistsError:
+                    summ = reconstruct(root / s / "images", work / s / f"sfm-{md}", opts, overwrite=True,
+                                       progress=progress)
             except StageFailed as e:
                 tried[md] = {"error": str(e)}
                 continue
