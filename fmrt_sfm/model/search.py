@@ -92,7 +92,7 @@ def match_views(model: FMRT, x0: Dict[str, torch.Tensor], x1: Dict[str, torch.Te
     ``view1``: (image, 1/8 mask) of each, network size, to rescale or turn. Returns (matches, f0):
     ``keypoints0`` in the pixels of image 0 rescaled by f0 = (x, y) factor (old / new valid size;
     multiply a Preprocessed ``scale`` by it), ``keypoints1`` in image 1's own network pixels,
-    ``confidence``, ``std``; ``None`` where no view has a match.
+    ``confidence``, ``std`` — or (None, f0) when the kept view has no match.
     """
     best, best_share, turned = None, -1.0, {}
     for turns, shrink0, shrink1 in views:
