@@ -98,10 +98,12 @@ class FMRTHlocMixin:
             from .model.fmrt import to_original
             from .model.search import match_views, search_descriptors, search_views
 
-            views = search_views(search_descriptors(self.net, a, mask_a, rot, scl),
-                                 search_descriptors(self.net, b, mask_b, rot, scl), rot, scl)
-            pred, f_a = match_views(self.net, self.net.extract(a, mask_a), self.net.extract(b, mask_b),
-                                    (a, mask_a), (b, mask_b), views, self.conf.get("max_num_matches"))
+            x_a, x_b = self.net.extract(a, mask_a, search_map=True), self.net.extract(b, mask_b, search_map=True)
+            views = search_views(search_descriptors(self.net, a, mask_a, rot, scl, upright=x_a.pop("search_c")),
+                                 search_descriptors(self.net, b, mask_b, rot, scl, upright=x_b.pop("search_c")),
+                                 rot, scl)
+            pred, f_a = match_views(self.net, x_a, x_b, (a, mask_a), (b, mask_b), views,
+                                    self.conf.get("max_num_matches"))
             if pred is None:
                 empty = img0.new_zeros(0, 2)
                 return {"keypoints0": empty, "keypoints1": empty.clone(), "scores": img0.new_zeros(0)}

@@ -359,3 +359,25 @@ def test_two_sided_turn_counts_are_the_scale_searchs_and_stricter(test_data):
     vs = view_scores(f0, f1)
     assert [round(vs[(k, 0, 0)] * norm) for k in range(4)] == two
     assert all(t <= o for t, o in zip(two, one)) and two[0] > 10 and two[0] == max(two)
+
+
+def test_search_reuses_the_backbones_trunk_pass_on_the_upright_image(test_data):
+    """The searches' upright descriptors come from extract's own backbone pass: per image the
+    trunk runs once on the upright image, plus once per other turn and per shrunk copy, and the
+    descriptors equal those of a separate trunk pass."""
+    from fmrt_sfm.matchers.fmrt import rotation_descriptors
+
+    img = cv2.imread(str(test_data / "lund_320" / "01.jpg"), cv2.IMREAD_GRAYSCALE)
+    for rot, want in ((False, 1 + 2), (True, 4 + 2 * 4)):  # upright (+3 turns), 2 shrinks (×4 turns)
+        m = FMRTMatcher({"preprocessing": {"resize_max": 320}, "rotation_search": rot, "scale_search": True})
+        calls = []
+        hook = m.model.backbone.trunk.register_forward_hook(lambda *a: calls.append(1))
+        data = m.prepare(img)
+        with torch.inference_mode():
+            f = m.extract(data)
+        hook.remove()
+        assert len(calls) == want, (rot, len(calls))
+        assert "search_c" not in f
+        with torch.inference_mode():
+            alone = rotation_descriptors(m.model, data.image, data.mask, turns=4 if rot else 1)
+        assert torch.equal(f["rot_desc"], alone["rot_desc"]) and torch.equal(f["rot_mask"], alone["rot_mask"])

@@ -137,13 +137,13 @@ class FMRTMatcher(BaseMatcher):
     def extract(self, image_data: Preprocessed) -> Dict[str, Any]:
         """Backbone + AWPE on one image. Returns tensors (batch of 1) plus the rescaling info."""
         dev = self.device
-        x = self.model.extract(image_data.image.to(dev), image_data.mask.to(dev))
+        rot, scl = self.conf["rotation_search"], self.conf["scale_search"]
+        img, mask = image_data.image.to(dev), image_data.mask.to(dev)
+        x = self.model.extract(img, mask, search_map=rot or scl)
         x["scale"] = image_data.scale.to(dev)
         x["image_size"] = image_data.original_size  # (W, H) of the stored image, as every extract()
-        rot, scl = self.conf["rotation_search"], self.conf["scale_search"]
-        if rot or scl:
-            img, mask = image_data.image.to(dev), image_data.mask.to(dev)
-            x.update(search_descriptors(self.model, img, mask, rot, scl))
+        if rot or scl:  # the search's upright map comes from the backbone pass above
+            x.update(search_descriptors(self.model, img, mask, rot, scl, upright=x.pop("search_c")))
             x["image"], x["mask"] = img, mask
         return x
 

@@ -74,7 +74,9 @@ class ResNetFPN_8_2(nn.Module):
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
 
-    def forward(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, with_search_map: bool = False):
+        """→ (coarse 1/8, fine 1/2); ``with_search_map``: also the map the rotation / scale search
+        compares (the coarse map itself: this backbone has no pretrained trunk)."""
         x0 = self.relu(self.bn1(self.conv1(x)))
         x1 = self.layer1(x0)  # 1/2
         x2 = self.layer2(x1)  # 1/4
@@ -82,7 +84,7 @@ class ResNetFPN_8_2(nn.Module):
         x3_out = self.layer3_outconv(x3)
         x2_out = self.layer2_outconv2(self.layer2_outconv(x2) + _up2(x3_out, x2))
         x1_out = self.layer1_outconv2(self.layer1_outconv(x1) + _up2(x2_out, x1))
-        return x3_out, x1_out
+        return (x3_out, x1_out, x3_out) if with_search_map else (x3_out, x1_out)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -214,7 +216,9 @@ class XFeatFPN(nn.Module):
         self.trunk.eval()
         return self
 
-    def forward(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, with_search_map: bool = False):
+        """→ (C̄ @1/8, C̃ @1/2); ``with_search_map``: also the trunk's own 1/8 descriptors, which
+        the rotation / scale search compares (model/search.py), from the same trunk pass."""
         if self.freeze:
             with torch.no_grad():
                 h2, x4, x8 = self.trunk(x)
@@ -223,7 +227,7 @@ class XFeatFPN(nn.Module):
         feat_c = self.coarse_proj(x8)
         p4 = self.out4(self.lat4(x4) + _up2(self.top8(feat_c), x4))
         p2 = self.out2(self.lat2(torch.cat([h2, self.stem(x)], 1)) + _up2(p4, h2))
-        return feat_c, self.fine_res(p2)
+        return (feat_c, self.fine_res(p2), x8) if with_search_map else (feat_c, self.fine_res(p2))
 
 
 def build_backbone(cfg: FMRTConfig) -> nn.Module:

@@ -35,23 +35,29 @@ class FMRT(nn.Module):
         self.fmb = FMB(config) if config.use_fmb else None
 
     # -- per-image stage ------------------------------------------------------------------
-    def extract(self, image: torch.Tensor, mask: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
+    def extract(self, image: torch.Tensor, mask: Optional[torch.Tensor] = None,
+                search_map: bool = False) -> Dict[str, torch.Tensor]:
         """image: B×1×H×W, H and W multiples of 8; mask: B×H/8×W/8 bool (True = real pixels).
 
         Returns ``feat_c`` (B×C̄×H/8×W/8, positional encoding added), ``seq_c`` (B×N×C̄: ``feat_c``
         after the RTB's first self-attention step, which depends on this image only and so is
         computed here once per image instead of once per pair), ``feat_f`` (B×C̃×H/2×W/2),
-        ``mask_c`` (B×H/8×W/8 bool).
+        ``mask_c`` (B×H/8×W/8 bool); with ``search_map`` also ``search_c``, the 1/8 map the
+        rotation / scale search compares (model/search.py), from the same backbone pass.
         """
         b, _, h, w = image.shape
         if h % 8 or w % 8:
             raise ValueError(f"image size {w}×{h} is not a multiple of 8; pad it (fmrt_sfm.image.preprocess)")
-        feat_c, feat_f = self.backbone(image)
+        outs = self.backbone(image, with_search_map=True) if search_map else self.backbone(image)
+        feat_c, feat_f = outs[:2]
         if mask is None:
             mask = torch.ones(b, h // 8, w // 8, dtype=torch.bool, device=image.device)
         feat_c = self.pos_encoding(feat_c, mask.bool())  # eq. 1: F^p = F + F^pos
-        return {"feat_c": feat_c, "seq_c": self._first_self(feat_c, mask.bool()), "feat_f": feat_f,
-                "mask_c": mask.bool()}
+        x = {"feat_c": feat_c, "seq_c": self._first_self(feat_c, mask.bool()), "feat_f": feat_f,
+             "mask_c": mask.bool()}
+        if search_map:
+            x["search_c"] = outs[2]
+        return x
 
     def _first_self(self, feat_c: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         return self.coarse_transformer.first_self(i2s(feat_c), tuple(feat_c.shape[-2:]), mask.flatten(1))

@@ -6,7 +6,7 @@ every matcher front end (fmrt_sfm.matchers, fmrt_sfm.hloc_adapter) shares one ru
 """
 from __future__ import annotations
 
-from typing import Any, Dict
+from typing import Any, Dict, Optional
 
 import numpy as np
 import torch
@@ -16,22 +16,24 @@ from .fmrt import FMRT
 
 # -- rotation search (conf ``rotation_search``) ------------------------------------------------
 def rotation_descriptors(model: FMRT, image: torch.Tensor, mask: torch.Tensor,
-                         turns: int = 4) -> Dict[str, torch.Tensor]:
+                         turns: int = 4, upright: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
     """The frozen trunk's 1/8 descriptors of ``image`` (1×1×Hp×Wp) turned by 0, 1, 2 and 3 quarter
     turns (``torch.rot90``; only upright for ``turns`` = 1), averaged over 2×2 cells and
     L2-normalised (a 4× smaller similarity matrix for the choice): ``rot_desc`` 4×C×N and
-    ``rot_mask`` 4×N (N = ⌈Hp/16⌉·⌈Wp/16⌉)."""
-    return dict(zip(("rot_desc", "rot_mask"), _turned_descriptors(model, image, mask, turns)))
+    ``rot_mask`` 4×N (N = ⌈Hp/16⌉·⌈Wp/16⌉). ``upright``: the upright map if already computed
+    (:meth:`FMRT.extract` with ``search_map``), so the trunk does not run on it twice."""
+    return dict(zip(("rot_desc", "rot_mask"), _turned_descriptors(model, image, mask, turns, upright)))
 
 
-def _turned_descriptors(model: FMRT, image: torch.Tensor, mask: torch.Tensor, turns: int):
+def _turned_descriptors(model: FMRT, image: torch.Tensor, mask: torch.Tensor, turns: int,
+                        upright: Optional[torch.Tensor] = None):
     trunk = getattr(model.backbone, "trunk", None)
     # the pretrained trunk's 1/8 descriptors; a preset without one (paper: ResNet-FPN) uses its
     # backbone's coarse map C̄ instead
     coarse = (lambda x: trunk(x)[2]) if trunk is not None else (lambda x: model.backbone(x)[0])  # noqa: E731
     descs, masks = [], []
     for k in range(turns):
-        x8 = coarse(torch.rot90(image, k, (-2, -1)))
+        x8 = upright if k == 0 and upright is not None else coarse(torch.rot90(image, k, (-2, -1)))
         x16 = torch.nn.functional.avg_pool2d(x8, 2, ceil_mode=True)
         descs.append(torch.nn.functional.normalize(x16[0].flatten(1), dim=0))
         m = torch.rot90(mask, k, (-2, -1)).float()[:, None]
@@ -66,10 +68,10 @@ def scale_descriptors(model: FMRT, image: torch.Tensor, mask: torch.Tensor, turn
 
 
 def search_descriptors(model: FMRT, image: torch.Tensor, mask: torch.Tensor, rotation: bool,
-                       scale: bool) -> Dict[str, torch.Tensor]:
+                       scale: bool, upright: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
     """The trunk descriptors one image needs for the searches that are on (per image, cached
-    with its features by the matcher plugin)."""
-    out = rotation_descriptors(model, image, mask, turns=4 if rotation else 1)
+    with its features by the matcher plugin); ``upright``: as :func:`rotation_descriptors`."""
+    out = rotation_descriptors(model, image, mask, turns=4 if rotation else 1, upright=upright)
     if scale:
         out.update(scale_descriptors(model, image, mask, turns=4 if rotation else 1))
     return out
