@@ -67,12 +67,11 @@ def measure(scene: Path, pairs: str, weights, resize: int) -> Dict[str, object]:
     fmb = m.model.fmb
     errs: Dict[str, List[np.ndarray]] = {}
     std, conf = [], []
-    keys = ("feat_c", "seq_c", "feat_f", "mask_c")
     for i in range(len(ds)):
         s = ds[i]
         with torch.inference_mode():
             f0, f1 = m.extract(m.prepare(s["image0"])), m.extract(m.prepare(s["image1"]))
-            out = m.model.match_extracted({k: f0[k] for k in keys}, {k: f1[k] for k in keys}, return_heatmaps=True)
+            out = m.model.match_extracted(f0, f1, return_heatmaps=True)
         k0 = to_original(out["keypoints0"], f0["scale"]).numpy()
         base1 = out["keypoints1_coarse"]
         for name, ex in readouts(out["heatmap"], fmb.grid, fmb.win).items():

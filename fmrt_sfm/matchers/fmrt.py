@@ -157,12 +157,9 @@ class FMRTMatcher(BaseMatcher):
         """
         rot, scl = self.conf["rotation_search"], self.conf["scale_search"]
         views = search_views(feats0, feats1, rot, scl) if rot or scl else [(0, 0, 0)]
-        # seq_c may be missing from features spilled by an older release (the pair stage then
-        # computes it)
-        keys = ("feat_c", "seq_c", "feat_f", "mask_c")
-        x0 = {k: feats0[k] for k in keys if k in feats0}
-        x1 = {k: feats1[k] for k in keys if k in feats1}
-        out, f0 = match_views(self.model, x0, x1, (feats0.get("image"), feats0.get("mask")),
+        # the pair stage reads only the network's keys (and computes seq_c where features spilled
+        # by an older release lack it)
+        out, f0 = match_views(self.model, feats0, feats1, (feats0.get("image"), feats0.get("mask")),
                               (feats1.get("image"), feats1.get("mask")), views, self.conf["max_num_matches"])
         if out is None:
             return empty_pair()
