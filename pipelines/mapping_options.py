@@ -36,20 +36,11 @@ def reference_poses(labels: Path, images: Path, scene: str) -> Dict[str, np.ndar
 
 
 def score(model_dir: Path, ref: Dict[str, np.ndarray]) -> Dict[str, float]:
-    import pycolmap
+    from fmrt_sfm.eval.model_agreement import camera_agreement
 
-    from fmrt_sfm.datasets.sfm_labels import relative_pose_errors
-    from fmrt_sfm.eval.metrics import pose_auc
-
-    rec = pycolmap.Reconstruction(str(model_dir))
-    poses = {im.name: np.vstack([np.asarray(im.cam_from_world().matrix()), [0, 0, 0, 1]])
-             for im in rec.images.values() if im.has_pose}
-    pe = relative_pose_errors(poses, ref)
-    names = sorted(ref)
-    errs = [pe.get((a, b), float("inf")) for i, a in enumerate(names) for b in names[i + 1:]]
-    auc = pose_auc(errs, (5, 10, 20))
-    return {"registered": sum(n in poses for n in names), "images": len(names),
-            **{k: round(100 * v, 1) for k, v in auc.items()}}
+    res = camera_agreement(model_dir, ref)
+    res.pop("per_image")
+    return res
 
 
 def main(argv=None) -> int:
