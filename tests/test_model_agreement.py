@@ -82,15 +82,13 @@ def _project(T, X):
     return x[:, :2] / x[:, 2:]
 
 
-def test_verified_pairs_with_a_wrong_geometry_are_found(tmp_path):
-    """Pair im1–im2 is matched right; im1–im3's matches follow a camera 25° off the true im3: they
-    are geometrically consistent, so verification keeps them, and only the reference exposes them."""
-    rng = np.random.default_rng(0)
-    X = rng.uniform([-2, -1.5, -1.5], [2, 1.5, 1.5], (300, 3))
-    wrong3 = _pose(_rot([0, 1, 0], 31) @ POSES["im3.png"][:3, :3],
-                   np.linalg.inv(POSES["im3.png"])[:3, 3] + [1.5, 0, 0])
-    kp = {"im1.png": _project(POSES["im1.png"], X), "im2.png": _project(POSES["im2.png"], X),
-          "im3.png": _project(wrong3, X)}
+def _synthetic_database(tmp_path, cams, pairs, seed, n_points):
+    """A COLMAP database of black W×H images whose keypoints are the projections (0.3 px noise) of
+    random points by ``cams`` (name → cam_from_world), matched one-to-one on ``pairs``.
+    Returns (database, image folder, number of matches per pair)."""
+    rng = np.random.default_rng(seed)
+    X = rng.uniform([-2, -1.5, -1.5], [2, 1.5, 1.5], (n_points, 3))
+    kp = {n: _project(T, X) for n, T in cams.items()}
     keep = np.all([(k[:, 0] > 0) & (k[:, 0] < W) & (k[:, 1] > 0) & (k[:, 1] < H) for k in kp.values()], axis=0)
     kp = {n: k[keep] + rng.normal(0, 0.3, k[keep].shape) for n, k in kp.items()}
     images = tmp_path / "images"
@@ -101,12 +99,22 @@ def test_verified_pairs_with_a_wrong_geometry_are_found(tmp_path):
     ids = C.create_database(db, images, sorted(kp), camera_mode="single")
     C.import_features(db, ids, lambda n: kp[n] - 0.5)  # hloc convention in, COLMAP's out
     idx = np.arange(int(keep.sum()))
-    pairs = [("im1.png", "im2.png"), ("im1.png", "im3.png")]
     C.import_matches(db, ids, pairs, lambda a, b: np.stack([idx, idx], 1))
+    return db, images, len(idx)
+
+
+def test_verified_pairs_with_a_wrong_geometry_are_found(tmp_path):
+    """Pair im1–im2 is matched right; im1–im3's matches follow a camera 25° off the true im3: they
+    are geometrically consistent, so verification keeps them, and only the reference exposes them."""
+    wrong3 = _pose(_rot([0, 1, 0], 31) @ POSES["im3.png"][:3, :3],
+                   np.linalg.inv(POSES["im3.png"])[:3, 3] + [1.5, 0, 0])
+    pairs = [("im1.png", "im2.png"), ("im1.png", "im3.png")]
+    db, _, n = _synthetic_database(tmp_path, {"im1.png": POSES["im1.png"], "im2.png": POSES["im2.png"],
+                                              "im3.png": wrong3}, pairs, seed=0, n_points=300)
     assert C.verify(db, pairs) == 2
     res = {r["pair"]: r for r in verified_pair_errors(db, _reconstruction(POSES))}
     assert set(res) == set(pairs)
-    assert res[pairs[0]]["error"] < 2.0 and res[pairs[0]]["inliers"] > 0.9 * keep.sum()
+    assert res[pairs[0]]["error"] < 2.0 and res[pairs[0]]["inliers"] > 0.9 * n
     assert res[pairs[1]]["error"] > 10.0
 
 
@@ -141,3 +149,31 @@ def test_cli_prints_the_agreement_and_the_wrong_pairs(tmp_path, capsys):
     assert (tmp_path / "a.json").is_file()
     assert main(["--model", str(tmp_path / "nope"), "--reference", str(tmp_path / "ref")]) == 2
     assert "is not a COLMAP model folder" in capsys.readouterr().err
+
+
+def test_mapping_variants_rebuild_a_synthetic_scene_and_refuse_bad_input(tmp_path, capsys):
+    """pipelines/mapping_variants.py on a 4-view synthetic database: re-verified and mapped, the
+    cameras come back (AUC@10 near 100 against the true ones); bad arguments get one error line."""
+    from pipelines.mapping_variants import main
+
+    names = sorted(POSES)
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+    db, images, _ = _synthetic_database(tmp_path, POSES, pairs, seed=2, n_points=400)
+    with pycolmap.Database.open(db) as d:  # the true focal length as the prior, as EXIF would give
+        for cam in d.read_all_cameras():
+            cam.params = [F, W / 2, H / 2, 0.0]
+            d.update_camera(cam)
+    ref = tmp_path / "ref"
+    ref.mkdir()
+    _reconstruction(POSES).write(str(ref))
+    assert main(["--database", str(db), "--images", str(images), "--reference", str(ref),
+                 "--variants", "incremental", "--seeds", "0"]) == 0
+    line = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("incremental")][0]
+    reg, aucs = line.split()[1], line.split()[2].split("/")
+    assert reg == "4/4" and float(aucs[1]) > 95
+    with pytest.raises(SystemExit):
+        main(["--database", str(tmp_path / "nope.db"), "--images", str(images), "--reference", str(ref)])
+    assert "nope.db: database not found" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--database", str(db), "--images", str(images), "--reference", str(ref), "--variants", "magic"])
+    assert "unknown variant 'magic'" in capsys.readouterr().err
