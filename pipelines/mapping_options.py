@@ -35,10 +35,11 @@ def reference_poses(labels: Path, images: Path, scene: str) -> Dict[str, np.ndar
     return {im.name: im.cam_from_world for im in lab.images}
 
 
-def score(model_dir: Path, ref: Dict[str, np.ndarray]) -> Dict[str, float]:
+def score(model, ref: Dict[str, np.ndarray]) -> Dict[str, float]:
+    """Registered reference images and pose AUC@5/10/20 of ``model`` (folder or Reconstruction)."""
     from fmrt_sfm.eval.model_agreement import camera_agreement
 
-    res = camera_agreement(model_dir, ref)
+    res = camera_agreement(model, ref)
     res.pop("per_image")
     return res
 

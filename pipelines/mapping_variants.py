@@ -22,8 +22,8 @@ from pathlib import Path
 def run_variant(database: Path, images: Path, variant: str, seed: int, reference):
     import pycolmap
 
-    from fmrt_sfm.eval.model_agreement import camera_agreement
     from fmrt_sfm.sfm import colmap as C
+    from pipelines.mapping_options import score
 
     tmp = Path(tempfile.mkdtemp(prefix="fmrt-variant-"))
     try:
@@ -40,9 +40,7 @@ def run_variant(database: Path, images: Path, variant: str, seed: int, reference
         rec = C.largest(C.map_scene(db, images, tmp / "sparse", mapper=mapper, num_threads=1, seed=seed))
         if rec is None:
             return {"registered": 0}
-        res = camera_agreement(rec, reference)
-        res.pop("per_image")
-        return res
+        return score(rec, reference)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -158,6 +158,18 @@ def _rot_err(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
 
 
+def model_poses(model: Any) -> Dict[str, np.ndarray]:
+    """Image name → 4×4 cam_from_world of every posed image (a COLMAP model folder, a
+    ``pycolmap.Reconstruction``, or such a dict already)."""
+    if isinstance(model, dict):
+        return model
+    import pycolmap
+
+    rec = model if isinstance(model, pycolmap.Reconstruction) else pycolmap.Reconstruction(str(model))
+    return {im.name: np.vstack([np.asarray(im.cam_from_world().matrix()), [0.0, 0.0, 0.0, 1.0]])
+            for im in rec.images.values() if im.has_pose}
+
+
 def relative_pose_errors(poses: Dict[str, np.ndarray], gt: Dict[str, np.ndarray]) -> Dict[Tuple[str, str], float]:
     """{(a, b): max(rotation, translation-direction) error (deg) of the SfM relative pose against GT}."""
     names = sorted(set(poses) & set(gt))
@@ -184,7 +196,6 @@ def write_scene_labels(rec, path: Path, scene: str, teacher: Dict[str, Any], ima
 
     ims = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
     pid_list = sorted(rec.points3D)
-    pos = {p: i for i, p in enumerate(pid_list)}
     obs: List[Dict[int, int]] = []  # per image: point3D id → observation index
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
         f.attrs.update(format=LABEL_FORMAT, scene=scene, teacher=json.dumps(teacher, sort_keys=True),

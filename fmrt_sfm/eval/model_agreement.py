@@ -20,22 +20,12 @@ from typing import Any, Dict, List, Sequence, Union
 
 import numpy as np
 
-from ..datasets.sfm_labels import relative_pose_errors
+from ..datasets.sfm_labels import model_poses, relative_pose_errors
 from .metrics import POSE_THRESHOLDS, pose_auc
 
-PosesLike = Union[str, Path, Any, Dict[str, np.ndarray]]
+PosesLike = Union[str, Path, Any, Dict[str, np.ndarray]]  # see model_poses
 
-
-def model_poses(model: PosesLike) -> Dict[str, np.ndarray]:
-    """Image name → 4×4 cam_from_world of every posed image (a model folder, a
-    ``pycolmap.Reconstruction``, or such a dict already)."""
-    if isinstance(model, dict):
-        return model
-    import pycolmap
-
-    rec = model if isinstance(model, pycolmap.Reconstruction) else pycolmap.Reconstruction(str(model))
-    return {im.name: np.vstack([np.asarray(im.cam_from_world().matrix()), [0.0, 0.0, 0.0, 1.0]])
-            for im in rec.images.values() if im.has_pose}
+__all__ = ["camera_agreement", "model_poses", "verified_pair_errors"]
 
 
 def camera_agreement(model: PosesLike, reference: PosesLike,

@@ -11,7 +11,7 @@ import numpy as np
 
 from ..log import __version__, logger
 from ..datasets.sfm_labels import (DEFAULT_TEACHER, INDEX_FILE, LABEL_FORMAT, MAX_EXHAUSTIVE, MIN_SHARED, WINDOW,
-                                   gt_cameras, list_scenes, relative_pose_errors, roll_gt_to_images,
+                                   gt_cameras, list_scenes, model_poses, relative_pose_errors, roll_gt_to_images,
                                    write_scene_labels)
 from ..errors import UserError
 from ..io.atomic import file_sha256, write_json_atomic
@@ -140,10 +140,7 @@ def label_scenes(root: Path, out: Path, work: Optional[Path] = None, matcher: st
                 continue
             err = 0.0
             if gt is not None:
-                r = pycolmap.Reconstruction(summ["model"])
-                ps = {im.name: np.vstack([np.asarray(im.cam_from_world().matrix()), [0, 0, 0, 1]])
-                      for im in r.images.values() if im.has_pose}
-                chk = compare_with_gt(ps, gt)
+                chk = compare_with_gt(model_poses(summ["model"]), gt)
                 err = chk.get("rel_pose_err_median_deg", float("inf"))
                 tried[md] = {"registered": summ["images_registered"], "rel_pose_err_median_deg": err}
             if best is None or err < best[0]:
@@ -163,13 +160,9 @@ def label_scenes(root: Path, out: Path, work: Optional[Path] = None, matcher: st
                                   gt=gt)
         info.update(images_given=summ["images_given"], camera_mode=mode, unregistered=summ.get("unregistered", []))
         if gt is not None:
-            poses = {im.name: np.asarray(im.cam_from_world().matrix()) for im in rec.images.values() if im.has_pose}
-            poses = {n: np.vstack([T, [0, 0, 0, 1]]) for n, T in poses.items()}
-            info["gt_check"] = {"kind": kind, **compare_with_gt(poses, gt)}
+            info["gt_check"] = {"kind": kind, **compare_with_gt(model_poses(rec), gt)}
         else:
             info["gt_check"] = {"kind": kind}
-        from ..matchers.base import file_sha256
-
         info["sha256"] = file_sha256(label_path)
         index["scenes"][s] = info
         write_json_atomic(index_path, index, indent=1, sort_keys=True)
