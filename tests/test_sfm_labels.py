@@ -300,3 +300,24 @@ def test_gt_for_rotated_images_is_rolled_back_to_the_stored_frame(mv_root):
     rolled, k = roll_gt_to_images(true, gt)
     assert k == 1 and max(relative_pose_errors(true, rolled).values()) < 1e-4  # degrees (arccos round-off)
     assert roll_gt_to_images(true, true)[1] == 0
+
+
+def test_a_second_label_set_is_a_second_source_and_the_card_lists_both(labels, mv_root):
+    """``sources`` takes a further label set as ``sfm_labels:TAG`` (e.g. the photo pool's scenes
+    beside train_multiview): both feed the mixture, the weight card's split names the scenes of
+    both, and an unknown kind names the KIND:TAG form."""
+    from fmrt_sfm.training.sources import build_sources
+    from fmrt_sfm.training.train import TrainConfig, declared_split
+
+    out, _ = labels
+    root = str(mv_root[0])
+    spec = {"labels": str(out), "images": root, "split": "all", "weight": 1.0}
+    cfg = TrainConfig.from_dict(dict(sources={"sfm_labels": spec, "sfm_labels:pool": dict(spec, scenes=["room"])},
+                                     size=[160, 120], epoch_steps=2, batch_size=1))
+    ds = build_sources(cfg)
+    assert len(ds.datasets) == 2 and all(type(d).__name__ == "SfMLabelPairs" for d in ds.datasets)
+    assert ds[0]["source"] == "sfm_labels"
+    split = declared_split(cfg)
+    assert split["train"] == ["room", "room"] and len(split["label_sets"]) == 2
+    with pytest.raises(KeyError, match="KIND:TAG"):
+        build_sources(TrainConfig.from_dict(dict(sources={"sfm_label:x": spec}, size=[160, 120])))

@@ -92,15 +92,23 @@ class MixedPairs(torch.utils.data.Dataset):
         return d[int(np.random.default_rng([self.seed, self.epoch, i, 11]).integers(len(d)))]
 
 
+def source_kind(name: str) -> str:
+    """``sources`` keys are a kind (``sfm_labels``) or ``KIND:TAG`` for a further source of that
+    kind, e.g. a second label set: ``{"sfm_labels": {...}, "sfm_labels:photo_pool": {...}}``."""
+    return name.split(":", 1)[0]
+
+
 def build_sources(cfg, rank: int = 0, world: int = 1) -> MixedPairs:
     seed = cfg.seed * 1000 + rank  # every rank sees different pairs
     dsets, weights = [], []
     for name, spec in cfg.sources.items():
-        if name not in SOURCES:
-            raise KeyError(f"unknown training source {name!r}; available: {sorted(SOURCES)}")
+        kind = source_kind(name)
+        if kind not in SOURCES:
+            raise KeyError(f"unknown training source {name!r}; available: {sorted(SOURCES)} "
+                           f"(a second source of one kind is named KIND:TAG, e.g. sfm_labels:photo_pool)")
         if spec.get("weight", 1.0) <= 0:
             continue
-        dsets.append(SOURCES[name](spec, cfg, seed))
+        dsets.append(SOURCES[kind](spec, cfg, seed))
         weights.append(float(spec.get("weight", 1.0)))
     if not dsets:
         raise ValueError("no training source with positive weight")

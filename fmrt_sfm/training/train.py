@@ -383,17 +383,25 @@ def declared_split(cfg: TrainConfig) -> Dict[str, Any]:
     chose the checkpoint), and that the README's test sets took no part (docs/training.md)."""
     from ..datasets.sfm_labels import read_index, split_scenes
 
-    src = (cfg.sources or {}).get("sfm_labels")
-    if not src and not cfg.val_real:
+    from .sources import source_kind
+
+    srcs = [s for n, s in (cfg.sources or {}).items() if source_kind(n) == "sfm_labels" and s.get("weight", 1.0) > 0]
+    if not srcs and not cfg.val_real:
         return {}
-    labels = Path((src or cfg.val_real)["labels"])
-    try:
-        index = read_index(labels)
-    except Exception:  # noqa: BLE001 - a card is still written without the scene lists
-        return {"labels": str(labels)}
-    out = {"labels": str(labels), "train": split_scenes(index, "train") if src else []}
+    out: Dict[str, Any] = {"labels": str((srcs[0] if srcs else cfg.val_real)["labels"]), "train": []}
+    for src in srcs:  # the scenes each label set trains on (several sets: sfm_labels:TAG sources)
+        try:
+            index = read_index(Path(src["labels"]))
+        except Exception:  # noqa: BLE001 - a card is still written without the scene lists
+            continue
+        out["train"] += split_scenes(index, src.get("split", "train"), src.get("scenes"))
+    if len(srcs) > 1:
+        out["label_sets"] = [str(s["labels"]) for s in srcs]
     if cfg.val_real:
-        out["validation"] = split_scenes(index, "val")
+        try:
+            out["validation"] = split_scenes(read_index(Path(cfg.val_real["labels"])), "val")
+        except Exception:  # noqa: BLE001
+            pass
     out["test"] = "../shared/data/eval (README tables only; no training or selection used it)"
     return out
 
