@@ -23,7 +23,7 @@ import torch
 
 
 def fmrt_fn(threshold: float, resize: int, weights=None, rotation_search: bool = False, turn: int = 0,
-            scale_search: bool = False):
+            scale_search: bool = False, precision: str = "fp32"):
     from fmrt_sfm.matchers.fmrt import unturn_points
     from fmrt_sfm.matchers.registry import conf_for, load_matcher
 
@@ -31,6 +31,7 @@ def fmrt_fn(threshold: float, resize: int, weights=None, rotation_search: bool =
     conf["model"]["match_threshold"] = threshold
     conf["model"]["rotation_search"] = rotation_search
     conf["model"]["scale_search"] = scale_search
+    conf["model"]["precision"] = precision
     m = load_matcher(conf)
 
     def match(im0, im1):
@@ -99,6 +100,7 @@ def main(argv=None) -> int:
     ap.add_argument("--turn-check", action="store_true", help="measure rotation_search's choice instead")
     ap.add_argument("--both-ways", action="store_true", help="--turn-check with the two-sided ratio test "
                     "(the scale search's count)")
+    ap.add_argument("--precisions", default="fp32", help="comma-separated fmrt conf precisions (fp32, bf16)")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -116,16 +118,17 @@ def main(argv=None) -> int:
     print(f"{'rho':>5s} {'resize':>6s}  AUC@5  AUC@10 AUC@20  epi@1px epi@3px matches s/pair")
     rows = []
     for resize in [int(r) for r in a.resizes.split(",")]:
-        for thr in [float(t) for t in a.thresholds.split(",")]:
+        for thr, prec in [(float(t), p) for t in a.thresholds.split(",") for p in a.precisions.split(",")]:
             t0 = time.perf_counter()
-            s, _ = validate_real(fmrt_fn(thr, resize, a.weights, a.rotation_search, a.turn, a.scale_search), pairs)
+            s, _ = validate_real(fmrt_fn(thr, resize, a.weights, a.rotation_search, a.turn, a.scale_search, prec),
+                                 pairs)
             s.update(match_threshold=thr, resize_max=resize, rotation_search=a.rotation_search, turn=a.turn,
-                     scale_search=a.scale_search,
+                     scale_search=a.scale_search, precision=prec,
                      wall_s=time.perf_counter() - t0)
             rows.append(s)
             print(f"{thr:5.2f} {resize:6d}  {s['real_auc@5']:5.1f}  {s['real_auc@10']:5.1f}  {s['real_auc@20']:5.1f}"
                   f"  {s['real_epi@1px']:7.2f} {s['real_epi@3px']:7.2f} {s['real_matches_per_pair']:7.0f}"
-                  f" {s['real_s_per_pair']:6.2f}", flush=True)
+                  f" {s['real_s_per_pair']:6.2f} {prec}", flush=True)
             if a.json:  # rewritten after every cell, so an interrupted sweep keeps what it measured
                 a.json.write_text(json.dumps(rows, indent=1) + "\n")
     return 0

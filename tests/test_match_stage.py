@@ -271,6 +271,20 @@ def test_missing_weights_and_bad_spec(images, tmp_path, capsys):
     assert not out.exists()
 
 
+def test_precision_flag_reaches_the_stage_and_is_refused_for_sift(images, tiny_weights, tmp_path, capsys):
+    """`--precision bf16` is stored in the stage's matcher fingerprint (a bf16 run is not a
+    resumed fp32 run) and gives as many pairs; for sift it is one error line, nothing written."""
+    out = tmp_path / "bf16"
+    rc = cli_main(["match", "--images", str(images), "--pairs", "sequential:1", "--weights", str(tiny_weights),
+                   "--precision", "bf16", "--out", str(out), "--no-progress"])
+    assert rc == 0 and len(h5io.list_pairs(out / "matches.h5")) == 5
+    assert '"precision": "bf16"' in (out / "match_state.json").read_text()
+    rc, lines = _err_line(capsys, ["--images", images, "--pairs", "sequential:1", "--matcher", "sift",
+                                   "--precision", "bf16", "--out", tmp_path / "sift"])
+    assert rc == 2 and len(lines) == 1 and "--precision applies to the fmrt matchers" in lines[0]
+    assert not (tmp_path / "sift").exists()
+
+
 @pytest.mark.parametrize("name", ["sift", "sift-opencv"])
 def test_the_documented_call_works_with_a_detector_based_conf_name(images, tmp_path, name):
     """README's `match_images_dir(DIR, "sequential:5", NAME, OUT)` for a detector-based matcher

@@ -381,3 +381,62 @@ def test_search_reuses_the_backbones_trunk_pass_on_the_upright_image(test_data):
         with torch.inference_mode():
             alone = rotation_descriptors(m.model, data.image, data.mask, turns=4 if rot else 1)
         assert torch.equal(f["rot_desc"], alone["rot_desc"]) and torch.equal(f["rot_mask"], alone["rot_mask"])
+
+
+def test_fmrt_bf16_precision_stays_close_to_fp32_and_is_checked():
+    """``precision: bf16`` (autocast on the backbone and RecFormer layers) gives nearly the float32
+    matches: the same image-0 cells and refined points within a small fraction of a pixel, with
+    float32 features and outputs; coarse matching is float32 even inside autocast; a bad value is
+    one clear error."""
+    from pathlib import Path
+
+    from fmrt_sfm.image import read_image
+    from fmrt_sfm.model.cmb import chunked_coarse_matches
+
+    if not DEFAULT_WEIGHTS.is_file():
+        pytest.skip(f"shipped FMRT weights {DEFAULT_WEIGHTS} not in this checkout yet")
+    demo = Path(__file__).resolve().parents[1] / "fmrt_sfm" / "demo" / "lund" / "images"
+    ims = [read_image(demo / n, grayscale=True) for n in ("01.jpg", "03.jpg")]
+    res = {}
+    for p in ("fp32", "bf16"):
+        m = load_matcher({"model": {"name": "fmrt", "precision": p}, "preprocessing": {"resize_max": 480}})
+        f = [m.extract(m.prepare(im)) for im in ims]
+        assert all(v.dtype == torch.float32 for x in f for v in x.values() if torch.is_tensor(v) and
+                   v.is_floating_point())
+        res[p] = m.match(*f)
+        assert res[p]["keypoints1"].dtype == np.float32 and res[p]["scores"].dtype == np.float32
+    a, b = res["fp32"], res["bf16"]
+    cells = {tuple(k): n for n, k in enumerate(np.round(a["keypoints0"], 2))}
+    common = [(cells[tuple(k)], n) for n, k in enumerate(np.round(b["keypoints0"], 2)) if tuple(k) in cells]
+    assert len(a["keypoints0"]) > 100 and len(common) >= 0.9 * max(len(a["keypoints0"]), len(b["keypoints0"]))
+    d = np.linalg.norm(a["keypoints1"][[i for i, _ in common]] - b["keypoints1"][[j for _, j in common]], axis=1)
+    assert np.median(d) < 0.25 and np.mean(d < 1.0) > 0.97
+    # CMB inside a bf16 autocast region is the float32 result, bit for bit
+    g = torch.Generator().manual_seed(0)
+    fa, fb = torch.randn(1, 300, 64, generator=g), torch.randn(1, 280, 64, generator=g)
+    ma, mb = torch.ones(1, 300, dtype=torch.bool), torch.ones(1, 280, dtype=torch.bool)
+    ref = chunked_coarse_matches(fa, fb, ma, mb, ma, mb, 0.1, 0.05)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = chunked_coarse_matches(fa, fb, ma, mb, ma, mb, 0.1, 0.05)
+    assert len(ref["i_ids"]) > 0
+    for k in ref:
+        assert torch.equal(ref[k], got[k]), k
+    with pytest.raises(ValueError, match="precision must be 'fp32' or 'bf16'"):
+        load_matcher({"model": {"name": "fmrt", "precision": "fp16"}, "preprocessing": {"resize_max": 480}})
+
+
+def test_fmrt_precision_reaches_the_conf_and_only_bf16_changes_the_fingerprint(tiny_weights):
+    """``--precision`` (conf_for) sets the fmrt confs' precision and is refused for matchers without
+    one; the default fp32 leaves the fingerprint as before the key existed, so earlier match
+    stages resume, while bf16 results are told apart."""
+    from fmrt_sfm.matchers.registry import conf_for
+
+    assert conf_for("fmrt", precision="bf16")["model"]["precision"] == "bf16"
+    assert "precision" not in conf_for("sift", precision="bf16", weights_only_where_used=True)["model"]
+    with pytest.raises(UserError, match="--precision applies to the fmrt matchers"):
+        conf_for("sift", precision="bf16")
+    with pytest.raises(UserError, match="must be one of fp32, bf16"):
+        conf_for("fmrt", precision="half")
+    fps = {p: load_matcher({"model": {"name": "fmrt", "weights": str(tiny_weights), "precision": p}}).fingerprint()
+           for p in ("fp32", "bf16")}
+    assert "precision" not in fps["fp32"]["conf"] and fps["bf16"]["conf"]["precision"] == "bf16"

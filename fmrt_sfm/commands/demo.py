@@ -4,6 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..sfm.demo import DEMO_CAMERA_MODE, DEMO_DIR, DEMO_PAIRS
+from .match import add_precision_arg
 
 
 def add_parser(sub):
@@ -15,6 +16,7 @@ def add_parser(sub):
     p.add_argument("--overwrite", action="store_true", help="start over instead of reusing a previous demo run")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--device", help="torch device for the matcher (default: cpu)")
+    add_precision_arg(p)
     p.set_defaults(func=run)
 
 
@@ -22,7 +24,7 @@ def run(args) -> int:
     from ..sfm.reconstruct import ReconstructOptions, format_summary, reconstruct
 
     opts = ReconstructOptions(matcher=args.matcher, pairs=DEMO_PAIRS, camera_mode=DEMO_CAMERA_MODE, plots=2,
-                              device=args.device)
+                              device=args.device, precision=args.precision)
     s = reconstruct(DEMO_DIR / "images", args.out, opts, overwrite=args.overwrite, progress=not args.no_progress)
     print(format_summary(s))
     print(f"COLMAP model: {args.out / 'model'} (open it in the COLMAP GUI: File > Import model), "

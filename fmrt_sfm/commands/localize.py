@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from ._cluster import add_cluster_args, cluster_client
+from .match import add_precision_arg
 
 DESCRIPTION = """Estimate each query's camera pose (cam_from_world) with matches and PnP (pycolmap).
 
@@ -38,6 +39,7 @@ def add_parser(sub):
     p.add_argument("--matcher", default="fmrt", help="fmrt (default) | fmrt-fast | fmrt-rot | sift | disk+lightglue | a plugin")
     p.add_argument("--weights", type=Path, help="FMRT weight file (default: the shipped fmrt_cpu.pt)")
     p.add_argument("--resize", type=int, metavar="PX", help="longer image side given to the matcher")
+    add_precision_arg(p)
     p.add_argument("--pairs", metavar="FILE", help="query -> database retrieval pairs file (hloc format); "
                                                    "default: computed retrieval (VLAD of RootSIFT)")
     p.add_argument("--num-retrieved", type=int, metavar="K",
@@ -81,6 +83,7 @@ def run(args) -> int:
     thresholds = parse_thresholds(args.thresholds)
     opts = LocalizeOptions(
         matcher=args.matcher, weights=str(args.weights) if args.weights else None, resize=args.resize,
+        precision=args.precision,
         device=args.device, pairs=args.pairs, num_retrieved=args.num_retrieved, camera=args.camera,
         intrinsics=str(args.intrinsics) if args.intrinsics else None, ransac_thresh=args.ransac_thresh,
         min_inliers=args.min_inliers, min_inlier_ratio=args.min_inlier_ratio,

@@ -23,6 +23,13 @@ Pair specs (--pairs):
 """
 
 
+def add_precision_arg(p) -> None:
+    """``--precision`` of the commands that run a matcher (match, reconstruct, localize, demo)."""
+    p.add_argument("--precision", choices=["fp32", "bf16"],
+                   help="FMRT compute precision (default fp32): bf16 runs the backbone and transformer "
+                        "layers in bfloat16, faster on CPUs with AMX / AVX512-BF16, matches close to fp32's")
+
+
 def add_parser(sub):
     p = sub.add_parser("match", help="match image pairs into hloc-layout features.h5 / matches.h5",
                        description=DESCRIPTION, formatter_class=_formatter())
@@ -36,6 +43,7 @@ def add_parser(sub):
     p.add_argument("--weights", type=Path, help="FMRT weight file (default: the shipped fmrt_cpu.pt)")
     p.add_argument("--resize", type=int, metavar="PX",
                    help="longer image side for matching (fmrt: 840; 0 keeps the original size)")
+    add_precision_arg(p)
     p.add_argument("--cell-size", type=float, metavar="PX",
                    help="quantization cell size for detector-free matches (default 4)")
     p.add_argument("--max-error", type=float, metavar="PX",
@@ -63,7 +71,7 @@ def run(args) -> int:
     from ..matchers.registry import conf_for
     from ..pairs import list_images
 
-    conf = conf_for(args.matcher, args.weights, args.resize)
+    conf = conf_for(args.matcher, args.weights, args.resize, precision=args.precision)
     unquantized = []
     if args.unquantized:
         names = list_images(args.images)

@@ -61,6 +61,7 @@ class LocalizeOptions:
     matcher: str = "fmrt"  # matcher conf name (fmrt_sfm.matchers.registry) or plugin name
     weights: Optional[str] = None  # FMRT weight file
     resize: Optional[int] = None  # longer side at the matcher (None: the conf's)
+    precision: Optional[str] = None  # FMRT compute precision, fp32 | bf16 (None: the conf's, fp32)
     device: Optional[str] = None
     pairs: Optional[str] = None  # query → database pairs file (None: computed retrieval)
     num_retrieved: Optional[int] = None  # database images per query for computed retrieval [10 / 40]
@@ -117,7 +118,7 @@ def file_signature(p: Path) -> List[Any]:
 def matcher_conf(opts: LocalizeOptions) -> Dict[str, Any]:
     from ..matchers.registry import conf_for
 
-    return conf_for(opts.matcher, opts.weights, opts.resize)
+    return conf_for(opts.matcher, opts.weights, opts.resize, precision=opts.precision)
 
 
 # -- queries -----------------------------------------------------------------------------------

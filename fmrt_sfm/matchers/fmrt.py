@@ -45,6 +45,11 @@ class FMRTMatcher(BaseMatcher):
       Costs trunk passes at the two smaller scales per image and a backbone pass on the rescaled
       image per rescaled pair. Presets without a pretrained trunk (``paper``) search with their
       backbone's coarse map instead.
+    * ``precision``: ``"fp32"`` (default) or ``"bf16"``: the backbone and the RecFormer layers run
+      under bfloat16 autocast; coarse matching (dual softmax, mutual NN, ρ) and the fine stage's
+      window correlation and expectation stay float32. An opt-in for CPUs with native bf16
+      (AMX / AVX512-BF16: faster there, slower elsewhere); the matches are close to, not equal
+      to, float32's (docs/design.md "bfloat16").
     """
 
     default_conf = {
@@ -55,6 +60,7 @@ class FMRTMatcher(BaseMatcher):
         "preprocessing": {"resize_max": 840},
         "rotation_search": False,
         "scale_search": False,
+        "precision": "fp32",
     }
     detector_free = True
 
@@ -84,6 +90,18 @@ class FMRTMatcher(BaseMatcher):
                                  "build it with the desired config instead")
             self._weights_sha = state_dict_sha256(model)
         self.model = model.eval()
+        if conf["precision"] not in ("fp32", "bf16"):
+            raise ValueError(f"fmrt conf precision must be 'fp32' or 'bf16', got {conf['precision']!r}")
+        if conf["precision"] == "bf16" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+            from ..log import logger
+
+            logger.warning("fmrt precision bf16: this CPU has no native bfloat16 (AVX512-BF16 / AMX); "
+                           "expect it to be slower than fp32")
+
+    def _autocast(self):
+        """bfloat16 autocast for ``precision: bf16``, else nothing."""
+        return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16,
+                              enabled=self.conf["precision"] == "bf16")
 
     def _weights_path(self) -> Path:
         from ..weights import DEFAULT_WEIGHTS
@@ -93,6 +111,8 @@ class FMRTMatcher(BaseMatcher):
     def fingerprint(self) -> Dict[str, Any]:
         fp = super().fingerprint()
         fp["conf"].pop("weights", None)  # the file's hash identifies the weights, not its path
+        if fp["conf"].get("precision") == "fp32":  # the default: outputs of releases before the key resume
+            fp["conf"].pop("precision")
         fp["weights_sha256"] = self._weights_sha
         fp["model_config"] = self.model.config.to_dict()
         return fp
@@ -139,12 +159,16 @@ class FMRTMatcher(BaseMatcher):
         dev = self.device
         rot, scl = self.conf["rotation_search"], self.conf["scale_search"]
         img, mask = image_data.image.to(dev), image_data.mask.to(dev)
-        x = self.model.extract(img, mask, search_map=rot or scl)
+        with self._autocast():
+            x = self.model.extract(img, mask, search_map=rot or scl)
+            if rot or scl:  # the search's upright map comes from the backbone pass above
+                x.update(search_descriptors(self.model, img, mask, rot, scl, upright=x.pop("search_c")))
+        # cached, spilled and sent features are float32 whatever the precision
+        x = {k: v.float() if torch.is_tensor(v) and v.is_floating_point() else v for k, v in x.items()}
+        if rot or scl:
+            x["image"], x["mask"] = img, mask
         x["scale"] = image_data.scale.to(dev)
         x["image_size"] = image_data.original_size  # (W, H) of the stored image, as every extract()
-        if rot or scl:  # the search's upright map comes from the backbone pass above
-            x.update(search_descriptors(self.model, img, mask, rot, scl, upright=x.pop("search_c")))
-            x["image"], x["mask"] = img, mask
         return x
 
     # -- per pair ----------------------------------------------------------------------------
@@ -159,8 +183,9 @@ class FMRTMatcher(BaseMatcher):
         views = search_views(feats0, feats1, rot, scl) if rot or scl else [(0, 0, 0)]
         # the pair stage reads only the network's keys (and computes seq_c where features spilled
         # by an older release lack it)
-        out, f0 = match_views(self.model, feats0, feats1, (feats0.get("image"), feats0.get("mask")),
-                              (feats1.get("image"), feats1.get("mask")), views, self.conf["max_num_matches"])
+        with self._autocast():
+            out, f0 = match_views(self.model, feats0, feats1, (feats0.get("image"), feats0.get("mask")),
+                                  (feats1.get("image"), feats1.get("mask")), views, self.conf["max_num_matches"])
         if out is None:
             return empty_pair()
         scale0 = feats0["scale"] if f0 is None else feats0["scale"] * f0

@@ -41,6 +41,7 @@ _REGISTERED: Dict[str, Type[BaseMatcher]] = {}
 # one keypoint per cell, matches farther than 2 px from their cell's keypoint dropped.
 DEFAULT_CELL_SIZE = 4.0
 DEFAULT_MAX_ERROR = 2.0
+PRECISIONS = ("fp32", "bf16")  # FMRT compute precisions (FMRTMatcher conf "precision")
 
 _CONFS: Dict[str, Dict[str, Any]] = {
     "fmrt": {  # with the scale search (one image shrunk by 1/√2 or 1/2 where the trunk agrees best)
@@ -178,7 +179,7 @@ def get_conf(name_or_conf: Union[str, Mapping[str, Any]]) -> Dict[str, Any]:
 
 
 def conf_for(name: Union[str, Mapping[str, Any]], weights: Union[str, Path, None] = None, resize: Optional[int] = None, *,
-             weights_only_where_used: bool = False) -> Dict[str, Any]:
+             weights_only_where_used: bool = False, precision: Optional[str] = None) -> Dict[str, Any]:
     """The named conf (or a conf dict, completed by :func:`get_conf`) with a user's ``--weights``
     file and ``--resize`` longer side applied — the
     one place the CLI's matcher options reach a conf (match, reconstruct, localize, evaluate).
@@ -186,6 +187,8 @@ def conf_for(name: Union[str, Mapping[str, Any]], weights: Union[str, Path, None
     ``weights`` is only valid for weight-file matchers (fmrt, trunk-mnn); with
     ``weights_only_where_used`` (several matchers evaluated side by side) it is ignored for the
     others. ``resize``: None keeps the conf's, 0 means the original size, > 0 the longer side.
+    ``precision`` (``fp32`` / ``bf16``, None keeps the conf's): FMRT's compute precision, for the
+    ``fmrt`` confs only (ignored for the others with ``weights_only_where_used``).
     """
     conf = get_conf(name)
     if weights:
@@ -200,6 +203,13 @@ def conf_for(name: Union[str, Mapping[str, Any]], weights: Union[str, Path, None
         if int(resize) < 0:
             raise UserError(f"--resize {resize}: must be ≥ 0 (0 keeps the original size)")
         conf.setdefault("preprocessing", {})["resize_max"] = int(resize) or None
+    if precision is not None:
+        if precision not in PRECISIONS:
+            raise UserError(f"--precision {precision}: must be one of {', '.join(PRECISIONS)}")
+        if conf["model"].get("name") == "fmrt":
+            conf["model"]["precision"] = precision
+        elif not weights_only_where_used and precision != "fp32":
+            raise UserError(f"--precision applies to the fmrt matchers; {name!r} has none")
     return conf
 
 

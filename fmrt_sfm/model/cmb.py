@@ -94,6 +94,14 @@ def chunked_coarse_matches(fa: torch.Tensor, fb: torch.Tensor, mask_a: torch.Ten
     masks are folded into the matrix product as two extra columns and exp() is taken of the
     maxima only.
     """
+    # float32 even inside a bfloat16 autocast region (the matcher's ``precision: bf16``): the
+    # penalties (±BIG) and log-sum-exps are folded into the products, which bf16 would round
+    with torch.autocast(device_type=fa.device.type, enabled=False):
+        return _chunked_coarse_matches(fa, fb, mask_a, mask_b, sel_a, sel_b, temperature, threshold, chunk)
+
+
+def _chunked_coarse_matches(fa, fb, mask_a, mask_b, sel_a, sel_b, temperature: float, threshold: float,
+                            chunk: int) -> Dict[str, torch.Tensor]:
     bsz, l, c = fa.shape
     s = fb.shape[1]
     dev = fa.device

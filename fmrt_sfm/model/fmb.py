@@ -111,8 +111,9 @@ class FMB(nn.Module):
         hw = (self.win, self.win)
         wa, wb = self.recformer(wa, wb, hw, hw)  # RecFormer × L2 inside the windows
         centre = wa[:, ww // 2]  # K×C
-        sim = torch.einsum("kc,knc->kn", centre, wb) / c ** 0.5
-        heat = torch.softmax(sim.float(), 1)  # probability over B's window
+        with torch.autocast(device_type=wb.device.type, enabled=False):  # the read-out in float32 always
+            sim = torch.einsum("kc,knc->kn", centre.float(), wb.float()) / c ** 0.5
+        heat = torch.softmax(sim, 1)  # probability over B's window
         expec = heat @ self.grid  # K×2, expectation over the window grid
         var = heat @ self.grid ** 2 - expec ** 2
         std = var.clamp(min=1e-10).sqrt().sum(-1)

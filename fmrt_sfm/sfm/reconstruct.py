@@ -58,6 +58,7 @@ class ReconstructOptions:
     matches: Optional[str] = None  # a match-stage folder to reuse (or fill) instead of OUT/matches
     weights: Optional[str] = None  # FMRT weight file (fmrt matcher)
     resize: Optional[int] = None  # longer side at the matcher (None: the conf's)
+    precision: Optional[str] = None  # FMRT compute precision, fp32 | bf16 (None: the conf's, fp32)
     min_num_inliers: int = 15
     # two-view verification RANSAC (COLMAP's defaults; hloc uses 0.1 and 20000: see sfm/colmap.py)
     verify_min_inlier_ratio: float = C.VERIFY_OPTIONS["min_inlier_ratio"]
@@ -83,7 +84,7 @@ def _file_sig(p: Path) -> List[Any]:
 def _matcher_conf(opts: ReconstructOptions) -> Dict[str, Any]:
     from ..matchers.registry import conf_for
 
-    return conf_for(opts.matcher, opts.weights, opts.resize)
+    return conf_for(opts.matcher, opts.weights, opts.resize, precision=opts.precision)
 
 
 def resolve_pairs(spec: str, image_dir: Path, names: Sequence[str], auto_max: int) -> Tuple[str, List[Tuple[str, str]]]:
