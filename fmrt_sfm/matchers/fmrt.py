@@ -92,16 +92,20 @@ class FMRTMatcher(BaseMatcher):
         self.model = model.eval()
         if conf["precision"] not in ("fp32", "bf16"):
             raise ValueError(f"fmrt conf precision must be 'fp32' or 'bf16', got {conf['precision']!r}")
-        if conf["precision"] == "bf16" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
-            from ..log import logger
-
-            logger.warning("fmrt precision bf16: this CPU has no native bfloat16 (AVX512-BF16 / AMX); "
-                           "expect it to be slower than fp32")
+        self._bf16_checked = False
 
     def _autocast(self):
-        """bfloat16 autocast for ``precision: bf16``, else nothing."""
-        return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16,
-                              enabled=self.conf["precision"] == "bf16")
+        """bfloat16 autocast for ``precision: bf16``, else nothing (warns once where a CPU run would
+        emulate bf16)."""
+        bf16, dev = self.conf["precision"] == "bf16", self.device.type
+        if bf16 and dev == "cpu" and not self._bf16_checked:
+            self._bf16_checked = True
+            if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+                from ..log import logger
+
+                logger.warning("fmrt precision bf16: this CPU has no native bfloat16 (AVX512-BF16 / AMX); "
+                               "expect it to be slower than fp32")
+        return torch.autocast(device_type=dev, dtype=torch.bfloat16, enabled=bf16)
 
     def _weights_path(self) -> Path:
         from ..weights import DEFAULT_WEIGHTS
