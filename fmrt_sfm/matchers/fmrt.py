@@ -48,8 +48,8 @@ class FMRTMatcher(BaseMatcher):
     * ``precision``: ``"fp32"`` (default) or ``"bf16"``: the backbone and the RecFormer layers run
       under bfloat16 autocast; coarse matching (dual softmax, mutual NN, ρ) and the fine stage's
       window correlation and expectation stay float32. An opt-in for CPUs with native bf16
-      (AMX / AVX512-BF16: faster there, slower elsewhere); the matches are close to, not equal
-      to, float32's (docs/design.md "bfloat16").
+      (AMX / AVX512-BF16: faster there; elsewhere emulated, expect it slower); the matches are
+      close to, not equal to, float32's (docs/design.md "bfloat16").
     """
 
     default_conf = {
