@@ -106,6 +106,8 @@ def main(argv=None) -> int:
     torch.set_num_threads(a.threads)
     pairs = validation_pairs(a.labels, a.images, num_pairs=a.pairs)
     print(f"{len(pairs)} validation pairs from {len({p.labels.scene for p in pairs})} scenes")
+    if a.turn_check and a.precisions != "fp32":
+        ap.error("--precisions applies to the sweep, not to --turn-check")
     if a.turn_check:
         for resize in [int(r) for r in a.resizes.split(",")]:
             r = turn_check(pairs, resize, a.weights, both_ways=a.both_ways)
@@ -118,7 +120,7 @@ def main(argv=None) -> int:
     print(f"{'rho':>5s} {'resize':>6s}  AUC@5  AUC@10 AUC@20  epi@1px epi@3px matches s/pair")
     rows = []
     for resize in [int(r) for r in a.resizes.split(",")]:
-        for thr, prec in [(float(t), p) for t in a.thresholds.split(",") for p in a.precisions.split(",")]:
+        for thr, prec in [(float(t), p.strip()) for t in a.thresholds.split(",") for p in a.precisions.split(",")]:
             t0 = time.perf_counter()
             s, _ = validate_real(fmrt_fn(thr, resize, a.weights, a.rotation_search, a.turn, a.scale_search, prec),
                                  pairs)

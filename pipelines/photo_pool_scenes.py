@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import re
+import shutil
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -68,7 +69,9 @@ def group_pool(photos: Path) -> Dict[str, List[Path]]:
 
 def write_scene(name: str, files: List[Path], out: Path, max_side: int = 1024) -> None:
     img_dir = out / name / "images"
-    img_dir.mkdir(parents=True, exist_ok=True)
+    if img_dir.exists():  # --overwrite: photos no longer in the group must not stay behind
+        shutil.rmtree(img_dir)
+    img_dir.mkdir(parents=True)
     rows = []
     for src in files:
         im = cv2.imread(str(src), cv2.IMREAD_COLOR)  # applies EXIF orientation

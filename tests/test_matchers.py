@@ -398,12 +398,16 @@ def test_fmrt_bf16_precision_stays_close_to_fp32_and_is_checked():
     demo = Path(__file__).resolve().parents[1] / "fmrt_sfm" / "demo" / "lund" / "images"
     ims = [read_image(demo / n, grayscale=True) for n in ("01.jpg", "03.jpg")]
     res = {}
-    for p in ("fp32", "bf16"):
-        m = load_matcher({"model": {"name": "fmrt", "precision": p}, "preprocessing": {"resize_max": 480}})
+    for p in ("fp32", "bf16"):  # with the shipped conf's scale search (its views are extracted in autocast too)
+        m = load_matcher({"model": {"name": "fmrt", "precision": p, "scale_search": True},
+                          "preprocessing": {"resize_max": 480}})
         f = [m.extract(m.prepare(im)) for im in ims]
         assert all(v.dtype == torch.float32 for x in f for v in x.values() if torch.is_tensor(v) and
                    v.is_floating_point())
         res[p] = m.match(*f)
+        with torch.inference_mode(), m._autocast():  # the fine read-out is float32 inside autocast
+            raw = m.model.match_extracted(*f)
+        assert raw["expec_f"].dtype == raw["std"].dtype == raw["keypoints1"].dtype == torch.float32
         assert res[p]["keypoints1"].dtype == np.float32 and res[p]["scores"].dtype == np.float32
     a, b = res["fp32"], res["bf16"]
     cells = {tuple(k): n for n, k in enumerate(np.round(a["keypoints0"], 2))}
@@ -432,6 +436,7 @@ def test_fmrt_precision_reaches_the_conf_and_only_bf16_changes_the_fingerprint(t
     from fmrt_sfm.matchers.registry import conf_for
 
     assert conf_for("fmrt", precision="bf16")["model"]["precision"] == "bf16"
+    assert conf_for("fmrt", precision="fp32") == conf_for("fmrt")  # the default leaves the conf as it was
     assert "precision" not in conf_for("sift", precision="bf16", weights_only_where_used=True)["model"]
     with pytest.raises(UserError, match="--precision applies to the fmrt matchers"):
         conf_for("sift", precision="bf16")

@@ -61,6 +61,11 @@ def test_rerun_reuses_finished_stages_and_other_options_need_overwrite(room, tmp
         reconstruct(room / "images", out, opts, progress=False)
     text = caplog.text
     assert "nothing to do" in text and "database: reusing" in text and "mapping: reusing" in text
+    caplog.clear()  # the default precision spelled out is the same run (and one made before the option existed)
+    with caplog.at_level("INFO", logger="fmrt_sfm"):
+        reconstruct(room / "images", out, ReconstructOptions(matcher="sift", pairs="sequential:3", precision="fp32"),
+                    progress=False)
+    assert "nothing to do" in caplog.text and "mapping: reusing" in caplog.text
     with pytest.raises(UserError, match="other inputs or options"):
         reconstruct(room / "images", out, ReconstructOptions(matcher="sift", pairs="exhaustive"), progress=False)
     s = reconstruct(room / "images", out, ReconstructOptions(matcher="sift", pairs="exhaustive"), overwrite=True,

@@ -318,6 +318,9 @@ def test_a_second_label_set_is_a_second_source_and_the_card_lists_both(labels, m
     assert len(ds.datasets) == 2 and all(type(d).__name__ == "SfMLabelPairs" for d in ds.datasets)
     assert ds[0]["source"] == "sfm_labels"
     split = declared_split(cfg)
-    assert split["train"] == ["room", "room"] and len(split["label_sets"]) == 2
+    assert split["train"] == ["room", "room"] and [r["train"] for r in split["label_sets"]] == [["room"], ["room"]]
+    gone = dict(spec, labels=str(out.parent / "missing"))
+    card = declared_split(TrainConfig.from_dict(dict(sources={"sfm_labels": spec, "sfm_labels:gone": gone})))
+    assert card["train"] == ["room"] and "error" in card["label_sets"][1]  # a set it could not read is named
     with pytest.raises(KeyError, match="KIND:TAG"):
         build_sources(TrainConfig.from_dict(dict(sources={"sfm_label:x": spec}, size=[160, 120])))

@@ -27,6 +27,16 @@ from ..model.search import (SEARCH_SCALES, candidate_views, choose_turns, choose
 from .base import BaseMatcher, empty_pair, file_sha256, state_dict_sha256
 
 
+def cpu_has_native_bf16() -> Optional[bool]:
+    """Whether this CPU runs bfloat16 products natively (x86 AVX512-BF16 or AMX-BF16, Arm BF16),
+    read from /proc/cpuinfo; None where that cannot be told (not Linux)."""
+    try:
+        flags = set(Path("/proc/cpuinfo").read_text().split())
+    except OSError:
+        return None
+    return bool(flags & {"avx512_bf16", "amx_bf16", "bf16"})
+
+
 class FMRTMatcher(BaseMatcher):
     """FMRT on one image pair. Conf:
 
@@ -98,9 +108,14 @@ class FMRTMatcher(BaseMatcher):
         """bfloat16 autocast for ``precision: bf16``, else nothing (warns once where a CPU run would
         emulate bf16)."""
         bf16, dev = self.conf["precision"] == "bf16", self.device.type
-        if bf16 and dev == "cpu" and not self._bf16_checked:
+        if bf16 and not self._bf16_checked:
             self._bf16_checked = True
-            if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+            if dev == "cuda" and not torch.cuda.is_bf16_supported():
+                from ..errors import UserError
+
+                raise UserError(f"fmrt precision bf16: {torch.cuda.get_device_name(self.device)} has no "
+                                "bfloat16; use --precision fp32")
+            if dev == "cpu" and cpu_has_native_bf16() is False:
                 from ..log import logger
 
                 logger.warning("fmrt precision bf16: this CPU has no native bfloat16 (AVX512-BF16 / AMX); "

@@ -43,6 +43,12 @@ DEFAULT_CELL_SIZE = 4.0
 DEFAULT_MAX_ERROR = 2.0
 PRECISIONS = ("fp32", "bf16")  # FMRT compute precisions (FMRTMatcher conf "precision")
 
+
+def default_precision_dropped(options: Mapping[str, Any]) -> Dict[str, Any]:
+    """An options dict for a stage fingerprint without ``precision`` where it is the default (None
+    or fp32): runs started before the option existed, or with it spelled out, still resume."""
+    return {k: v for k, v in options.items() if not (k == "precision" and v in (None, "fp32"))}
+
 _CONFS: Dict[str, Dict[str, Any]] = {
     "fmrt": {  # with the scale search (one image shrunk by 1/√2 or 1/2 where the trunk agrees best)
         "output": "matches-fmrt",
@@ -207,7 +213,10 @@ def conf_for(name: Union[str, Mapping[str, Any]], weights: Union[str, Path, None
         if precision not in PRECISIONS:
             raise UserError(f"--precision {precision}: must be one of {', '.join(PRECISIONS)}")
         if conf["model"].get("name") == "fmrt":
-            conf["model"]["precision"] = precision
+            if precision == "fp32":  # the default: a conf without the key, as before it existed
+                conf["model"].pop("precision", None)
+            else:
+                conf["model"]["precision"] = precision
         elif not weights_only_where_used and precision != "fp32":
             raise UserError(f"--precision applies to the fmrt matchers; {name!r} has none")
     return conf

@@ -113,10 +113,10 @@ class FMB(nn.Module):
         centre = wa[:, ww // 2]  # K×C
         with torch.autocast(device_type=wb.device.type, enabled=False):  # the read-out in float32 always
             sim = torch.einsum("kc,knc->kn", centre.float(), wb.float()) / c ** 0.5
-        heat = torch.softmax(sim, 1)  # probability over B's window
-        expec = heat @ self.grid  # K×2, expectation over the window grid
-        var = heat @ self.grid ** 2 - expec ** 2
-        std = var.clamp(min=1e-10).sqrt().sum(-1)
+            heat = torch.softmax(sim, 1)  # probability over B's window
+            expec = heat @ self.grid  # K×2, expectation over the window grid
+            var = heat @ self.grid ** 2 - expec ** 2
+            std = var.clamp(min=1e-10).sqrt().sum(-1)
         res = {"expec_f": expec, "offset": expec * self.radius_px, "std": std}
         if return_heatmap:
             res["heatmap"] = heat

@@ -192,8 +192,11 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
     names = list_reconstruct_images(image_dir)
     if len(names) < 2:
         raise UserError(f"{image_dir}: found {len(names)} image; a reconstruction needs at least 2")
+    from ..matchers.registry import default_precision_dropped
+
     conf = _matcher_conf(opts)
-    options_fp = {k: v for k, v in asdict(opts).items() if k not in ("plots", "verbose", "device", "mapping_threads")}
+    options_fp = {k: v for k, v in default_precision_dropped(asdict(opts)).items()
+                  if k not in ("plots", "verbose", "device", "mapping_threads")}
     options_fp.update(images=sorted(names), version=__version__, image_dir=str(image_dir.resolve()))
     inputs: List[Path] = [image_dir]
     ref = None

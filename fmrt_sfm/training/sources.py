@@ -1,6 +1,7 @@
 """Training data sources and their mixture (``TrainConfig.sources``)."""
 from __future__ import annotations
 
+import zlib
 from pathlib import Path
 from typing import Any, Callable, Dict, List
 
@@ -108,7 +109,8 @@ def build_sources(cfg, rank: int = 0, world: int = 1) -> MixedPairs:
                            f"(a second source of one kind is named KIND:TAG, e.g. sfm_labels:photo_pool)")
         if spec.get("weight", 1.0) <= 0:
             continue
-        dsets.append(SOURCES[kind](spec, cfg, seed))
+        # a tagged source draws its own pairs (the untagged ones keep the seeds earlier runs had)
+        dsets.append(SOURCES[kind](spec, cfg, seed if kind == name else seed + zlib.crc32(name.encode()) % 100003))
         weights.append(float(spec.get("weight", 1.0)))
     if not dsets:
         raise ValueError("no training source with positive weight")

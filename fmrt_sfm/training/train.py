@@ -389,14 +389,17 @@ def declared_split(cfg: TrainConfig) -> Dict[str, Any]:
     if not srcs and not cfg.val_real:
         return {}
     out: Dict[str, Any] = {"labels": str((srcs[0] if srcs else cfg.val_real)["labels"]), "train": []}
+    sets = []
     for src in srcs:  # the scenes each label set trains on (several sets: sfm_labels:TAG sources)
+        rec: Dict[str, Any] = {"labels": str(src["labels"])}
         try:
-            index = read_index(Path(src["labels"]))
-        except Exception:  # noqa: BLE001 - a card is still written without the scene lists
-            continue
-        out["train"] += split_scenes(index, src.get("split", "train"), src.get("scenes"))
-    if len(srcs) > 1:
-        out["label_sets"] = [str(s["labels"]) for s in srcs]
+            rec["train"] = split_scenes(read_index(Path(src["labels"])), src.get("split", "train"), src.get("scenes"))
+            out["train"] += rec["train"]
+        except Exception as e:  # noqa: BLE001 - a card is still written, saying which set it could not read
+            rec["error"] = f"{type(e).__name__}: {e}"
+        sets.append(rec)
+    if len(sets) > 1 or any("error" in r for r in sets):
+        out["label_sets"] = sets
     if cfg.val_real:
         try:
             out["validation"] = split_scenes(read_index(Path(cfg.val_real["labels"])), "val")
