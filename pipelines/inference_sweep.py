@@ -27,11 +27,10 @@ def fmrt_fn(threshold: float, resize: int, weights=None, rotation_search: bool =
     from fmrt_sfm.matchers.fmrt import unturn_points
     from fmrt_sfm.matchers.registry import conf_for, load_matcher
 
-    conf = conf_for("fmrt", weights=weights, resize=resize)
+    conf = conf_for("fmrt", weights=weights, resize=resize, precision=precision)
     conf["model"]["match_threshold"] = threshold
     conf["model"]["rotation_search"] = rotation_search
     conf["model"]["scale_search"] = scale_search
-    conf["model"]["precision"] = precision
     m = load_matcher(conf)
 
     def match(im0, im1):

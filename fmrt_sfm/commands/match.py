@@ -25,7 +25,9 @@ Pair specs (--pairs):
 
 def add_precision_arg(p) -> None:
     """``--precision`` of the commands that run a matcher (match, reconstruct, localize, demo)."""
-    p.add_argument("--precision", choices=["fp32", "bf16"],
+    from ..matchers.registry import PRECISIONS
+
+    p.add_argument("--precision", choices=list(PRECISIONS),
                    help="FMRT compute precision (default fp32): bf16 runs the backbone and transformer "
                         "layers in bfloat16, faster on CPUs with AMX / AVX512-BF16, matches close to fp32's")
 

@@ -100,7 +100,9 @@ class FMRTMatcher(BaseMatcher):
                                  "build it with the desired config instead")
             self._weights_sha = state_dict_sha256(model)
         self.model = model.eval()
-        if conf["precision"] not in ("fp32", "bf16"):
+        from .registry import PRECISIONS
+
+        if conf["precision"] not in PRECISIONS:
             raise ValueError(f"fmrt conf precision must be 'fp32' or 'bf16', got {conf['precision']!r}")
         self._bf16_checked = False
 
@@ -182,8 +184,8 @@ class FMRTMatcher(BaseMatcher):
             x = self.model.extract(img, mask, search_map=rot or scl)
             if rot or scl:  # the search's upright map comes from the backbone pass above
                 x.update(search_descriptors(self.model, img, mask, rot, scl, upright=x.pop("search_c")))
-        # cached, spilled and sent features are float32 whatever the precision
-        x = {k: v.float() if torch.is_tensor(v) and v.is_floating_point() else v for k, v in x.items()}
+        if self.conf["precision"] != "fp32":  # cached, spilled and sent features are float32 whatever the precision
+            x = {k: v.float() if torch.is_tensor(v) and v.is_floating_point() else v for k, v in x.items()}
         if rot or scl:
             x["image"], x["mask"] = img, mask
         x["scale"] = image_data.scale.to(dev)
