@@ -429,6 +429,40 @@ def test_fmrt_bf16_precision_stays_close_to_fp32_and_is_checked():
         load_matcher({"model": {"name": "fmrt", "precision": "fp16"}, "preprocessing": {"resize_max": 480}})
 
 
+def test_bf16_recformer_layers_keep_a_float32_stream_and_a_passed_model_stays_float32(tiny_weights):
+    """``precision: bf16`` gives the matcher's RecFormer stacks bfloat16 weights; a layer then
+    computes its branches in bf16 but returns its float32 input's dtype, close to the float32
+    layer (and to autocast's result); a model handed to ``from_model`` is copied, not converted."""
+    from fmrt_sfm.matchers.fmrt import FMRTMatcher
+    from fmrt_sfm.weights import load_model
+
+    model = load_model(tiny_weights)
+    m = FMRTMatcher.from_model(model, {"precision": "bf16"})
+    assert all(p.dtype == torch.float32 for p in model.parameters())  # the caller's model is untouched
+    net = m.model
+    assert net is not model
+    assert {p.dtype for p in net.coarse_transformer.parameters()} == {torch.bfloat16}
+    assert {p.dtype for p in net.fmb.recformer.parameters()} == {torch.bfloat16}
+    assert {p.dtype for p in net.backbone.parameters()} == {torch.float32}
+    layer32, layer16 = model.coarse_transformer.cross_layers[0], net.coarse_transformer.cross_layers[0]
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():  # weights whose branch moves the stream (the tiny model's barely does)
+        for p in layer32.parameters():
+            p.copy_(torch.randn(p.shape, generator=g) * 0.2)
+    layer16.load_state_dict(layer32.state_dict())  # the same weights, rounded to bf16
+    hw, d = (6, 7), model.config.d_coarse
+    u, r = torch.randn(2, 42, d, generator=g), torch.randn(2, 42, d, generator=g)
+    with torch.inference_mode():
+        ref = layer32(u, r, hw)
+        got = layer16(u, r, hw)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            auto = layer32(u, r, hw)
+    assert got.dtype == torch.float32
+    delta = (ref - u).norm()
+    assert delta > 0.1 * u.norm()  # the branch changes the stream: the comparison can fail
+    assert (got - ref).norm() < 0.03 * delta and (auto.float() - ref).norm() < 0.03 * delta
+
+
 def test_fmrt_precision_reaches_the_conf_and_only_bf16_changes_the_fingerprint(tiny_weights):
     """``--precision`` (conf_for) sets the fmrt confs' precision and is refused for matchers without
     one; the default fp32 leaves the fingerprint as before the key existed, so earlier match

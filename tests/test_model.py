@@ -419,6 +419,30 @@ def test_fmb_window_geometry_known_answer(win):
             torch.testing.assert_close(off, torch.zeros(2), rtol=0, atol=1e-4)
 
 
+@pytest.mark.parametrize("win", [3, 5, 7])
+def test_fmb_windows_hold_the_fine_map_and_zeros_outside_it(win):
+    """Every tap of a cropped window is the fine-map value at fine pixel 4·cell + 2 + d, or zero
+    where that lies outside the map (as zero padding would give), for cells at every edge."""
+    from fmrt_sfm.model.fmb import crop_windows
+
+    hc, wc, c, r = 3, 4, 2, win // 2
+    f = torch.arange(2 * c * 4 * hc * 4 * wc, dtype=torch.float32).reshape(2, c, 4 * hc, 4 * wc) + 1
+    cells = torch.arange(hc * wc).repeat(2)
+    b = torch.arange(2).repeat_interleave(hc * wc)
+    out = crop_windows(f, b, cells, wc, win)  # K×win²×C
+    assert out.shape == (2 * hc * wc, win * win, c)
+    outside = 0
+    for k in range(len(cells)):
+        cy, cx = 4 * (int(cells[k]) // wc) + 2, 4 * (int(cells[k]) % wc) + 2
+        for t in range(win * win):
+            y, x = cy + t // win - r, cx + t % win - r
+            inside = 0 <= y < 4 * hc and 0 <= x < 4 * wc
+            outside += not inside
+            want = f[b[k], :, y, x] if inside else torch.zeros(c)
+            assert torch.equal(out[k, t], want), (k, t)
+    assert (outside > 0) == (r >= 2)  # w ≥ 5 reaches past the last fine row / column (the test can fail)
+
+
 def test_fine_offsets_stay_inside_window():
     m = _tiny(match_threshold=0.0, border_rm=0)
     i0, i1, _ = _pair(64, 96, seed=2)
@@ -675,13 +699,13 @@ def _recformer_by_the_equations(layer, u, r, hw, u_mask=None, r_mask=None):
     """RecF(U, R) written literally from eqs. 2–8, both LPFFN concatenations materialised (the
     reference the forward must reproduce)."""
     import torch.nn.functional as F
-    from fmrt_sfm.model.recformer import elu_feature_map, i2s, s2i
+    from fmrt_sfm.model.recformer import i2s, s2i
 
     def masked(x, m):
         return x if m is None else x * m[..., None].to(x.dtype)
 
     def attention(q, k, v):  # eq. 3, LoFTR's einsums
-        Q, K = elu_feature_map(q), elu_feature_map(k)
+        Q, K = F.elu(q) + 1, F.elu(k) + 1  # φ = elu + 1
         if u_mask is not None:
             Q = Q * u_mask[:, :, None, None]
         if r_mask is not None:

@@ -13,6 +13,7 @@ does not need to: quantization handles either side.)
 """
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional
 
@@ -37,6 +38,18 @@ def cpu_has_native_bf16() -> Optional[bool]:
     return bool(flags & {"avx512_bf16", "amx_bf16", "bf16"})
 
 
+def bf16_transformers(model: FMRT) -> FMRT:
+    """``model`` with the weights of its RecFormer stacks (the RTB's and the FMB's) in bfloat16,
+    converted in place: those layers then run their branches in bf16 while the residual stream
+    keeps its dtype (:meth:`RecFormer.forward`), with one cast per layer instead of autocast's
+    one per product. Backbone, AWPE, CMB and the FMB's projections and read-out keep float32
+    weights (under the matcher's autocast)."""
+    model.coarse_transformer.to(torch.bfloat16)
+    if model.fmb is not None:
+        model.fmb.recformer.to(torch.bfloat16)
+    return model
+
+
 class FMRTMatcher(BaseMatcher):
     """FMRT on one image pair. Conf:
 
@@ -55,8 +68,8 @@ class FMRTMatcher(BaseMatcher):
       Costs trunk passes at the two smaller scales per image and a backbone pass on the rescaled
       image per rescaled pair. Presets without a pretrained trunk (``paper``) search with their
       backbone's coarse map instead.
-    * ``precision``: ``"fp32"`` (default) or ``"bf16"``: the backbone and the RecFormer layers run
-      under bfloat16 autocast; coarse matching (dual softmax, mutual NN, ρ) and the fine stage's
+    * ``precision``: ``"fp32"`` (default) or ``"bf16"``: the backbone runs under bfloat16 autocast
+      and the RecFormer layers with bfloat16 weights (:func:`bf16_transformers`); coarse matching (dual softmax, mutual NN, ρ) and the fine stage's
       window correlation and expectation stay float32. An opt-in for CPUs with native bf16
       (AMX / AVX512-BF16: faster there; elsewhere emulated, expect it slower); the matches are
       close to, not equal to, float32's (docs/design.md "bfloat16").
@@ -87,6 +100,7 @@ class FMRTMatcher(BaseMatcher):
         from ..weights import load_model, read_weights
 
         model = self.__dict__.pop("_given_model", None)
+        given = model is not None
         if model is None:
             cfg = None
             if conf["match_threshold"] is not None:
@@ -99,11 +113,13 @@ class FMRTMatcher(BaseMatcher):
                 raise ValueError("match_threshold cannot be changed on a model passed in memory; "
                                  "build it with the desired config instead")
             self._weights_sha = state_dict_sha256(model)
-        self.model = model.eval()
         from .registry import PRECISIONS
 
         if conf["precision"] not in PRECISIONS:
             raise ValueError(f"fmrt conf precision must be 'fp32' or 'bf16', got {conf['precision']!r}")
+        if conf["precision"] == "bf16":  # a model passed in is copied, never converted in place
+            model = bf16_transformers(copy.deepcopy(model) if given else model)
+        self.model = model.eval()
         self._bf16_checked = False
 
     def _autocast(self):

@@ -11,10 +11,9 @@ offsets are 2·(-w//2 … w//2) px, so |σ| ≤ 2·(w//2) px (±4 px for w = 5).
 """
 from __future__ import annotations
 
-from typing import Dict, Optional, Tuple
+from typing import Dict, Tuple
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from ..config import FMRTConfig
@@ -35,13 +34,18 @@ def crop_windows(feat_f: torch.Tensor, b_ids: torch.Tensor, cell_ids: torch.Tens
                  ) -> torch.Tensor:
     """Gather K windows (K×win²×C) from feat_f (B×C×H2×W2) centred at fine pixel 4·cell + 2."""
     r = win // 2
-    fp = F.pad(feat_f, (r, r, r, r))
-    cy = torch.div(cell_ids, w_c, rounding_mode="floor") * 4 + 2 + r
-    cx = (cell_ids % w_c) * 4 + 2 + r
+    h2, w2 = feat_f.shape[-2:]
+    cy = torch.div(cell_ids, w_c, rounding_mode="floor") * 4 + 2
+    cx = (cell_ids % w_c) * 4 + 2
     d = torch.arange(-r, r + 1, device=feat_f.device)
     yy = (cy[:, None, None] + d[None, :, None]).expand(-1, win, win)
     xx = (cx[:, None, None] + d[None, None, :]).expand(-1, win, win)
-    out = fp[b_ids[:, None, None], :, yy, xx]  # K×win×win×C
+    # zeros outside the map (as zero padding), without padding the whole map for every call:
+    # gather at clamped indices, then zero the taps that fell outside
+    inside = (yy >= 0) & (yy < h2) & (xx >= 0) & (xx < w2)
+    out = feat_f[b_ids[:, None, None], :, yy.clamp(0, h2 - 1), xx.clamp(0, w2 - 1)]  # K×win×win×C
+    if not bool(inside.all()):
+        out = out * inside[..., None].to(out.dtype)
     return out.reshape(out.shape[0], win * win, -1)
 
 
