@@ -100,6 +100,9 @@ def main(argv=None) -> int:
     ap.add_argument("--both-ways", action="store_true", help="--turn-check with the two-sided ratio test "
                     "(the scale search's count)")
     ap.add_argument("--precisions", default="fp32", help="comma-separated fmrt conf precisions (fp32, bf16)")
+    ap.add_argument("--ransac-runs", type=int, default=16, help="pose estimates per pair on permuted matches, "
+                    "AUC over all (docs/training.md, 'A smoother validation'; 1: the single-run protocol of "
+                    "the logs before it)")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -122,7 +125,7 @@ def main(argv=None) -> int:
         for thr, prec in [(float(t), p.strip()) for t in a.thresholds.split(",") for p in a.precisions.split(",")]:
             t0 = time.perf_counter()
             s, _ = validate_real(fmrt_fn(thr, resize, a.weights, a.rotation_search, a.turn, a.scale_search, prec),
-                                 pairs)
+                                 pairs, ransac_runs=a.ransac_runs)
             s.update(match_threshold=thr, resize_max=resize, rotation_search=a.rotation_search, turn=a.turn,
                      scale_search=a.scale_search, precision=prec,
                      wall_s=time.perf_counter() - t0)

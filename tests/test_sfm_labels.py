@@ -236,6 +236,21 @@ def test_real_validation_scores_exact_matches_perfectly(labels, mv_root):
         assert np.median(shuffled["epi"]) > 5
     s = summarize(recs, 1.0)
     assert s["real_auc@5"] > 80 and s["real_epi@1px"] > 0.95 and s["real_pairs"] == 4
+    # repeated RANSAC runs: the first is the single-run protocol, the others draw other samples
+    rng = np.random.default_rng(1)
+    p = pairs[0]
+    i0, i1 = p.labels.correspondences(p.m)
+    k0 = p.labels.images[p.a].reprojection[i0] + rng.normal(0, 1.0, (len(i0), 2))
+    k1 = p.labels.images[p.b].reprojection[i1].copy()
+    out_ = rng.random(len(k1)) < 0.4  # 40 % outliers
+    k1[out_] = rng.permutation(k1)[out_]
+    one = evaluate_pair(k0, k1, p)
+    many = evaluate_pair(k0, k1, p, ransac_runs=5)
+    assert one["errs"] == [one["err"]] and many["err"] == one["err"] and len(many["errs"]) == 5
+    assert len(set(many["errs"])) > 1 and all(np.isfinite(many["errs"]))
+    s5 = summarize([many], 1.0)
+    from fmrt_sfm.eval.metrics import pose_auc
+    assert s5["real_auc@10"] == 100 * pose_auc(many["errs"], (5, 10, 20))["auc@10"]
 
 
 def test_trunk_mnn_matches_are_mutual_cell_centres(tmp_path):

@@ -249,3 +249,21 @@ def test_real_validation_can_score_the_shipped_conf_and_rejects_unknown_keys(tes
     assert shipped > 30 and plain < 0.5 * shipped
     with pytest.raises(KeyError, match="scale_serch"):
         TrainConfig.from_dict({"val_real": {"labels": "L", "images": "I", "scale_serch": True}})
+
+
+def test_every_shipped_training_config_parses_and_names_real_validation_keys():
+    """`fmrt-sfm train --config configs/X.json` accepts every config in the repo; an unknown
+    val_real key (a typo would silently fall back to a default) is refused by name."""
+    import json
+    from pathlib import Path
+
+    from fmrt_sfm.training.train import TrainConfig
+
+    paths = sorted((Path(__file__).resolve().parents[1] / "configs").glob("train_*.json"))
+    assert paths
+    for p in paths:
+        cfg = TrainConfig.from_dict(json.loads(p.read_text()))
+        if cfg.val_real:
+            assert cfg.val_real.get("ransac_runs") == 16, p.name  # the protocol that can rank checkpoints
+    with pytest.raises(KeyError, match="unknown val_real keys: \\['ransac_run'\\]"):
+        TrainConfig.from_dict({"val_real": {"labels": "x", "images": "y", "ransac_run": 16}})

@@ -86,10 +86,38 @@ def _focal(cam) -> float:
     return float(np.mean(cam.focal_length_x if hasattr(cam, "focal_length_x") else cam.params[0]))
 
 
-def evaluate_pair(k0: np.ndarray, k1: np.ndarray, pair: RealPair, thresh_px: float = 0.5) -> Dict[str, Any]:
-    """Pose error (deg, ∞ on failure) and epipolar distances (px) of one pair's matches."""
+def _pose_error(n0: np.ndarray, n1: np.ndarray, T: np.ndarray, thresh: float) -> float:
+    """LoFTR's protocol on normalised points: RANSAC essential matrix, the candidate with the most
+    cheirality inliers, max(angle of t, angle of R) against T in degrees; ∞ on failure."""
+    err = float("inf")
+    try:
+        E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), threshold=thresh, prob=0.99999, method=cv2.RANSAC)
+        if E is None or E.size == 0:
+            return err
+        best = 0
+        for _E in np.split(E, len(E) // 3):
+            n, R, t, _ = cv2.recoverPose(_E, n0, n1, np.eye(3), 1e9, mask=mask)
+            if n > best:
+                best = n
+                t_err, R_err = relative_pose_error(T, R, t[:, 0])
+                err = max(t_err, R_err)
+    except cv2.error:
+        pass
+    return err
+
+
+def evaluate_pair(k0: np.ndarray, k1: np.ndarray, pair: RealPair, thresh_px: float = 0.5,
+                  ransac_runs: int = 1) -> Dict[str, Any]:
+    """Pose error (deg, ∞ on failure) and epipolar distances (px) of one pair's matches.
+
+    ``ransac_runs`` > 1 repeats the pose estimate on seeded permutations of the matches (OpenCV's
+    RANSAC draws from a fixed seed, so the order decides its samples) and records every error in
+    ``errs``: AUCs over them average out which samples one RANSAC run happened to draw, the
+    largest part of the validation's run-to-run noise (docs/training.md). ``err`` is the first
+    run's, on the matches as given (the single-run protocol)."""
     k0, k1 = np.asarray(k0, np.float64).reshape(-1, 2), np.asarray(k1, np.float64).reshape(-1, 2)
-    rec: Dict[str, Any] = {"pair": pair.name, "matches": len(k0), "err": float("inf"), "epi": np.zeros(0)}
+    rec: Dict[str, Any] = {"pair": pair.name, "matches": len(k0), "err": float("inf"), "epi": np.zeros(0),
+                           "errs": [float("inf")] * max(1, ransac_runs)}
     if len(k0) == 0:
         return rec
     n0, n1 = unproject(pair.cams[0], k0), unproject(pair.cams[1], k1)
@@ -97,25 +125,19 @@ def evaluate_pair(k0: np.ndarray, k1: np.ndarray, pair: RealPair, thresh_px: flo
     rec["epi"] = _epipolar_px(n0, n1, pair.T_0to1, f0, f1)
     if len(k0) < 5:
         return rec
-    try:
-        E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), threshold=thresh_px / np.mean([f0, f1]), prob=0.99999,
-                                       method=cv2.RANSAC)
-        if E is None or E.size == 0:
-            return rec
-        best = 0
-        for _E in np.split(E, len(E) // 3):
-            n, R, t, _ = cv2.recoverPose(_E, n0, n1, np.eye(3), 1e9, mask=mask)
-            if n > best:
-                best = n
-                t_err, R_err = relative_pose_error(pair.T_0to1, R, t[:, 0])
-                rec["err"] = max(t_err, R_err)
-    except cv2.error:
-        pass
+    thresh = thresh_px / np.mean([f0, f1])
+    errs = [_pose_error(n0, n1, pair.T_0to1, thresh)]
+    rng = np.random.default_rng(0)
+    for _ in range(1, max(1, ransac_runs)):
+        o = rng.permutation(len(n0))
+        errs.append(_pose_error(n0[o], n1[o], pair.T_0to1, thresh))
+    rec["err"], rec["errs"] = errs[0], errs
     return rec
 
 
 def summarize(records: List[Dict[str, Any]], seconds: float) -> Dict[str, float]:
-    auc = pose_auc([r["err"] for r in records], (5, 10, 20))
+    """AUCs over every RANSAC run of every pair (one run per pair: the single-run protocol)."""
+    auc = pose_auc([e for r in records for e in r.get("errs", [r["err"]])], (5, 10, 20))
     epi = np.concatenate([r["epi"] for r in records]) if records else np.zeros(0)
     n = max(1, len(records))
     return {"real_auc@5": 100 * auc["auc@5"], "real_auc@10": 100 * auc["auc@10"], "real_auc@20": 100 * auc["auc@20"],
@@ -125,17 +147,21 @@ def summarize(records: List[Dict[str, Any]], seconds: float) -> Dict[str, float]
 
 
 def validate_real(match: MatchFn, pairs: Sequence[RealPair], grayscale: bool = False,
-                  progress: Optional[Callable] = None) -> Tuple[Dict[str, float], List[Dict[str, Any]]]:
+                  progress: Optional[Callable] = None, ransac_runs: int = 1
+                  ) -> Tuple[Dict[str, float], List[Dict[str, Any]]]:
     """Run ``match(image0, image1) → (kpts0, kpts1)`` (stored-image pixels, pixel-centre
-    convention) on every pair; returns (summary, per-pair records)."""
+    convention) on every pair; returns (summary, per-pair records). ``ransac_runs``: as
+    :func:`evaluate_pair`."""
     records = []
     t0 = time.perf_counter()
     it = progress(pairs) if progress else pairs
     for p in it:
         im0, im1 = p.images(grayscale)
         k0, k1 = match(im0, im1)
-        records.append(evaluate_pair(k0, k1, p))
-    return summarize(records, time.perf_counter() - t0), records
+        records.append(evaluate_pair(k0, k1, p, ransac_runs=ransac_runs))
+    summary = summarize(records, time.perf_counter() - t0)
+    summary["real_ransac_runs"] = max(1, ransac_runs)
+    return summary, records
 
 
 def fmrt_match_fn(model, resize: int = 640, scale_search: bool = False) -> MatchFn:
