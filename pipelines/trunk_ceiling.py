@@ -86,6 +86,8 @@ def main(argv=None) -> int:
     ap.add_argument("--resize", type=int, default=640)
     ap.add_argument("--rows", default="xfeat-mnn,disk-mnn,fmrt,sift,disk+lightglue")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--ransac-runs", type=int, default=16, help="pose estimates per pair (docs/training.md, "
+                    "'A smoother validation'; 1: the protocol of the committed trunk-ceiling log)")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -95,7 +97,7 @@ def main(argv=None) -> int:
     for name in a.rows.split(","):
         fn = disk_mnn(a.resize) if name == "disk-mnn" else matcher_fn("trunk-mnn" if name == "xfeat-mnn" else name,
                                                                        a.resize)
-        s, recs = validate_real(fn, pairs)
+        s, recs = validate_real(fn, pairs, ransac_runs=a.ransac_runs)
         s["s_per_image_trunk"] = float(np.median(fn.times)) if fn.times else float("nan")
         rows[name] = s
         print(f"{name:16s} AUC@5/10/20 {s['real_auc@5']:5.1f} {s['real_auc@10']:5.1f} {s['real_auc@20']:5.1f}  "

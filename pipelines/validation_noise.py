@@ -3,8 +3,8 @@
     python -m pipelines.validation_noise --weights fmrt_sfm/weights/fmrt_cpu.pt runs/X/best_fmrt_cpu.pt \\
         [--perturb 3] [--ransac-runs 16] [--resize 840] [--json F]
 
-Scores each weight file on the real validation pairs (fmrt_sfm.training.validation, the training
-config's protocol: 840 px, no scale search) with --ransac-runs pose estimates per pair on
+Scores each weight file on the real validation pairs (fmrt_sfm.training.validation; 840 px and
+no scale search by default, as configs/train_cpu_real_pool.json validates) with --ransac-runs pose estimates per pair on
 permuted matches, and prints AUC@10 from the first run alone (the single-run protocol), from
 runs 1–8 and 9–16 (two independent 8-run estimates) and from all runs. --perturb N also scores
 N copies of the first file with every weight multiplied by 1 + N(0, 10⁻³) (about fp16's

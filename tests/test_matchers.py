@@ -384,7 +384,7 @@ def test_search_reuses_the_backbones_trunk_pass_on_the_upright_image(test_data):
 
 
 def test_fmrt_bf16_precision_stays_close_to_fp32_and_is_checked():
-    """``precision: bf16`` (autocast on the backbone and RecFormer layers) gives nearly the float32
+    """``precision: bf16`` (autocast on the backbone, bf16 weights in the RecFormer layers) gives nearly the float32
     matches: the same image-0 cells and refined points within a small fraction of a pixel, with
     float32 features and outputs; coarse matching is float32 even inside autocast; a bad value is
     one clear error."""

@@ -419,6 +419,23 @@ def test_fmb_window_geometry_known_answer(win):
             torch.testing.assert_close(off, torch.zeros(2), rtol=0, atol=1e-4)
 
 
+def test_linear_attention_feature_map_is_elu_plus_one_with_its_gradient():
+    """φ = elu + 1 (eq. 3's kernel), its values and its gradient, including at x = 0 exactly."""
+    import torch.nn.functional as F
+
+    from fmrt_sfm.model.recformer import elu_feature_map
+
+    x = torch.cat([torch.linspace(-30, 30, 601), torch.zeros(3)]).requires_grad_()
+    y = x.detach().clone().requires_grad_()
+    a, b = elu_feature_map(x), F.elu(y) + 1
+    torch.testing.assert_close(a, b, rtol=2e-7, atol=2e-7)
+    (a * torch.arange(len(a))).sum().backward()
+    (b * torch.arange(len(b))).sum().backward()
+    torch.testing.assert_close(x.grad, y.grad, rtol=1e-6, atol=1e-6)
+    with torch.no_grad():  # the in-place path without autograd gives the same values
+        torch.testing.assert_close(elu_feature_map(x.detach()), b.detach(), rtol=2e-7, atol=2e-7)
+
+
 @pytest.mark.parametrize("win", [3, 5, 7])
 def test_fmb_windows_hold_the_fine_map_and_zeros_outside_it(win):
     """Every tap of a cropped window is the fine-map value at fine pixel 4·cell + 2 + d, or zero

@@ -45,7 +45,7 @@ def crop_windows(feat_f: torch.Tensor, b_ids: torch.Tensor, cell_ids: torch.Tens
     inside = (yy >= 0) & (yy < h2) & (xx >= 0) & (xx < w2)
     out = feat_f[b_ids[:, None, None], :, yy.clamp(0, h2 - 1), xx.clamp(0, w2 - 1)]  # K×win×win×C
     if not bool(inside.all()):
-        out = out * inside[..., None].to(out.dtype)
+        out = torch.where(inside[..., None], out, out.new_zeros(()))
     return out.reshape(out.shape[0], win * win, -1)
 
 

@@ -44,12 +44,13 @@ def _needed(mask: Optional[torch.Tensor]) -> Optional[torch.Tensor]:
 
 
 def elu_feature_map(x: torch.Tensor) -> torch.Tensor:
-    """φ(x) = elu(x) + 1, written as exp(min(x, 0)) + max(x, 0): the same values to 1 ulp, and
-    2.5× faster on CPU than PyTorch's elu kernel followed by the addition."""
+    """φ(x) = elu(x) + 1, written as exp(min(x, 0)) + relu(x): the same values to 1 ulp and the
+    same gradient (relu's is 0 at x = 0, so exactly one half passes it there), and 2.5× faster on
+    CPU than PyTorch's elu kernel followed by the addition."""
     e = torch.exp(x.clamp(max=0))
     if torch.is_grad_enabled() and x.requires_grad:  # exp's backward reads its output
-        return e + x.clamp(min=0)
-    return e.add_(x.clamp(min=0))
+        return e + torch.relu(x)
+    return e.add_(torch.relu(x))
 
 
 class LinearAttention(nn.Module):
@@ -241,10 +242,13 @@ class RecFormer(nn.Module):
         The branches (GPAL, PWL, LPFFN's convolutions and MLP) run in the dtype of this layer's
         weights, the residual sum M_F = U + … in u's: with bfloat16 weights and a float32 stream
         (the matcher's ``precision: bf16``) the stream keeps float32 and U and R are cast once per
-        layer, where autocast would cast at every product. Same weights and input dtypes: no cast."""
+        layer, where autocast would cast at every product. Weights as wide as the stream: no cast."""
         dt = self.lpffn.mlp[0].weight.dtype
-        ub = u.to(dt)
-        rb = ub if r is u else r.to(dt)
+        if torch.finfo(dt).bits < torch.finfo(u.dtype).bits:  # narrower weights: cast the inputs once
+            ub = u.to(dt)
+            rb = ub if r is u else r.to(dt)
+        else:  # as before (autocast training casts a narrower stream at each product itself)
+            ub, rb = u, r
         if self.attention_kind == "gpal":
             m = self.pwl(*self.gpal(ub, rb, hw_u, u_mask, r_mask))
         else:

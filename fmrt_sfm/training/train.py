@@ -237,9 +237,18 @@ def train(cfg: TrainConfig) -> Path:
         val_real = validation_pairs(Path(v["labels"]), Path(v["images"]), num_pairs=int(v.get("pairs", 48)),
                                     split=v.get("split", "val"))
         logger.info("real validation: %d pairs of %d scenes", len(val_real), len({p.labels.scene for p in val_real}))
-    best = {"value": -float("inf"), "step": None}
+    # the best score so far, with the validation protocol it was measured by: a resumed run whose
+    # config scores differently (another number of RANSAC runs) starts its selection afresh
+    runs_now = int(cfg.val_real.get("ransac_runs", 1)) if cfg.val_real else 1
+    best = {"value": -float("inf"), "step": None, "ransac_runs": runs_now}
     if ckpt.is_file():
-        best = dict(torch.load(ckpt, map_location="cpu", weights_only=True).get("best", best)) or best
+        stored = dict(torch.load(ckpt, map_location="cpu", weights_only=True).get("best", best)) or best
+        if int(stored.get("ransac_runs", 1)) == runs_now:
+            best = stored
+        elif stored.get("step") is not None:
+            logger.warning("the best checkpoint so far (step %s, %s %.3f) was scored with %d RANSAC run(s) per "
+                           "pair, this config scores with %d: checkpoint selection starts again", stored["step"],
+                           cfg.select_on, stored["value"], int(stored.get("ransac_runs", 1)), runs_now)
     if rank == 0:
         (out / "train_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
         logger.info("training %s (%.2f M trainable params) on %s, lr %.2e, batch %d×%d, %d steps",
@@ -309,7 +318,7 @@ def train(cfg: TrainConfig) -> Path:
                 logger.info("validation @%d: %s", step, {k: round(v, 4) for k, v in last_val.items()})
                 score = last_val.get(cfg.select_on)
                 if score is not None and score > best["value"]:
-                    best = {"value": float(score), "step": step}
+                    best = {"value": float(score), "step": step, "ransac_runs": runs_now}
                     card = training_card(cfg, step, wall_before + time.time() - t0, last_val, world, device, base_lr,
                                          parent, val_step)
                     card["selected_on"] = {"metric": cfg.select_on, "value": float(score), "step": step}

@@ -153,13 +153,15 @@ def validate_real(match: MatchFn, pairs: Sequence[RealPair], grayscale: bool = F
     convention) on every pair; returns (summary, per-pair records). ``ransac_runs``: as
     :func:`evaluate_pair`."""
     records = []
-    t0 = time.perf_counter()
+    seconds = 0.0  # matching only (image reads and the pose estimates are not the matcher's time)
     it = progress(pairs) if progress else pairs
     for p in it:
         im0, im1 = p.images(grayscale)
+        t0 = time.perf_counter()
         k0, k1 = match(im0, im1)
+        seconds += time.perf_counter() - t0
         records.append(evaluate_pair(k0, k1, p, ransac_runs=ransac_runs))
-    summary = summarize(records, time.perf_counter() - t0)
+    summary = summarize(records, seconds)
     summary["real_ransac_runs"] = max(1, ransac_runs)
     return summary, records
 
