@@ -71,10 +71,9 @@ class FMRTMatcher(BaseMatcher):
     * ``precision``: ``"fp32"`` (default) or ``"bf16"``: the backbone runs under bfloat16 autocast
       and the RecFormer layers with bfloat16 weights (:func:`bf16_transformers`); coarse matching
       (dual softmax, mutual NN, ρ) and the fine stage's window correlation and expectation stay
-      float32. An opt-in for CPUs with native bf16
-      (AMX / AVX512-BF16: faster there; elsewhere emulated, expect it slower); the matches are
-      close to, not equal to, float32's (docs/design.md "bfloat16").
-    """
+      float32. An opt-in for CPUs with native bf16 (AMX / AVX512-BF16: faster there; elsewhere
+      emulated, expect it slower); the matches are close to, not equal to, float32's
+      (docs/design.md "bfloat16")."""
 
     default_conf = {
         "name": "fmrt",

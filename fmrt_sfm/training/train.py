@@ -310,8 +310,7 @@ def train(cfg: TrainConfig) -> Path:
                     with torch.inference_mode():
                         last_val.update(validate_real(fmrt_match_fn(model, int(cfg.val_real.get("resize", 640)),
                                                                     bool(cfg.val_real.get("scale_search", False))),
-                                                      val_real,
-                                                      ransac_runs=int(cfg.val_real.get("ransac_runs", 1)))[0])
+                                                      val_real, ransac_runs=runs_now)[0])
                     model.train()
                 log_f.write(json.dumps({"step": step, **last_val}) + "\n")
                 log_f.flush()

@@ -115,9 +115,10 @@ def evaluate_pair(k0: np.ndarray, k1: np.ndarray, pair: RealPair, thresh_px: flo
     ``errs``: AUCs over them average out which samples one RANSAC run happened to draw, the
     largest part of the validation's run-to-run noise (docs/training.md). ``err`` is the first
     run's, on the matches as given (the single-run protocol)."""
+    runs = max(1, ransac_runs)
     k0, k1 = np.asarray(k0, np.float64).reshape(-1, 2), np.asarray(k1, np.float64).reshape(-1, 2)
     rec: Dict[str, Any] = {"pair": pair.name, "matches": len(k0), "err": float("inf"), "epi": np.zeros(0),
-                           "errs": [float("inf")] * max(1, ransac_runs)}
+                           "errs": [float("inf")] * runs}
     if len(k0) == 0:
         return rec
     n0, n1 = unproject(pair.cams[0], k0), unproject(pair.cams[1], k1)
@@ -128,7 +129,7 @@ def evaluate_pair(k0: np.ndarray, k1: np.ndarray, pair: RealPair, thresh_px: flo
     thresh = thresh_px / np.mean([f0, f1])
     errs = [_pose_error(n0, n1, pair.T_0to1, thresh)]
     rng = np.random.default_rng(0)
-    for _ in range(1, max(1, ransac_runs)):
+    for _ in range(1, runs):
         o = rng.permutation(len(n0))
         errs.append(_pose_error(n0[o], n1[o], pair.T_0to1, thresh))
     rec["err"], rec["errs"] = errs[0], errs
