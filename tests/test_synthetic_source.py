@@ -144,3 +144,35 @@ def test_textures_from_training_photos_only(shared_data):
     assert ds.photo_paths == train and not set(val) & set(ds.photo_paths)
     item = ds[0]
     assert item["source"] == "rendered" and float(item["image0"].std()) > 0.02
+
+
+def _rotation_deg(item):
+    R = item["T_0to1"][:3, :3].double().numpy()
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+def test_object_scenes_turn_around_boxes_with_exact_geometry():
+    """``object`` scenes: pairs around a few boxes, turned further than rooms and streets at the
+    same source max_angle, and still exact (depth warp lands on the same surface)."""
+    import cv2
+
+    obj = RenderedPairs(size=(160, 120), length=16, seed=6, scenes=("object",), photometric=0.0)
+    room = RenderedPairs(size=(160, 120), length=16, seed=6, scenes=("room",), photometric=0.0)
+    assert obj.scene(0).kind == "object" and all(f.max_angle == 80.0 for f in obj.scene(0).focus)
+    assert np.median([_rotation_deg(obj[i]) for i in range(8)]) > np.median([_rotation_deg(room[i]) for i in range(8)])
+    for i in range(3):
+        item = obj[i]
+        xs, ys, p, z1 = _warp(item)
+        xi, yi = np.round(p[:, 0]).astype(int), np.round(p[:, 1]).astype(int)
+        inb = (z1 > 0) & (xi >= 0) & (yi >= 0) & (xi < 160) & (yi < 120)
+        same = np.abs(item["depth1"].numpy()[yi[inb], xi[inb]] - z1[inb]) < 0.03 * z1[inb]
+        assert same.sum() > 0.1 * len(xs)
+        m = p[inb][same].astype(np.float32)
+        g0 = item["image0"][0].numpy()[ys[inb][same], xs[inb][same]]
+        g1 = cv2.remap(item["image1"][0].numpy(), m[:, 0][None], m[:, 1][None], cv2.INTER_LINEAR)[0]
+        assert np.corrcoef(g0, g1)[0, 1] > 0.7
+
+
+def test_unknown_scene_kind_is_refused_with_the_known_ones():
+    with pytest.raises(ValueError, match="object"):
+        RenderedPairs(size=(96, 64), scenes=("forest",))

@@ -181,6 +181,7 @@ class Scene:
     focus: List[Focus] = field(default_factory=list)
     sky: Optional[Tuple[Sequence[float], Sequence[float]]] = None  # (top RGB, horizon RGB) or None: black
     name: str = ""
+    pair_angle: Optional[float] = None  # largest viewing-direction change (deg) of this scene's pairs, or the source's
 
     def add(self, quad: Quad) -> Quad:
         self.quads.append(quad)
@@ -516,7 +517,50 @@ def plane_scene(rng: np.random.Generator, textures: TextureFactory, size: float 
     return scene
 
 
-SCENES = {"room": room_scene, "street": street_scene}
+def object_scene(rng: np.random.Generator, textures: TextureFactory, n_objects: Optional[int] = None,
+                 name: str = "object") -> Scene:
+    """A few boxes clustered in the middle of a room (its walls the background), seen from around:
+    the cameras look only at the boxes' sides, from up to 80° off a side's normal, and pairs may
+    turn by up to ``pair_angle`` = 80° around them — the wide viewpoint changes around one object
+    (turntables, object captures) that rooms and streets, where a camera faces a wall, lack."""
+    scene = room_scene(rng, textures, n_boxes=0, name=name)
+    scene.kind, scene.pair_angle = "object", 80.0
+    scene.focus.clear()  # the walls are background only
+    cx, cy = 0.5 * (scene.free_lo[0] + scene.free_hi[0]), 0.5 * (scene.free_lo[1] + scene.free_hi[1])
+    light = rng.normal(size=3)
+    light[2] = abs(light[2]) + 0.5
+    light /= np.linalg.norm(light)
+    n = int(rng.integers(2, 6)) if n_objects is None else n_objects
+    placed: List[Tuple[float, float, float, float]] = []  # (x, y, radius, height)
+    for b in range(n):
+        sx, sy, sz = rng.uniform(0.25, 0.9), rng.uniform(0.25, 0.9), rng.uniform(0.25, 0.9)
+        r = 0.5 * math.hypot(sx, sy)
+        z0 = 0.0
+        if placed and rng.random() < 0.3:  # stacked on an earlier box that is wider than this one
+            px, py, pr, ph = placed[int(rng.integers(len(placed)))]
+            if pr > r + 0.05:
+                x, y, z0 = px, py, ph
+            else:
+                continue
+        else:
+            for _ in range(30):
+                a, d = rng.uniform(0, 2 * math.pi), rng.uniform(0, 0.9)
+                x, y = cx + d * math.cos(a), cy + d * math.sin(a)
+                if all(math.hypot(x - px, y - py) > r + pr + 0.05 for px, py, pr, _ in placed):
+                    break
+            else:
+                continue
+        placed.append((x, y, r, z0 + sz))
+        _add_box(scene, rng, textures, (x, y), (sx, sy, sz), rng.uniform(0, math.pi), z0=z0, name=f"object{b}",
+                 light=light, kinds=("blobs", "tiles", "noise", "wood", "bricks"), photo_share=0.5,
+                 focus_max_angle=80.0)
+    if not scene.focus:  # every box too small to be looked at: one large one
+        _add_box(scene, rng, textures, (cx, cy), (0.8, 0.8, 0.8), 0.0, name="object", light=light,
+                 focus_max_angle=80.0)
+    return scene
+
+
+SCENES = {"room": room_scene, "street": street_scene, "object": object_scene}
 
 
 def build_scene(kind: str, rng: np.random.Generator, textures: TextureFactory, **kw) -> Scene:

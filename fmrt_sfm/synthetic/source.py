@@ -8,7 +8,8 @@ pixel is real content; pixels without a surface, e.g. sky, have depth 0), depth0
 can be mixed with ``megadepth`` in one batch (not with ``homographic``, whose samples carry
 H_0to1 instead of depth/pose).
 
-Scenes: each epoch uses ``scenes_per_epoch`` fresh scenes (rooms and streets alternating),
+Scenes: each epoch uses ``scenes_per_epoch`` fresh scenes (the ``scenes`` kinds alternating:
+rooms and streets by default; ``object`` scenes turn the camera around a few boxes, by up to 80°),
 built once per data-loader worker and cached; scene content is a function of (seed, scene id),
 and the pair drawn for index i a function of (seed, epoch, i) — deterministic like the
 homographic source. Textures are cut from the *training* part of the photo pool (the same
@@ -25,7 +26,7 @@ import torch
 
 from ..log import logger
 from .render import covisible_share, photometric_rgb, render
-from .scene import Camera, Scene, build_scene, intrinsics
+from .scene import SCENES, Camera, Scene, build_scene, intrinsics
 from .textures import PhotoPool, TextureFactory, check_photo_root
 
 
@@ -38,8 +39,8 @@ class RenderedPairs(torch.utils.data.Dataset):
                  photometric: float = 1.0, hfov: Tuple[float, float] = (45.0, 75.0), texture_size: int = 128,
                  supersample: int = 1):
         for k in scenes:
-            if k not in ("room", "street"):
-                raise ValueError(f"rendered source: unknown scene kind {k!r}; use room and/or street")
+            if k not in SCENES:
+                raise ValueError(f"rendered source: unknown scene kind {k!r}; use any of {', '.join(SCENES)}")
         if supersample < 1:
             raise ValueError("rendered source: supersample must be ≥ 1")
         self.size = (int(size[0]), int(size[1]))
@@ -99,7 +100,7 @@ class RenderedPairs(torch.utils.data.Dataset):
                 continue
             d0 = cam0.center - fo.point
             cam1 = sc.sample_view(rng, K1, W, H, focus=fo, around=d0 / np.linalg.norm(d0),
-                                  angle_range=(0.0, self.max_angle), tries=10)
+                                  angle_range=(0.0, sc.pair_angle or self.max_angle), tries=10)
             if cam1 is None:
                 continue
             # overlap on quarter-resolution geometry renders (cheap)
@@ -149,7 +150,8 @@ TRAIN_KEYS = {"weight", "photos", "root", "scenes", "scenes_per_epoch", "max_ang
 def training_source(spec: Dict[str, Any], cfg, seed: int) -> RenderedPairs:
     """Factory for ``TrainConfig.sources["rendered"]``. Keys: photos (or root; texture photo
     folder, "none" for procedural only; default: the homographic source's root), scenes
-    (["room", "street"]), scenes_per_epoch (8), max_angle (45°, largest viewing-direction change),
+    (["room", "street"]; also "object": boxes seen from around, pairs up to 80° apart),
+    scenes_per_epoch (8), max_angle (45°, largest viewing-direction change of rooms and streets),
     min_overlap (0.25), photometric (1.0), hfov ([45, 75]°), texture_size (128), supersample (1)."""
     from ..errors import UserError
     from ..datasets.folder import split_photos
