@@ -128,8 +128,10 @@ def test_bad_specs_are_user_errors(tmp_path):
     cfg = _cfg()
     with pytest.raises(UserError, match="unknown keys"):
         training_source({"photos": "none", "colour": 1}, cfg, 0)
-    with pytest.raises(UserError, match="scene kind"):
+    with pytest.raises(UserError, match="scene kind 'castle'.*object"):  # names the kinds there are
         training_source({"photos": "none", "scenes": ["castle"]}, cfg, 0)
+    src = training_source({"photos": "none", "scenes": ["room", "object"], "object_angle": 30}, cfg, 0)
+    assert src.kinds == ["room", "object"] and src.object_angle == 30.0
     ev = tmp_path / "shared" / "data" / "eval"
     ev.mkdir(parents=True)
     with pytest.raises(UserError, match="evaluation"):
@@ -151,15 +153,25 @@ def _rotation_deg(item):
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
 
 
-def test_object_scenes_turn_around_boxes_with_exact_geometry():
-    """``object`` scenes: pairs around a few boxes, turned further than rooms and streets at the
-    same source max_angle, and still exact (depth warp lands on the same surface)."""
+def test_object_scenes_turn_around_boxes_by_up_to_object_angle_with_exact_geometry():
+    """``object`` scenes: 2–5 boxes, every side a focus looked at from up to 80° off its normal;
+    pairs turn by up to ``object_angle`` (not the rooms' max_angle), and the depth warp still
+    lands on the same surface."""
     import cv2
 
+    def turn(ds, i):
+        _, c0, c1, _ = ds.sample_pair(i)
+        R = c1.R @ c0.R.T
+        return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
     obj = RenderedPairs(size=(160, 120), length=16, seed=6, scenes=("object",), photometric=0.0)
-    room = RenderedPairs(size=(160, 120), length=16, seed=6, scenes=("room",), photometric=0.0)
-    assert obj.scene(0).kind == "object" and all(f.max_angle == 80.0 for f in obj.scene(0).focus)
-    assert np.median([_rotation_deg(obj[i]) for i in range(8)]) > np.median([_rotation_deg(room[i]) for i in range(8)])
+    for k in range(6):
+        sc = obj.scene(k)
+        assert sc.kind == "object" and 2 <= len(sc.focus) // 4 <= 5  # four sides per box
+        assert all(f.max_angle == 80.0 for f in sc.focus)
+    narrow = RenderedPairs(size=(160, 120), length=16, seed=6, scenes=("object",), object_angle=20.0)
+    wide = [turn(obj, i) for i in range(12)]
+    assert max(wide) > 60 and max(turn(narrow, i) for i in range(12)) < 45  # 20° + rolls and look-at jitter
     for i in range(3):
         item = obj[i]
         xs, ys, p, z1 = _warp(item)
@@ -171,8 +183,3 @@ def test_object_scenes_turn_around_boxes_with_exact_geometry():
         g0 = item["image0"][0].numpy()[ys[inb][same], xs[inb][same]]
         g1 = cv2.remap(item["image1"][0].numpy(), m[:, 0][None], m[:, 1][None], cv2.INTER_LINEAR)[0]
         assert np.corrcoef(g0, g1)[0, 1] > 0.7
-
-
-def test_unknown_scene_kind_is_refused_with_the_known_ones():
-    with pytest.raises(ValueError, match="object"):
-        RenderedPairs(size=(96, 64), scenes=("forest",))

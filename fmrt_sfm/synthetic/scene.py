@@ -12,7 +12,9 @@ Conventions
 
 Builders: :func:`room_scene` (floor, 4 walls, ceiling, posters, furniture boxes),
 :func:`street_scene` (road and sidewalks, façades of varied heights and set-backs, kiosks, cars,
-poles, sky background), :func:`plane_scene` (one textured plane, for homography sequences).
+poles, sky background), :func:`object_scene` (boxes in a room, to be seen from around; the
+rendered training source's ``object`` kind), :func:`plane_scene` (one textured plane, for
+homography sequences).
 Everything is deterministic given the numpy Generator passed in.
 """
 from __future__ import annotations
@@ -181,7 +183,6 @@ class Scene:
     focus: List[Focus] = field(default_factory=list)
     sky: Optional[Tuple[Sequence[float], Sequence[float]]] = None  # (top RGB, horizon RGB) or None: black
     name: str = ""
-    pair_angle: Optional[float] = None  # largest viewing-direction change (deg) of this scene's pairs, or the source's
 
     def add(self, quad: Quad) -> Quad:
         self.quads.append(quad)
@@ -519,43 +520,41 @@ def plane_scene(rng: np.random.Generator, textures: TextureFactory, size: float 
 
 def object_scene(rng: np.random.Generator, textures: TextureFactory, n_objects: Optional[int] = None,
                  name: str = "object") -> Scene:
-    """A few boxes clustered in the middle of a room (its walls the background), seen from around:
-    the cameras look only at the boxes' sides, from up to 80° off a side's normal, and pairs may
-    turn by up to ``pair_angle`` = 80° around them — the wide viewpoint changes around one object
-    (turntables, object captures) that rooms and streets, where a camera faces a wall, lack."""
+    """Two to five boxes clustered in the middle of a room (its walls the background), to be seen
+    from around: the cameras look only at the boxes' sides, from up to 80° off a side's normal.
+    The rendered source turns its object pairs by up to its ``object_angle`` (80°) — the wide
+    viewpoint changes around one object (turntables, object captures) that rooms and streets,
+    where a camera faces a wall, lack. A box stands on the floor or on the free top of a larger
+    one, inside that top's inscribed circle, so boxes neither intersect nor overhang."""
     scene = room_scene(rng, textures, n_boxes=0, name=name)
-    scene.kind, scene.pair_angle = "object", 80.0
+    scene.kind = "object"
     scene.focus.clear()  # the walls are background only
     cx, cy = 0.5 * (scene.free_lo[0] + scene.free_hi[0]), 0.5 * (scene.free_lo[1] + scene.free_hi[1])
     light = rng.normal(size=3)
     light[2] = abs(light[2]) + 0.5
     light /= np.linalg.norm(light)
-    n = int(rng.integers(2, 6)) if n_objects is None else n_objects
-    placed: List[Tuple[float, float, float, float]] = []  # (x, y, radius, height)
+    n = int(rng.integers(2, 6)) if n_objects is None else max(1, n_objects)
+    floor: List[Tuple[float, float, float]] = []  # (x, y, half-diagonal) of the boxes on the floor
+    tops: List[Tuple[float, float, float, float]] = []  # free tops: (x, y, inscribed radius, height)
     for b in range(n):
-        sx, sy, sz = rng.uniform(0.25, 0.9), rng.uniform(0.25, 0.9), rng.uniform(0.25, 0.9)
+        # sides > 0.3 m: every side is a focus (_add_box)
+        sx, sy, sz = rng.uniform(0.32, 0.9), rng.uniform(0.32, 0.9), rng.uniform(0.32, 0.9)
         r = 0.5 * math.hypot(sx, sy)
-        z0 = 0.0
-        if placed and rng.random() < 0.3:  # stacked on an earlier box that is wider than this one
-            px, py, pr, ph = placed[int(rng.integers(len(placed)))]
-            if pr > r + 0.05:
-                x, y, z0 = px, py, ph
-            else:
-                continue
+        fits = [k for k, t in enumerate(tops) if t[2] >= r]
+        if fits and rng.random() < 0.3:  # on a free top that holds this box at any yaw
+            x, y, _, z0 = tops.pop(fits[int(rng.integers(len(fits)))])
         else:
-            for _ in range(30):
-                a, d = rng.uniform(0, 2 * math.pi), rng.uniform(0, 0.9)
-                x, y = cx + d * math.cos(a), cy + d * math.sin(a)
-                if all(math.hypot(x - px, y - py) > r + pr + 0.05 for px, py, pr, _ in placed):
+            for _ in range(50):
+                a, d = rng.uniform(0, 2 * math.pi), rng.uniform(0, 0.9 + 0.1 * len(floor))
+                x, y, z0 = cx + d * math.cos(a), cy + d * math.sin(a), 0.0
+                if all(math.hypot(x - px, y - py) > r + pr + 0.05 for px, py, pr in floor):
                     break
             else:
                 continue
-        placed.append((x, y, r, z0 + sz))
+            floor.append((x, y, r))
+        tops.append((x, y, 0.5 * min(sx, sy), z0 + sz))
         _add_box(scene, rng, textures, (x, y), (sx, sy, sz), rng.uniform(0, math.pi), z0=z0, name=f"object{b}",
                  light=light, kinds=("blobs", "tiles", "noise", "wood", "bricks"), photo_share=0.5,
-                 focus_max_angle=80.0)
-    if not scene.focus:  # every box too small to be looked at: one large one
-        _add_box(scene, rng, textures, (cx, cy), (0.8, 0.8, 0.8), 0.0, name="object", light=light,
                  focus_max_angle=80.0)
     return scene
 

@@ -9,7 +9,8 @@ can be mixed with ``megadepth`` in one batch (not with ``homographic``, whose sa
 H_0to1 instead of depth/pose).
 
 Scenes: each epoch uses ``scenes_per_epoch`` fresh scenes (the ``scenes`` kinds alternating:
-rooms and streets by default; ``object`` scenes turn the camera around a few boxes, by up to 80°),
+rooms and streets by default; ``object`` scenes turn the camera around a few boxes, by up to
+``object_angle`` = 80°),
 built once per data-loader worker and cached; scene content is a function of (seed, scene id),
 and the pair drawn for index i a function of (seed, epoch, i) — deterministic like the
 homographic source. Textures are cut from the *training* part of the photo pool (the same
@@ -37,7 +38,7 @@ class RenderedPairs(torch.utils.data.Dataset):
                  photos: Optional[Sequence[Path]] = None, scenes: Sequence[str] = ("room", "street"),
                  scenes_per_epoch: int = 8, max_angle: float = 45.0, min_overlap: float = 0.25,
                  photometric: float = 1.0, hfov: Tuple[float, float] = (45.0, 75.0), texture_size: int = 128,
-                 supersample: int = 1):
+                 supersample: int = 1, object_angle: float = 80.0):
         for k in scenes:
             if k not in SCENES:
                 raise ValueError(f"rendered source: unknown scene kind {k!r}; use any of {', '.join(SCENES)}")
@@ -51,6 +52,7 @@ class RenderedPairs(torch.utils.data.Dataset):
         self.kinds = list(scenes)
         self.scenes_per_epoch = max(1, int(scenes_per_epoch))
         self.max_angle = float(max_angle)
+        self.object_angle = float(object_angle)
         self.min_overlap = float(min_overlap)
         self.photometric = float(photometric)
         self.hfov = tuple(hfov)
@@ -100,7 +102,8 @@ class RenderedPairs(torch.utils.data.Dataset):
                 continue
             d0 = cam0.center - fo.point
             cam1 = sc.sample_view(rng, K1, W, H, focus=fo, around=d0 / np.linalg.norm(d0),
-                                  angle_range=(0.0, sc.pair_angle or self.max_angle), tries=10)
+                                  angle_range=(0.0, self.object_angle if sc.kind == "object" else self.max_angle),
+                                  tries=10)
             if cam1 is None:
                 continue
             # overlap on quarter-resolution geometry renders (cheap)
@@ -143,15 +146,16 @@ class RenderedPairs(torch.utils.data.Dataset):
         return out
 
 
-TRAIN_KEYS = {"weight", "photos", "root", "scenes", "scenes_per_epoch", "max_angle", "min_overlap", "photometric",
-              "hfov", "texture_size", "supersample"}
+TRAIN_KEYS = {"weight", "photos", "root", "scenes", "scenes_per_epoch", "max_angle", "object_angle", "min_overlap",
+              "photometric", "hfov", "texture_size", "supersample"}
 
 
 def training_source(spec: Dict[str, Any], cfg, seed: int) -> RenderedPairs:
     """Factory for ``TrainConfig.sources["rendered"]``. Keys: photos (or root; texture photo
     folder, "none" for procedural only; default: the homographic source's root), scenes
-    (["room", "street"]; also "object": boxes seen from around, pairs up to 80° apart),
-    scenes_per_epoch (8), max_angle (45°, largest viewing-direction change of rooms and streets),
+    (["room", "street"]; also "object": boxes seen from around), scenes_per_epoch (8), max_angle
+    (45°, largest viewing-direction change of room and street pairs), object_angle (80°, the same
+    for object pairs),
     min_overlap (0.25), photometric (1.0), hfov ([45, 75]°), texture_size (128), supersample (1)."""
     from ..errors import UserError
     from ..datasets.folder import split_photos
@@ -168,8 +172,8 @@ def training_source(spec: Dict[str, Any], cfg, seed: int) -> RenderedPairs:
         photos, _ = split_photos(Path(root))
     else:
         logger.warning("training source rendered: no photo folder; procedural textures only")
-    kw = {k: spec[k] for k in ("scenes", "scenes_per_epoch", "max_angle", "min_overlap", "photometric",
-                               "texture_size", "supersample") if k in spec}
+    kw = {k: spec[k] for k in ("scenes", "scenes_per_epoch", "max_angle", "object_angle", "min_overlap",
+                               "photometric", "texture_size", "supersample") if k in spec}
     if "hfov" in spec:
         kw["hfov"] = tuple(spec["hfov"])
     try:
