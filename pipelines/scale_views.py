@@ -2,7 +2,7 @@
 
     python -m pipelines.scale_views [--weights W.pt] [--resize 840] [--pairs 48] \\
         [--ransac-runs 16] [--json F] [--npz F]
-    python -m pipelines.scale_views --from-json F      # re-score the rules, no network
+    python -m pipelines.scale_views --from-json F [--npz F] [--json OUT]   # re-score, no network
 
 On every real validation pair (fmrt_sfm.training.validation: the 5 validation scenes of the
 declared split, never the test sets) the network runs on all five scale views of the scale
@@ -16,10 +16,13 @@ network runs per pair is printed:
 
 - ``as given``: no scale search;
 - ``shipped``: the trunk proposes one rescaled view (margin 1.3), the larger share decides;
+- ``… + ½ toward trunk``: the shipped candidates plus the ½-scale view (image 0 shrunk by 1/2 or
+  enlarged by 2) whose trunk score is the higher of the two;
 - ``share, all 5``: every view, the larger share decides;
 - ``F inliers @t px``: the shipped candidates, those plus the ½-scale view in the direction
   the trunk prefers, or every view: the most F inliers decide (or the most per coarse cell);
-- ``oracle``: the view with the lowest median pose error (the ceiling of any judge).
+- ``oracle``: the view with the lowest median pose error over the RANSAC runs, which no judge
+  can know (close to, not exactly, the best any per-pair choice could score).
 
 The per-view matches go to --npz, so that new rules can be scored without the network.
 """
@@ -104,6 +107,7 @@ def rules(rec: list) -> dict:
     plus = sorted(set(cand) | {toward_trunk(rec)})
     every = list(range(len(rec)))
     out = {"as given": 0, "shipped": first(cand, lambda r: r["share"]),
+           "share, shipped + ½ toward trunk": first(plus, lambda r: r["share"]),
            "share, all 5": first(every, lambda r: r["share"])}
     for t in F_THRESHOLDS:
         key = lambda r, t=t: r[f"F@{t:g}"]  # noqa: E731
@@ -111,7 +115,7 @@ def rules(rec: list) -> dict:
         out[f"F inliers @{t:g} px, shipped + ½ toward trunk"] = first(plus, key)
         out[f"F inliers @{t:g} px, all 5"] = first(every, key)
         out[f"F inliers / cells @{t:g} px, all 5"] = first(every, lambda r, t=t: r[f"F@{t:g}"] / max(r["cells"], 1))
-    out["oracle"] = min(every, key=lambda i: (np.median(rec[i]["errs"]), i))
+    out["oracle: lowest median error"] = min(every, key=lambda i: (np.median(rec[i]["errs"]), i))
     return out
 
 
@@ -174,8 +178,11 @@ def main(argv=None) -> int:
             for i, r in enumerate(d["per_pair"]):
                 for j, view in enumerate(r):
                     view.update({f"F@{t:g}": f_inliers(z[f"{i}_{j}_k0"], z[f"{i}_{j}_k1"], t) for t in F_THRESHOLDS})
-        print_table(table(d["per_pair"]), f"{a.from_json}: {len(d['pairs'])} validation pairs, {d['resize']} px, "
+        d["table"], d["kept"] = table(d["per_pair"]), [rules(r) for r in d["per_pair"]]
+        print_table(d["table"], f"{a.from_json}: {len(d['pairs'])} validation pairs, {d['resize']} px, "
                     f"{d['ransac_runs']} RANSAC runs per pair and view")
+        if a.json:
+            a.json.write_text(json.dumps(d, indent=1))
         return 0
     if a.weights is not None and not a.weights.is_file():
         print(f"error: {a.weights}: no such weight file", file=sys.stderr)

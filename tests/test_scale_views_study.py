@@ -58,8 +58,8 @@ def test_rules_keep_the_judges_view_and_the_oracle_the_lowest_median_error():
     assert k["as given"] == 0
     assert k["share, all 5"] == 2  # the largest share, whatever its error
     assert k["F inliers @1 px, all 5"] == 1
-    assert k["oracle"] == 4  # median 1.5 beats view 3's median 40.5
+    assert k["oracle: lowest median error"] == 4  # median 1.5 beats view 3's median 40.5
     tab = table([recs, recs])
-    assert tab["oracle"]["auc@10"] > tab["F inliers @1 px, all 5"]["auc@10"] > tab["as given"]["auc@10"]
-    assert tab["as given"]["views_per_pair"] == 1 and tab["oracle"]["views_per_pair"] == len(VIEWS)
+    assert tab["oracle: lowest median error"]["auc@10"] > tab["F inliers @1 px, all 5"]["auc@10"] > tab["as given"]["auc@10"]
+    assert tab["as given"]["views_per_pair"] == 1 and tab["oracle: lowest median error"]["views_per_pair"] == len(VIEWS)
     assert np.isclose(tab["share, all 5"]["auc@20"], 0.0)  # 90° errors everywhere: nothing under 20°
