@@ -54,12 +54,18 @@ def test_rules_keep_the_judges_view_and_the_oracle_the_lowest_median_error():
     recs = [_rec(VIEWS[0], 0.5, 30, [40.0] * 4), _rec(VIEWS[1], 0.2, 90, [2.0] * 4),
             _rec(VIEWS[2], 0.7, 10, [90.0] * 4), _rec(VIEWS[3], 0.1, 5, [1.0, 1.0, 80.0, 80.0]),
             _rec(VIEWS[4], 0.1, 5, [1.5] * 4)]
+    recs[3]["trunk"] = 2.0  # the trunk proposes view 3 (beats the view as given by more than 1.3×)
+    assert shipped_candidates(recs) == [0, 3]
     k = rules(recs)
     assert k["as given"] == 0
+    assert k["shipped"] == 0  # share 0.5 against view 3's 0.1
+    assert k["share, shipped + ½ toward trunk"] == 2  # ties of the two ½ views' trunk scores go to shrinking image 0
+    assert k["F inliers @1 px, shipped + ½ toward trunk"] == 0
     assert k["share, all 5"] == 2  # the largest share, whatever its error
     assert k["F inliers @1 px, all 5"] == 1
     assert k["oracle: lowest median error"] == 4  # median 1.5 beats view 3's median 40.5
     tab = table([recs, recs])
     assert tab["oracle: lowest median error"]["auc@10"] > tab["F inliers @1 px, all 5"]["auc@10"] > tab["as given"]["auc@10"]
     assert tab["as given"]["views_per_pair"] == 1 and tab["oracle: lowest median error"]["views_per_pair"] == len(VIEWS)
+    assert tab["shipped"]["views_per_pair"] == 2 and tab["share, shipped + ½ toward trunk"]["views_per_pair"] == 3
     assert np.isclose(tab["share, all 5"]["auc@20"], 0.0)  # 90° errors everywhere: nothing under 20°
