@@ -56,29 +56,24 @@ def run_views(matcher, pair, ransac_runs: int) -> list:
     """Per view: matches in stored-image pixels and their scores (see the module's docstring)."""
     import torch
 
-    from fmrt_sfm.model.search import match_views, rescaled, view_scores, SEARCH_SCALES
-    from fmrt_sfm.matchers.fmrt import finalize_matches, to_original
+    from fmrt_sfm.model.search import SEARCH_SCALES, match_views, view_scores
     from fmrt_sfm.training.validation import evaluate_pair
 
     im0, im1 = pair.images(True)
     f0, f1 = matcher.extract(matcher.prepare(im0)), matcher.extract(matcher.prepare(im1))
     trunk = view_scores(f0, f1)
+    h0, w0 = int(f0["mask"][0].any(1).sum()), int(f0["mask"][0].any(0).sum())  # valid 1/8 cells of image 0
     out = []
     for v in VIEWS:
         with torch.inference_mode():
             res, fac = match_views(matcher.model, f0, f1, (f0["image"], f0["mask"]), (f1["image"], f1["mask"]),
                                    [v], matcher.conf["max_num_matches"])
         f = SEARCH_SCALES[v[1]] if v[1] else 1.0 / SEARCH_SCALES[v[2]] if v[2] else 1.0
-        m0 = rescaled(f0["image"], f0["mask"], f)[1] if f != 1.0 else f0["mask_c"]
-        cells = min(int(m0.sum()), int(f1["mask_c"].sum()))
-        if res is None:
-            k0 = k1 = np.zeros((0, 2), np.float32)
-        else:
-            s0 = f0["scale"] if fac is None else f0["scale"] * fac
-            k0, k1, _ = finalize_matches(to_original(res["keypoints0"], s0).float(),
-                                         to_original(res["keypoints1"], f1["scale"]).float(),
-                                         res["confidence"].float(), f1["image_size"], matcher.conf["max_num_matches"])
-            k0, k1 = k0.cpu().numpy(), k1.cpu().numpy()
+        # image 0's valid cells in this view, as search.rescaled sizes it (sides rounded to whole cells)
+        n0 = max(1, round(h0 * f)) * max(1, round(w0 * f)) if f != 1.0 else int(f0["mask_c"].sum())
+        cells = min(n0, int(f1["mask_c"].sum()))
+        r = matcher.pair_output(res, fac, f0, f1)
+        k0, k1 = r["keypoints0"], r["keypoints1"]
         raw = 0 if res is None else int(res["keypoints0"].shape[0])
         rec = evaluate_pair(k0, k1, pair, ransac_runs=ransac_runs)
         out.append({"view": list(v), "matches": len(k0), "cells": cells, "share": raw / max(cells, 1), "trunk": trunk[v],
@@ -88,11 +83,12 @@ def run_views(matcher, pair, ransac_runs: int) -> list:
 
 
 def shipped_candidates(rec: list, margin: float = 1.3) -> list:
-    """Indices of the views the shipped rule runs: as given, plus the trunk's best rescaled view
-    where it beats the view as given by ``margin`` (search.candidate_views without turns)."""
-    trunk = [r["trunk"] for r in rec]
-    best = max(range(len(rec)), key=lambda i: (trunk[i], -sum(rec[i]["view"][1:])))
-    return [0, best] if best and trunk[best] > margin * trunk[0] else [0]
+    """Indices of the views the shipped rule runs (search.candidate_views, no turns), from the
+    trunk scores stored per view."""
+    from fmrt_sfm.model.search import candidates_from_scores
+
+    views = [tuple(r["view"]) for r in rec]
+    return [views.index(v) for v in candidates_from_scores({v: r["trunk"] for v, r in zip(views, rec)}, 1, margin)]
 
 
 def toward_trunk(rec: list) -> int:

@@ -223,6 +223,12 @@ class FMRTMatcher(BaseMatcher):
         with self._autocast():
             out, f0 = match_views(self.model, feats0, feats1, (feats0.get("image"), feats0.get("mask")),
                                   (feats1.get("image"), feats1.get("mask")), views, self.conf["max_num_matches"])
+        return self.pair_output(out, f0, feats0, feats1)
+
+    def pair_output(self, out: Optional[Dict[str, torch.Tensor]], f0, feats0: Dict[str, Any],
+                    feats1: Dict[str, Any]) -> Dict[str, np.ndarray]:
+        """:func:`match_views`' (matches, f0) of two :meth:`extract` outputs → the unified schema
+        (original pixels; see :meth:`match`)."""
         if out is None:
             return empty_pair()
         scale0 = feats0["scale"] if f0 is None else feats0["scale"] * f0

@@ -172,8 +172,11 @@ def candidate_views(feats0: Dict[str, Any], feats1: Dict[str, Any], ratio: float
                     scale_margin: float = 1.3) -> list:
     """The views to run the network on: the pair as given (at :func:`pick_turn`'s turn), and the
     trunk's proposal (:func:`choose_view`) when that is a rescaled one."""
-    scores = view_scores(feats0, feats1, ratio)
-    n_turns = feats1["rot_desc"].shape[0]
+    return candidates_from_scores(view_scores(feats0, feats1, ratio), feats1["rot_desc"].shape[0], scale_margin)
+
+
+def candidates_from_scores(scores: Dict[tuple, float], n_turns: int, scale_margin: float = 1.3) -> list:
+    """:func:`candidate_views` from :func:`view_scores` already computed (``n_turns`` of image 1)."""
     full = (pick_turn([scores[(k, 0, 0)] for k in range(n_turns)]), 0, 0)
     best = _best_view(scores, n_turns, scale_margin)
     return [full] if best == full else [full, best]
