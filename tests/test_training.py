@@ -103,6 +103,37 @@ def test_a_continuation_card_names_its_parent_and_sums_the_lineage(tmp_path):
     assert "every 24 steps" in card["recipe"]  # the run's own schedule (8 epochs of 3 steps)
 
 
+def test_weight_average_is_the_ema_of_the_steps_and_survives_a_resume(tmp_path):
+    """ema_decay: exports and validation hold the average; after step 1 it is the step-1 weights,
+    after step 2 with decay 0.5 the mean of steps 1 and 2; a resumed run continues the same average."""
+    train(_cfg(tmp_path / "one", max_steps=1, ckpt_every=1, ema_decay=0.5))
+    train(_cfg(tmp_path / "two", max_steps=2, ckpt_every=1, ema_decay=0.5))
+    train(_cfg(tmp_path / "resumed", max_steps=1, ckpt_every=1, ema_decay=0.5))
+    train(_cfg(tmp_path / "resumed", max_steps=2, ckpt_every=1, ema_decay=0.5))
+    one = torch.load(tmp_path / "one" / "last.pt", weights_only=True)
+    two = torch.load(tmp_path / "two" / "last.pt", weights_only=True)
+    res = torch.load(tmp_path / "resumed" / "last.pt", weights_only=True)
+    ema1 = {k[len("module."):]: v for k, v in one["ema"].items() if k.startswith("module.")}
+    ema2 = {k[len("module."):]: v for k, v in two["ema"].items() if k.startswith("module.")}
+    moved = 0
+    for k, w2 in two["model"].items():
+        if not w2.is_floating_point():
+            continue
+        w1 = one["model"][k]
+        assert torch.equal(ema1[k], w1), k  # the first update copies the weights
+        assert torch.allclose(ema2[k], 0.5 * w1 + 0.5 * w2, atol=1e-6), k
+        assert torch.equal(res["ema"]["module." + k], two["ema"]["module." + k]), k
+        moved += int(not torch.equal(w1, w2))
+    assert moved > 0  # the raw weights did move between the steps, so the average is not trivially equal
+    _, sd, card = read_weights(tmp_path / "two" / "fmrt_cpu.pt")
+    for k, v in sd.items():
+        if v.is_floating_point():
+            assert torch.equal(v, ema2[k].half()), k  # the export is the average, not the raw step-2 weights
+    assert card["weights"] == "exponential moving average, decay 0.5"
+    with pytest.raises(ValueError, match="ema_decay"):
+        train(_cfg(tmp_path / "bad", ema_decay=1.0))
+
+
 def test_resume_refuses_a_different_model_config(tmp_path):
     train(_cfg(tmp_path / "r", max_steps=2))
     with pytest.raises(RuntimeError, match="another model config"):

@@ -80,6 +80,10 @@ class TrainConfig:
     # ``select_on`` is also exported as OUT/best_<export_name>
     val_real: Dict[str, Any] = field(default_factory=dict)
     select_on: str = "real_auc@10"
+    # exponential moving average of the weights (torch.optim.swa_utils), updated after every
+    # optimizer step: 0 = off; e.g. 0.998 averages over ≈ 500 steps. When on, validation, the
+    # best-checkpoint choice and the exported weights use the average, not the raw weights
+    ema_decay: float = 0.0
 
     @classmethod
     def from_dict(cls, d: Dict[str, Any]) -> "TrainConfig":
@@ -223,6 +227,21 @@ def train(cfg: TrainConfig) -> Path:
                            "name init_weights (%s)", ckpt, cfg.init_weights)
         if rank == 0:
             logger.info("resumed from %s at step %d", ckpt, step)
+    ema = None
+    if cfg.ema_decay > 0:
+        if not 0 < cfg.ema_decay < 1:
+            raise ValueError(f"ema_decay must be in [0, 1), got {cfg.ema_decay}")
+        from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+        # buffers too: the fine blocks' batch-norm statistics are averaged with their weights
+        ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay), use_buffers=True)
+        if ckpt.is_file():
+            if st.get("ema") is not None:
+                ema.load_state_dict(st["ema"])
+            elif rank == 0:
+                logger.warning("%s: has no weight average; this run's average starts from its step-%d weights",
+                               ckpt, step)
+    scored = ema.module if ema is not None else model  # what validation scores and the exports hold
     ddp_model = model
     if distributed:
         ddp_model = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
@@ -286,6 +305,8 @@ def train(cfg: TrainConfig) -> Path:
             gnorm = torch.nn.utils.clip_grad_norm_(params, cfg.clip)
             if torch.isfinite(gnorm):
                 opt.step()
+            if ema is not None:
+                ema.update_parameters(model)
             step += 1
             for k, v in losses.items():
                 acc.setdefault(k, []).append(float(v.detach()))
@@ -302,16 +323,16 @@ def train(cfg: TrainConfig) -> Path:
                             rec["loss_c"], rec.get("loss_f", float("nan")), lr, (now - t_log) / cfg.log_every)
                 t_log = now
             if rank == 0 and (val or val_real) and step % cfg.val_every == 0:
-                last_val, val_step = (validate(model, val, device) if val else {}), step
+                last_val, val_step = (validate(scored, val, device) if val else {}), step
                 if val_real:
                     from .validation import fmrt_match_fn, validate_real
 
-                    model.eval()
+                    scored.eval()
                     with torch.inference_mode():
-                        last_val.update(validate_real(fmrt_match_fn(model, int(cfg.val_real.get("resize", 640)),
+                        last_val.update(validate_real(fmrt_match_fn(scored, int(cfg.val_real.get("resize", 640)),
                                                                     bool(cfg.val_real.get("scale_search", False))),
                                                       val_real, ransac_runs=runs_now)[0])
-                    model.train()
+                    scored.train()
                 log_f.write(json.dumps({"step": step, **last_val}) + "\n")
                 log_f.flush()
                 logger.info("validation @%d: %s", step, {k: round(v, 4) for k, v in last_val.items()})
@@ -321,7 +342,7 @@ def train(cfg: TrainConfig) -> Path:
                     card = training_card(cfg, step, wall_before + time.time() - t0, last_val, world, device, base_lr,
                                          parent, val_step)
                     card["selected_on"] = {"metric": cfg.select_on, "value": float(score), "step": step}
-                    save_weights(model, out / f"best_{cfg.export_name}", card=card)
+                    save_weights(scored, out / f"best_{cfg.export_name}", card=card)
                     logger.info("best %s so far (%.3f): exported %s", cfg.select_on, score,
                                 out / f"best_{cfg.export_name}")
             out_of_time = cfg.max_minutes > 0 and (time.time() - t0) > cfg.max_minutes * 60
@@ -335,8 +356,9 @@ def train(cfg: TrainConfig) -> Path:
                 wall = wall_before + time.time() - t0
                 _atomic_save({"model": model.state_dict(), "optim": opt.state_dict(), "step": step,
                               "wall": wall, "rng": torch.get_rng_state(), "model_config": mcfg.to_dict(),
-                              "parent_json": json.dumps(parent) if parent else "", "best": best}, ckpt)
-                save_weights(model, out / cfg.export_name, card=training_card(cfg, step, wall, last_val, world,
+                              "parent_json": json.dumps(parent) if parent else "", "best": best,
+                              "ema": ema.state_dict() if ema is not None else None}, ckpt)
+                save_weights(scored, out / cfg.export_name, card=training_card(cfg, step, wall, last_val, world,
                                                                              device, base_lr, parent, val_step))
             if stop:
                 break
@@ -434,6 +456,7 @@ def training_card(cfg: TrainConfig, step: int, wall: float, val: Dict[str, float
         "hardware": f"{device.type} ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
         if device.type == "cpu" else torch.cuda.get_device_name(device),
         "torch": str(torch.__version__), "validation": val, "validation_step": val_step,
+        "weights": f"exponential moving average, decay {cfg.ema_decay:g}" if cfg.ema_decay > 0 else "last step's",
         "recipe": (f"AdamW wd {cfg.weight_decay:g}, lr {lr:.3g}, warm-up {warm:g} steps from lr/10, "
                    f"×{cfg.decay_gamma:g} every {every:g} steps after it, clip {cfg.clip:g}, "
                    f"β {get_config(cfg.preset, **cfg.model_overrides).beta:g}"),
