@@ -183,3 +183,9 @@ def test_object_scenes_turn_around_boxes_by_up_to_object_angle_with_exact_geomet
         g0 = item["image0"][0].numpy()[ys[inb][same], xs[inb][same]]
         g1 = cv2.remap(item["image1"][0].numpy(), m[:, 0][None], m[:, 1][None], cv2.INTER_LINEAR)[0]
         assert np.corrcoef(g0, g1)[0, 1] > 0.7
+
+
+def test_a_kind_named_twice_gets_twice_the_share_of_scenes():
+    src = RenderedPairs(size=(64, 48), length=4, scenes=["object", "object", "room", "street"], scenes_per_epoch=8)
+    kinds = [src.scene(i).kind for i in range(8)]
+    assert kinds.count("object") == 4 and kinds.count("room") == 2 and kinds.count("street") == 2

@@ -153,7 +153,9 @@ TRAIN_KEYS = {"weight", "photos", "root", "scenes", "scenes_per_epoch", "max_ang
 def training_source(spec: Dict[str, Any], cfg, seed: int) -> RenderedPairs:
     """Factory for ``TrainConfig.sources["rendered"]``. Keys: photos (or root; texture photo
     folder, "none" for procedural only; default: the homographic source's root), scenes
-    (["room", "street"]; also "object": boxes seen from around), scenes_per_epoch (8), max_angle
+    (["room", "street"]; also "object": boxes seen from around; the kinds take turns by scene id, so
+    a kind named twice gets twice the share, e.g. ["object", "object", "room", "street"] for half
+    objects), scenes_per_epoch (8), max_angle
     (45°, largest viewing-direction change of room and street pairs), object_angle (80°, the same
     for object pairs),
     min_overlap (0.25), photometric (1.0), hfov ([45, 75]°), texture_size (128), supersample (1)."""
