@@ -130,8 +130,18 @@ def test_weight_average_is_the_ema_of_the_steps_and_survives_a_resume(tmp_path):
         if v.is_floating_point():
             assert torch.equal(v, ema2[k].half()), k  # the export is the average, not the raw step-2 weights
     assert card["weights"] == "exponential moving average, decay 0.5"
-    with pytest.raises(ValueError, match="ema_decay"):
-        train(_cfg(tmp_path / "bad", ema_decay=1.0))
+    for bad in (1.0, -0.1):
+        with pytest.raises(ValueError, match="ema_decay"):
+            _cfg(tmp_path / "bad", ema_decay=bad)
+    assert not (tmp_path / "bad").exists()  # refused before anything is written
+
+
+def test_resuming_without_the_average_says_so(tmp_path, caplog):
+    train(_cfg(tmp_path / "r", max_steps=2, ema_decay=0.5))
+    with caplog.at_level("WARNING", logger="fmrt_sfm"):
+        train(_cfg(tmp_path / "r", max_steps=4))  # ema_decay 0 now
+    assert "holds a weight average" in caplog.text
+    assert torch.load(tmp_path / "r" / "last.pt", weights_only=True)["ema"] is None
 
 
 def test_resume_refuses_a_different_model_config(tmp_path):

@@ -85,6 +85,10 @@ class TrainConfig:
     # best-checkpoint choice and the exported weights use the average, not the raw weights
     ema_decay: float = 0.0
 
+    def __post_init__(self):
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError(f"ema_decay must be in [0, 1) (0 = off), got {self.ema_decay}")
+
     @classmethod
     def from_dict(cls, d: Dict[str, Any]) -> "TrainConfig":
         known = {f.name for f in dataclasses.fields(cls)}
@@ -229,8 +233,6 @@ def train(cfg: TrainConfig) -> Path:
             logger.info("resumed from %s at step %d", ckpt, step)
     ema = None
     if cfg.ema_decay > 0:
-        if not 0 < cfg.ema_decay < 1:
-            raise ValueError(f"ema_decay must be in [0, 1), got {cfg.ema_decay}")
         from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
         # buffers too: the fine blocks' batch-norm statistics are averaged with their weights
@@ -239,8 +241,11 @@ def train(cfg: TrainConfig) -> Path:
             if st.get("ema") is not None:
                 ema.load_state_dict(st["ema"])
             elif rank == 0:
-                logger.warning("%s: has no weight average; this run's average starts from its step-%d weights",
-                               ckpt, step)
+                logger.warning("%s: has no weight average; this run's average starts after step %d, and the "
+                               "best checkpoint so far was scored on raw weights", ckpt, step)
+    elif ckpt.is_file() and st.get("ema") is not None and rank == 0:
+        logger.warning("%s: holds a weight average but this config has ema_decay 0: it is dropped, and the "
+                       "exports hold the raw weights from now on", ckpt)
     scored = ema.module if ema is not None else model  # what validation scores and the exports hold
     ddp_model = model
     if distributed:
@@ -305,8 +310,8 @@ def train(cfg: TrainConfig) -> Path:
             gnorm = torch.nn.utils.clip_grad_norm_(params, cfg.clip)
             if torch.isfinite(gnorm):
                 opt.step()
-            if ema is not None:
-                ema.update_parameters(model)
+                if ema is not None:
+                    ema.update_parameters(model)
             step += 1
             for k, v in losses.items():
                 acc.setdefault(k, []).append(float(v.detach()))
