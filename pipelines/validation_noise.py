@@ -32,6 +32,8 @@ def main(argv=None) -> int:
     ap.add_argument("--labels", type=Path, default=Path("data/labels/train_multiview"))
     ap.add_argument("--images", type=Path, default=Path("../shared/data/train_multiview"))
     ap.add_argument("--pairs", type=int, default=48)
+    ap.add_argument("--split", choices=["val", "train"], default="val",
+                    help="train: pairs of the training scenes, to tell memorising them from a worse fit")
     ap.add_argument("--resize", type=int, default=840)
     ap.add_argument("--ransac-runs", type=int, default=16)
     ap.add_argument("--perturb", type=int, default=0, help="perturbed copies of the first weight file")
@@ -44,7 +46,7 @@ def main(argv=None) -> int:
             return 2
     tune_cpu_allocator()
     torch.set_num_threads(a.threads)
-    pairs = validation_pairs(a.labels, a.images, num_pairs=a.pairs)
+    pairs = validation_pairs(a.labels, a.images, num_pairs=a.pairs, split=a.split)
     cands = [(str(w), w, 0) for w in a.weights] + [(f"{a.weights[0]} perturbed {s}", a.weights[0], s)
                                                      for s in range(1, a.perturb + 1)]
     n = a.ransac_runs
