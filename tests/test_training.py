@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from fmrt_sfm import FMRT, get_config
+from fmrt_sfm.errors import UserError
 from fmrt_sfm.training.homographic import HomographicPairs, list_images
 from fmrt_sfm.training.losses import fmrt_loss
 from fmrt_sfm.training.supervision import coarse_supervision
@@ -131,7 +132,7 @@ def test_weight_average_is_the_ema_of_the_steps_and_survives_a_resume(tmp_path):
             assert torch.equal(v, ema2[k].half()), k  # the export is the average, not the raw step-2 weights
     assert card["weights"] == "exponential moving average, decay 0.5"
     for bad in (1.0, -0.1):
-        with pytest.raises(ValueError, match="ema_decay"):
+        with pytest.raises(UserError, match="ema_decay"):
             _cfg(tmp_path / "bad", ema_decay=bad)
     assert not (tmp_path / "bad").exists()  # refused before anything is written
 

@@ -87,7 +87,9 @@ class TrainConfig:
 
     def __post_init__(self):
         if not 0 <= self.ema_decay < 1:
-            raise ValueError(f"ema_decay must be in [0, 1) (0 = off), got {self.ema_decay}")
+            from ..errors import UserError
+
+            raise UserError(f"training config: ema_decay must be in [0, 1) (0 = off), got {self.ema_decay}")
 
     @classmethod
     def from_dict(cls, d: Dict[str, Any]) -> "TrainConfig":
