@@ -114,6 +114,11 @@ class FMRTConfig:
     coarse_loss: str = _part("training", "bce")  # "bce" (eq. 9) or "focal" (LoFTR's released code)
     focal_alpha: float = _part("training", 0.25)
     focal_gamma: float = _part("training", 2.0)
+    # weight of the epipolar-negative term of the coarse loss on pairs with a known relative pose
+    # (sfm_labels): BCE on every cell pair farther than coarse_epipolar_px from each other's
+    # epipolar lines, rows without labels included (0 = off; docs/design.md)
+    coarse_epipolar_weight: float = _part("training", 0.0)
+    coarse_epipolar_px: float = _part("training", 16.0)
     train_coarse_percent: float = _part("training", 0.3)  # share of fine samples drawn from predictions
     train_pad_num_gt_min: int = _part("training", 64)  # GT matches always fed to the fine stage in training
 

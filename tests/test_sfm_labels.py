@@ -219,6 +219,94 @@ def test_coarse_loss_counts_negatives_only_where_labels_are():
     assert coarse_loss(log_conf3, spv, mask, mask, cfg) > base + 0.3
 
 
+def test_epipolar_distance_is_the_row_offset_in_a_rectified_pair():
+    """Known answer: cameras side by side (t along x, no rotation) have horizontal epipolar lines,
+    so the distance of two cells is their row offset in pixels, both ways."""
+    from fmrt_sfm.training.real_pairs import essential
+    from fmrt_sfm.training.supervision import epipolar_distances
+
+    f, c = 200.0, np.array([160.0, 120.0])
+    ys, xs = np.mgrid[4:240:8, 4:320:8]
+    px = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+    rays = torch.from_numpy((px - c) / f).float()[None]
+    T = np.eye(4)
+    T[0, 3] = -0.5
+    E = torch.from_numpy(essential(T, np.array([3.0]))).float()[None]
+    d = epipolar_distances(rays, rays, E, torch.tensor([f]), torch.tensor([f]))[0]
+    dy = torch.from_numpy(np.abs(px[:, None, 1] - px[None, :, 1])).float()
+    assert torch.allclose(d, dy, atol=1e-3)
+    # a baseline far below the scene depth gives no epipolar geometry: nothing is a known negative
+    assert not essential(T, np.array([100.0])).any()
+    E0 = torch.zeros(1, 3, 3)
+    assert torch.isnan(epipolar_distances(rays, rays, E0, torch.tensor([f]), torch.tensor([f]))).all()
+
+
+def test_real_pairs_carry_epipolar_geometry_their_labels_obey(labels, mv_root):
+    """Every labelled coarse match of an augmented real pair lies within a few pixels of its
+    epipolar lines, while most cell pairs lie far from them (the negatives the loss may use)."""
+    from fmrt_sfm.training.real_pairs import SfMLabelPairs
+    from fmrt_sfm.training.supervision import coarse_supervision, epipolar_distances, epipolar_negatives
+    from fmrt_sfm.training.train import collate
+
+    out, _ = labels
+    ds = SfMLabelPairs(out, mv_root[0], size=(320, 240), length=16, split="all", min_shared=16, max_angle=30)
+    gt, share = [], []
+    for k in range(6):
+        b = collate([ds[k]])
+        assert b["epi_ray0"].shape == (1, 40 * 30, 2) and b["E_0to1"].abs().sum() > 0
+        spv = coarse_supervision(b)
+        d = epipolar_distances(b["epi_ray0"], b["epi_ray1"], b["E_0to1"], b["epi_f0"], b["epi_f1"])
+        gt.append(d[spv["spv_b_ids"], spv["spv_i_ids"], spv["spv_j_ids"]])
+        neg = epipolar_negatives(b, 16.0)
+        assert not neg[spv["spv_b_ids"], spv["spv_i_ids"], spv["spv_j_ids"]].any()
+        share.append(neg.float().mean())
+    gt = torch.cat(gt)
+    assert len(gt) > 50 and torch.isfinite(gt).all() and gt.max() < 6.0  # cell centres: ≤ a cell's half-diagonal
+    assert float(torch.stack(share).mean()) > 0.3
+
+
+def test_the_epipolar_term_penalises_only_matches_off_the_epipolar_lines():
+    """With coarse_epipolar_weight > 0 a confident match in an *unlabelled* row is penalised when
+    it is an epipolar negative and not otherwise; at weight 0 (the default) the loss is unchanged."""
+    import dataclasses
+
+    from fmrt_sfm import get_config
+    from fmrt_sfm.training.losses import coarse_loss
+
+    cfg0 = get_config("tiny")
+    cfg = dataclasses.replace(cfg0, coarse_epipolar_weight=1.0, coarse_epipolar_px=16.0)
+    n = 6  # a 2×3 grid of cells, 8 px apart; rectified cameras: rows 0 and 1 are 8 px apart
+    px = torch.tensor([[4.0 + 8 * (i % 3), 4.0 + 8 * (i // 3) + (40.0 if i // 3 else 0.0)] for i in range(n)])
+    f = torch.tensor([100.0])
+    T = np.eye(4)
+    T[0, 3] = -1.0
+    from fmrt_sfm.training.real_pairs import essential
+
+    spv = {"spv_b_ids": torch.tensor([0]), "spv_i_ids": torch.tensor([0]), "spv_j_ids": torch.tensor([0]),
+           "spv_known0": torch.zeros(1, n, dtype=torch.bool), "spv_known1": torch.zeros(1, n, dtype=torch.bool),
+           "epi_ray0": (px / 100.0)[None], "epi_ray1": (px / 100.0)[None],
+           "E_0to1": torch.from_numpy(essential(T, np.array([2.0]))).float()[None], "epi_f0": f, "epi_f1": f}
+    spv["spv_known0"][0, 0] = spv["spv_known1"][0, 0] = True
+    mask = torch.ones(1, 2, 3, dtype=torch.bool)
+    log_conf = torch.full((1, n, n), -8.0)
+    log_conf[0, 0, 0] = -0.01
+    base = coarse_loss(log_conf, spv, mask, mask, cfg)
+    on_line = log_conf.clone()
+    on_line[0, 4, 5] = -0.01  # unlabelled cells of one row (48 px below row 0): may match
+    assert torch.allclose(coarse_loss(on_line, spv, mask, mask, cfg), base)
+    off_line = log_conf.clone().requires_grad_(True)
+    with torch.no_grad():
+        off_line[0, 4, 1] = -0.01  # unlabelled, 48 px off the epipolar line: a known negative
+    loss = coarse_loss(off_line, spv, mask, mask, cfg)
+    assert loss > base + 1.0
+    loss.backward()
+    assert off_line.grad[0, 4, 1] > 0  # descent lowers that match's confidence
+    # the default weight 0 ignores the geometry: the earlier loss, unchanged
+    assert torch.allclose(coarse_loss(off_line.detach(), spv, mask, mask, cfg0),
+                          coarse_loss(off_line.detach(), {k: v for k, v in spv.items() if not k.startswith(("epi", "E_"))},
+                                      mask, mask, cfg0))
+
+
 def test_real_validation_scores_exact_matches_perfectly(labels, mv_root):
     from fmrt_sfm.training.validation import evaluate_pair, summarize, validation_pairs
 

@@ -6,7 +6,7 @@ from typing import Dict
 import torch
 
 from ..config import FMRTConfig
-from .supervision import fine_targets
+from .supervision import epipolar_negatives, fine_targets
 
 
 def coarse_loss(log_conf: torch.Tensor, spv: Dict[str, torch.Tensor], mask0, mask1, cfg: FMRTConfig
@@ -14,6 +14,10 @@ def coarse_loss(log_conf: torch.Tensor, spv: Dict[str, torch.Tensor], mask0, mas
     """Eq. 9 (BCE over GT positives and all other valid entries), or LoFTR's focal variant.
 
     Takes log G (B×N0×N1) so that log G at the positives keeps its gradient however small G is.
+    With ``cfg.coarse_epipolar_weight`` > 0 and a batch that carries its epipolar geometry, the
+    cell pairs beyond ``cfg.coarse_epipolar_px`` from each other's epipolar lines that are not
+    already counted add a third term (their BCE summed over the positives' count), so sparse
+    labels get negatives in every row.
     """
     eps = 1e-6
     conf = log_conf.exp().clamp(max=1 - eps)
@@ -32,7 +36,18 @@ def coarse_loss(log_conf: torch.Tensor, spv: Dict[str, torch.Tensor], mask0, mas
         ln = -torch.log1p(-conf[neg])
     loss_pos = lp.mean() if lp.numel() else conf.sum() * 0
     loss_neg = ln.mean() if ln.numel() else conf.sum() * 0
-    return loss_pos + loss_neg
+    loss = loss_pos + loss_neg
+    epi = epipolar_negatives(spv, cfg.coarse_epipolar_px) if cfg.coarse_epipolar_weight > 0 else None
+    if epi is not None:
+        epi = epi & valid & ~pos & ~neg
+        if epi.any():
+            c = conf[epi]
+            le = (-(1 - cfg.focal_alpha) * c ** cfg.focal_gamma * torch.log1p(-c) if cfg.coarse_loss == "focal"
+                  else -torch.log1p(-c))
+            # summed and divided by the positives' count: a confident false match costs what a
+            # missed positive does (a mean over the ~10⁶ pairs would dilute it to nothing)
+            loss = loss + cfg.coarse_epipolar_weight * le.sum() / max(int(pos.sum()), 1)
+    return loss
 
 
 def fine_loss(out: Dict[str, torch.Tensor], spv: Dict[str, torch.Tensor], w1: int, radius_px: float,

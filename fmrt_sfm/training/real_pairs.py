@@ -16,6 +16,13 @@ these warped centres as ``w_pt0`` (N0×2) and ``w_pt1`` (N1×2), NaN for cells w
 :func:`~fmrt_sfm.training.supervision.coarse_supervision` turns them into mutual-nearest coarse
 ground truth and fine targets exactly as it does for depth warps, and the coarse loss counts
 negatives only in the rows and columns of labelled cells (an unlabelled cell may well match).
+
+Every sample also carries the epipolar geometry of the pair at network resolution: ``epi_ray0`` /
+``epi_ray1`` (N×2, the normalised camera coordinates of each cell centre, distortion removed;
+NaN outside the photo), ``E_0to1`` (the essential matrix, ray1ᵀ·E·ray0 = 0; zero where the
+baseline is too short to define it) and ``epi_f0`` / ``epi_f1`` (network pixels per normalised
+unit). :func:`~fmrt_sfm.training.supervision.epipolar_negatives` turns them into known negatives
+for *every* row: a cell pair far from each other's epipolar lines cannot match, labelled or not.
 """
 from __future__ import annotations
 
@@ -104,6 +111,37 @@ def labelled_cell_warps(labels: SceneLabels, a: int, b: int, obs_a: np.ndarray, 
         pb[front] = project(ib.camera, Xb[front])
     out[cell[sel]] = apply(A_b, pb)
     return out
+
+
+# below this baseline / median depth of the shared points, the epipolar lines are too poorly known
+MIN_BASELINE_RATIO = 0.02
+
+
+def cell_rays(camera, A: np.ndarray, valid: np.ndarray, size: Tuple[int, int]) -> np.ndarray:
+    """Normalised camera coordinates (N×2) of the cell centres of a view ``A`` of a photo taken with
+    ``camera``; NaN where the centre is not photo content (``valid``, H×W)."""
+    W, H = size
+    w, h = W // COARSE_STRIDE, H // COARSE_STRIDE
+    ys, xs = np.mgrid[0:h, 0:w]
+    centre = np.stack([xs.ravel(), ys.ravel()], 1) * COARSE_STRIDE + CELL_OFFSET
+    px = np.clip(np.round(centre).astype(int), 0, [W - 1, H - 1])
+    inside = valid[px[:, 1], px[:, 0]]
+    out = np.full((h * w, 2), np.nan)
+    if inside.any():
+        out[inside] = unproject(camera, apply(invert(A), centre[inside]))
+    return out
+
+
+def essential(T_ab: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """E = [t]×R of the relative pose ``T_ab`` (x_bᵀ E x_a = 0), t normalised; zeros when the
+    baseline is under MIN_BASELINE_RATIO of the median ``depth`` (a near-pure rotation)."""
+    t = T_ab[:3, 3]
+    n = np.linalg.norm(t)
+    if len(depth) == 0 or n < MIN_BASELINE_RATIO * float(np.median(depth)):
+        return np.zeros((3, 3))
+    t = t / n
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    return tx @ T_ab[:3, :3]
 
 
 class SfMLabelPairs(torch.utils.data.Dataset):
@@ -196,6 +234,13 @@ class SfMLabelPairs(torch.utils.data.Dataset):
         v1, ok1 = warp_view(img_b, A_b, self.size)
         w_pt0 = labelled_cell_warps(lab, a, b, idx_a, A_a, A_b, self.size)
         w_pt1 = labelled_cell_warps(lab, b, a, idx_b, A_b, A_a, self.size)
+        ia, ib = lab.images[a], lab.images[b]
+        T_ab = ib.cam_from_world @ np.linalg.inv(ia.cam_from_world)
+        X = lab.points(a, idx_a)
+        depth = X @ ia.cam_from_world[2, :3] + ia.cam_from_world[2, 3]
+        E = essential(T_ab, depth[depth > 0])
+        f0 = ia.camera.mean_focal_length() * math.sqrt(abs(np.linalg.det(A_a[:, :2])))
+        f1 = ib.camera.mean_focal_length() * math.sqrt(abs(np.linalg.det(A_b[:, :2])))
         i0 = photometric(v0, rng, 0.5 * self.strength) * ok0
         i1 = photometric(v1, rng, self.strength) * ok1
         W, H = self.size
@@ -207,5 +252,9 @@ class SfMLabelPairs(torch.utils.data.Dataset):
             "mask1": torch.ones(H // 8, W // 8, dtype=torch.bool),
             "w_pt0": torch.from_numpy(w_pt0.astype(np.float32)),
             "w_pt1": torch.from_numpy(w_pt1.astype(np.float32)),
+            "epi_ray0": torch.from_numpy(cell_rays(ia.camera, A_a, ok0, self.size).astype(np.float32)),
+            "epi_ray1": torch.from_numpy(cell_rays(ib.camera, A_b, ok1, self.size).astype(np.float32)),
+            "E_0to1": torch.from_numpy(E.astype(np.float32)),
+            "epi_f0": torch.tensor(f0, dtype=torch.float32), "epi_f1": torch.tensor(f1, dtype=torch.float32),
             "source": "sfm_labels",
         }

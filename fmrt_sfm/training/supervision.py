@@ -143,3 +143,35 @@ def fine_targets(spv_w_pt0: torch.Tensor, b_ids, i_ids, j_ids, w1: int, radius_p
     p_c = grid1 * COARSE_STRIDE + CELL_OFFSET
     off = p_gt - p_c
     return off / radius_px, off
+
+
+@torch.no_grad()
+def epipolar_distances(ray0: torch.Tensor, ray1: torch.Tensor, E: torch.Tensor, f0: torch.Tensor,
+                       f1: torch.Tensor) -> torch.Tensor:
+    """Symmetric-minimum epipolar distance (network px) of every cell pair: B×N0×N1.
+
+    ``ray0`` B×N0×2, ``ray1`` B×N1×2 normalised coordinates; ``E`` B×3×3 with x1ᵀ E x0 = 0;
+    ``f0``/``f1`` (B) network px per normalised unit. Entry (i, j) is the smaller of the distance
+    of j to the epipolar line of i (in image 1) and of i to the line of j (in image 0) — a pair
+    is far from the geometry only if both are. NaN where a ray is NaN or E is zero.
+    """
+    x0 = torch.cat([ray0, torch.ones_like(ray0[..., :1])], -1)
+    x1 = torch.cat([ray1, torch.ones_like(ray1[..., :1])], -1)
+    l1 = x0 @ E.transpose(1, 2)  # B×N0×3: lines in image 1, E x0
+    l0 = x1 @ E  # B×N1×3: lines in image 0, Eᵀ x1
+    alg = l1 @ x1.transpose(1, 2)  # B×N0×N1: x1ᵀ E x0
+    n1 = torch.linalg.norm(l1[..., :2], dim=-1)  # B×N0
+    n0 = torch.linalg.norm(l0[..., :2], dim=-1)  # B×N1
+    d1 = alg.abs() / n1[:, :, None] * f1[:, None, None]
+    d0 = alg.abs() / n0[:, None, :] * f0[:, None, None]
+    return torch.minimum(d0, d1)  # NaN propagates (0/0 where E is zero)
+
+
+def epipolar_negatives(data: Dict[str, torch.Tensor], min_px: float) -> Optional[torch.Tensor]:
+    """Cell pairs whose epipolar distance (``epipolar_distances``) exceeds ``min_px``: known
+    negatives in every row, labelled or not. None when the batch has no epipolar geometry."""
+    if "E_0to1" not in data:
+        return None
+    d = epipolar_distances(data["epi_ray0"].float(), data["epi_ray1"].float(), data["E_0to1"].float(),
+                           data["epi_f0"].float(), data["epi_f1"].float())
+    return d > min_px  # NaN compares False: unknown, not negative
