@@ -219,26 +219,56 @@ def test_coarse_loss_counts_negatives_only_where_labels_are():
     assert coarse_loss(log_conf3, spv, mask, mask, cfg) > base + 0.3
 
 
-def test_epipolar_distance_is_the_row_offset_in_a_rectified_pair():
-    """Known answer: cameras side by side (t along x, no rotation) have horizontal epipolar lines,
-    so the distance of two cells is their row offset in pixels, both ways."""
-    from fmrt_sfm.training.real_pairs import essential
-    from fmrt_sfm.training.supervision import epipolar_distances
+def test_epipolar_distances_match_lines_drawn_from_the_pose_alone():
+    """Known answer: a general rotation and translation, two cameras with different focal lengths
+    and principal points. The reference epipolar lines are drawn through the projections of two
+    points of each ray into the other view (no essential matrix); the distance of every cell
+    pair is the smaller of the two point-to-line distances, true matches lie on their lines, and
+    the negatives mask is that distance over the threshold."""
+    import cv2
 
-    f, c = 200.0, np.array([160.0, 120.0])
-    ys, xs = np.mgrid[4:240:8, 4:320:8]
-    px = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
-    rays = torch.from_numpy((px - c) / f).float()[None]
+    from fmrt_sfm.training.real_pairs import essential
+    from fmrt_sfm.training.supervision import epipolar_distances, epipolar_negatives
+
+    rng = np.random.default_rng(0)
+    R = cv2.Rodrigues(np.array([0.10, -0.25, 0.05]))[0]
+    t = np.array([0.4, -0.2, 0.9])
     T = np.eye(4)
-    T[0, 3] = -0.5
-    E = torch.from_numpy(essential(T, np.array([3.0]))).float()[None]
-    d = epipolar_distances(rays, rays, E, torch.tensor([f]), torch.tensor([f]))[0]
-    dy = torch.from_numpy(np.abs(px[:, None, 1] - px[None, :, 1])).float()
-    assert torch.allclose(d, dy, atol=1e-3)
-    # a baseline far below the scene depth gives no epipolar geometry: nothing is a known negative
+    T[:3, :3], T[:3, 3] = R, t  # cam1_from_cam0
+    f0, c0, f1, c1 = 300.0, np.array([160.0, 120.0]), 450.0, np.array([150.0, 130.0])
+
+    def proj(X, f, c):
+        return X[:, :2] / X[:, 2:] * f + c
+
+    def hom(r):
+        return np.c_[r, np.ones(len(r))]
+
+    def line_through(p, q):  # a²+b² = 1
+        ln = np.cross(hom(p), hom(q))
+        return ln / np.linalg.norm(ln[:, :2], axis=1, keepdims=True)
+
+    X0 = np.c_[rng.uniform(-1, 1, (40, 2)), rng.uniform(3, 6, 40)]
+    p0 = proj(X0, f0, c0)
+    p1 = np.r_[proj(X0 @ R.T + t, f1, c1), rng.uniform(0, 320, (30, 2))]  # 40 true matches, 30 random
+    r0, r1 = (p0 - c0) / f0, (p1 - c1) / f1
+    l1 = line_through(proj(2 * hom(r0) @ R.T + t, f1, c1), proj(8 * hom(r0) @ R.T + t, f1, c1))
+    Ri, ti = R.T, -R.T @ t
+    l0 = line_through(proj(2 * hom(r1) @ Ri.T + ti, f0, c0), proj(8 * hom(r1) @ Ri.T + ti, f0, c0))
+    want = np.minimum(np.abs(hom(p0) @ l0.T), np.abs(l1 @ hom(p1).T))
+    data = {"epi_ray0": torch.tensor(r0).float()[None], "epi_ray1": torch.tensor(r1).float()[None],
+            "E_0to1": torch.from_numpy(essential(T, X0[:, 2])).float()[None],
+            "epi_f0": torch.tensor([f0]), "epi_f1": torch.tensor([f1])}
+    d = epipolar_distances(data["epi_ray0"], data["epi_ray1"], data["E_0to1"], data["epi_f0"], data["epi_f1"])[0]
+    assert np.abs(np.diag(d[:, :40].double().numpy())).max() < 1e-2
+    assert np.allclose(d.double().numpy(), want, atol=1e-2, rtol=1e-4)
+    assert want.max() > 50  # the random points are far from their lines: the check has teeth
+    assert torch.equal(epipolar_negatives(data, 16.0)[0], d > 16.0)
+    # a ray outside the photo (NaN) is never a negative; a baseline far below the depth gives none
+    data["epi_ray0"][0, 3] = float("nan")
+    assert not epipolar_negatives(data, 16.0)[0, 3].any()
     assert not essential(T, np.array([100.0])).any()
-    E0 = torch.zeros(1, 3, 3)
-    assert torch.isnan(epipolar_distances(rays, rays, E0, torch.tensor([f]), torch.tensor([f]))).all()
+    data["E_0to1"] = torch.zeros(1, 3, 3)
+    assert not epipolar_negatives(data, 16.0).any()
 
 
 def test_real_pairs_carry_epipolar_geometry_their_labels_obey(labels, mv_root):
@@ -266,45 +296,50 @@ def test_real_pairs_carry_epipolar_geometry_their_labels_obey(labels, mv_root):
 
 
 def test_the_epipolar_term_penalises_only_matches_off_the_epipolar_lines():
-    """With coarse_epipolar_weight > 0 a confident match in an *unlabelled* row is penalised when
-    it is an epipolar negative and not otherwise; at weight 0 (the default) the loss is unchanged."""
+    """A confident match is penalised when it lies off the pair's epipolar lines — in an unlabelled
+    row as in a labelled one — and not when it lies on them; the term is summed over the
+    positives' count, so two positives halve it; without the geometry there is no term."""
     import dataclasses
 
     from fmrt_sfm import get_config
-    from fmrt_sfm.training.losses import coarse_loss
+    from fmrt_sfm.training.losses import epipolar_loss
+    from fmrt_sfm.training.real_pairs import essential
 
-    cfg0 = get_config("tiny")
-    cfg = dataclasses.replace(cfg0, coarse_epipolar_weight=1.0, coarse_epipolar_px=16.0)
-    n = 6  # a 2×3 grid of cells, 8 px apart; rectified cameras: rows 0 and 1 are 8 px apart
-    px = torch.tensor([[4.0 + 8 * (i % 3), 4.0 + 8 * (i // 3) + (40.0 if i // 3 else 0.0)] for i in range(n)])
+    cfg = dataclasses.replace(get_config("tiny"), coarse_epipolar_weight=1.0, coarse_epipolar_px=16.0)
+    n = 6  # a 2×3 grid of cells; rectified cameras: epipolar lines are rows, and the rows are 48 px apart
+    px = torch.tensor([[4.0 + 8 * (i % 3), 4.0 + 48.0 * (i // 3)] for i in range(n)])
     f = torch.tensor([100.0])
     T = np.eye(4)
     T[0, 3] = -1.0
-    from fmrt_sfm.training.real_pairs import essential
 
-    spv = {"spv_b_ids": torch.tensor([0]), "spv_i_ids": torch.tensor([0]), "spv_j_ids": torch.tensor([0]),
-           "spv_known0": torch.zeros(1, n, dtype=torch.bool), "spv_known1": torch.zeros(1, n, dtype=torch.bool),
-           "epi_ray0": (px / 100.0)[None], "epi_ray1": (px / 100.0)[None],
-           "E_0to1": torch.from_numpy(essential(T, np.array([2.0]))).float()[None], "epi_f0": f, "epi_f1": f}
-    spv["spv_known0"][0, 0] = spv["spv_known1"][0, 0] = True
+    def spv(pos):
+        return {"spv_b_ids": torch.zeros(len(pos), dtype=torch.long), "spv_i_ids": torch.tensor([i for i, _ in pos], dtype=torch.long),
+                "spv_j_ids": torch.tensor([j for _, j in pos], dtype=torch.long), "epi_ray0": (px / 100.0)[None],
+                "epi_ray1": (px / 100.0)[None], "E_0to1": torch.from_numpy(essential(T, np.array([2.0]))).float()[None],
+                "epi_f0": f, "epi_f1": f}
+
     mask = torch.ones(1, 2, 3, dtype=torch.bool)
-    log_conf = torch.full((1, n, n), -8.0)
+    log_conf = torch.full((1, n, n), -30.0)
     log_conf[0, 0, 0] = -0.01
-    base = coarse_loss(log_conf, spv, mask, mask, cfg)
+    one = spv([(0, 0)])
+    base = epipolar_loss(log_conf, one, mask, mask, cfg)
+    assert float(base) < 1e-6
     on_line = log_conf.clone()
-    on_line[0, 4, 5] = -0.01  # unlabelled cells of one row (48 px below row 0): may match
-    assert torch.allclose(coarse_loss(on_line, spv, mask, mask, cfg), base)
-    off_line = log_conf.clone().requires_grad_(True)
-    with torch.no_grad():
-        off_line[0, 4, 1] = -0.01  # unlabelled, 48 px off the epipolar line: a known negative
-    loss = coarse_loss(off_line, spv, mask, mask, cfg)
-    assert loss > base + 1.0
-    loss.backward()
-    assert off_line.grad[0, 4, 1] > 0  # descent lowers that match's confidence
-    # the default weight 0 ignores the geometry: the earlier loss, unchanged
-    assert torch.allclose(coarse_loss(off_line.detach(), spv, mask, mask, cfg0),
-                          coarse_loss(off_line.detach(), {k: v for k, v in spv.items() if not k.startswith(("epi", "E_"))},
-                                      mask, mask, cfg0))
+    on_line[0, 4, 5] = -0.01  # unlabelled cells of one row: may match
+    assert torch.allclose(epipolar_loss(on_line, one, mask, mask, cfg), base)
+    for i, j in ((4, 1), (0, 4)):  # off the line: in an unlabelled row, and in the labelled row 0
+        off = log_conf.clone().requires_grad_(True)
+        with torch.no_grad():
+            off[0, i, j] = -0.01
+        loss = epipolar_loss(off, one, mask, mask, cfg)
+        assert loss > 4.0  # -log(1 - 0.99) ≈ 4.6, over one positive
+        loss.backward()
+        assert off.grad[0, i, j] > 0  # descent lowers that match's confidence
+        two = epipolar_loss(off.detach(), spv([(0, 0), (1, 1)]), mask, mask, cfg)
+        assert torch.allclose(two, loss.detach() / 2, rtol=1e-4)
+    no_geometry = {k: v for k, v in one.items() if not k.startswith(("epi", "E_"))}
+    assert epipolar_loss(log_conf, no_geometry, mask, mask, cfg) is None
+    assert float(epipolar_loss(on_line, spv([]), mask, mask, cfg)) == 0.0  # no positives: no term
 
 
 def test_real_validation_scores_exact_matches_perfectly(labels, mv_root):

@@ -1,7 +1,7 @@
 """L = L_c + β·L_f (paper eq. 12)."""
 from __future__ import annotations
 
-from typing import Dict
+from typing import Dict, Optional
 
 import torch
 
@@ -14,10 +14,6 @@ def coarse_loss(log_conf: torch.Tensor, spv: Dict[str, torch.Tensor], mask0, mas
     """Eq. 9 (BCE over GT positives and all other valid entries), or LoFTR's focal variant.
 
     Takes log G (B×N0×N1) so that log G at the positives keeps its gradient however small G is.
-    With ``cfg.coarse_epipolar_weight`` > 0 and a batch that carries its epipolar geometry, the
-    cell pairs beyond ``cfg.coarse_epipolar_px`` from each other's epipolar lines that are not
-    already counted add a third term (their BCE summed over the positives' count), so sparse
-    labels get negatives in every row.
     """
     eps = 1e-6
     conf = log_conf.exp().clamp(max=1 - eps)
@@ -36,18 +32,29 @@ def coarse_loss(log_conf: torch.Tensor, spv: Dict[str, torch.Tensor], mask0, mas
         ln = -torch.log1p(-conf[neg])
     loss_pos = lp.mean() if lp.numel() else conf.sum() * 0
     loss_neg = ln.mean() if ln.numel() else conf.sum() * 0
-    loss = loss_pos + loss_neg
-    epi = epipolar_negatives(spv, cfg.coarse_epipolar_px) if cfg.coarse_epipolar_weight > 0 else None
-    if epi is not None:
-        epi = epi & valid & ~pos & ~neg
-        if epi.any():
-            c = conf[epi]
-            le = (-(1 - cfg.focal_alpha) * c ** cfg.focal_gamma * torch.log1p(-c) if cfg.coarse_loss == "focal"
-                  else -torch.log1p(-c))
-            # summed and divided by the positives' count: a confident false match costs what a
-            # missed positive does (a mean over the ~10⁶ pairs would dilute it to nothing)
-            loss = loss + cfg.coarse_epipolar_weight * le.sum() / max(int(pos.sum()), 1)
-    return loss
+    return loss_pos + loss_neg
+
+
+def epipolar_loss(log_conf: torch.Tensor, spv: Dict[str, torch.Tensor], mask0, mask1, cfg: FMRTConfig
+                  ) -> Optional[torch.Tensor]:
+    """BCE (or focal) on the cell pairs beyond ``cfg.coarse_epipolar_px`` from each other's epipolar
+    lines (``epipolar_negatives``), summed and divided by the number of GT positives: a confident
+    false match costs what a missed positive does, in a labelled row or not (a mean over the ~10⁶
+    pairs, nearly all at G ≈ 0, would dilute it to nothing; docs/design.md). None when the batch
+    carries no epipolar geometry; 0 when it has no positives."""
+    epi = epipolar_negatives(spv, cfg.coarse_epipolar_px)
+    if epi is None:
+        return None
+    valid = mask0.flatten(1)[:, :, None] & mask1.flatten(1)[:, None, :]
+    pos = torch.zeros_like(epi)
+    pos[spv["spv_b_ids"], spv["spv_i_ids"], spv["spv_j_ids"]] = True
+    c = log_conf.exp().clamp(max=1 - 1e-6)[epi & valid & ~pos]
+    if cfg.coarse_loss == "focal":
+        le = -(1 - cfg.focal_alpha) * c ** cfg.focal_gamma * torch.log1p(-c)
+    else:
+        le = -torch.log1p(-c)
+    npos = pos.sum()
+    return le.sum() / npos.clamp(min=1) * (npos > 0)
 
 
 def fine_loss(out: Dict[str, torch.Tensor], spv: Dict[str, torch.Tensor], w1: int, radius_px: float,
@@ -71,6 +78,11 @@ def fmrt_loss(out: Dict[str, torch.Tensor], data: Dict[str, torch.Tensor], cfg: 
     m1 = data.get("mask1", torch.ones(b, h1, w1, dtype=torch.bool, device=out["conf_matrix"].device))
     lc = coarse_loss(out["log_conf_matrix"], data, m0, m1, cfg)
     res = {"loss_c": lc}
+    if cfg.coarse_epipolar_weight > 0:
+        le = epipolar_loss(out["log_conf_matrix"], data, m0, m1, cfg)
+        if le is not None:  # logged apart; L_c + w·L_epi is the coarse loss that is optimised
+            res["loss_epi"] = le
+            lc = lc + cfg.coarse_epipolar_weight * le
     if "expec_f" in out:
         res.update(fine_loss(out, data, w1, radius_px, cfg))
         res["loss"] = lc + cfg.beta * res["loss_f"]

@@ -167,11 +167,21 @@ def epipolar_distances(ray0: torch.Tensor, ray1: torch.Tensor, E: torch.Tensor, 
     return torch.minimum(d0, d1)  # NaN propagates (0/0 where E is zero)
 
 
+@torch.no_grad()
 def epipolar_negatives(data: Dict[str, torch.Tensor], min_px: float) -> Optional[torch.Tensor]:
-    """Cell pairs whose epipolar distance (``epipolar_distances``) exceeds ``min_px``: known
-    negatives in every row, labelled or not. None when the batch has no epipolar geometry."""
+    """B×N0×N1: cell pairs whose epipolar distance (``epipolar_distances``: the smaller of the two
+    point-to-line distances) exceeds ``min_px`` — known negatives in every row, labelled or not.
+    None when the batch has no epipolar geometry. Computed as two comparisons of one |x1ᵀEx0|
+    buffer against per-row and per-column bounds (one B×N0×N1 float instead of five)."""
     if "E_0to1" not in data:
         return None
-    d = epipolar_distances(data["epi_ray0"].float(), data["epi_ray1"].float(), data["E_0to1"].float(),
-                           data["epi_f0"].float(), data["epi_f1"].float())
-    return d > min_px  # NaN compares False: unknown, not negative
+    ray0, ray1, E = data["epi_ray0"].float(), data["epi_ray1"].float(), data["E_0to1"].float()
+    x0 = torch.cat([ray0, torch.ones_like(ray0[..., :1])], -1)
+    x1 = torch.cat([ray1, torch.ones_like(ray1[..., :1])], -1)
+    l1 = x0 @ E.transpose(1, 2)
+    l0 = x1 @ E
+    # d1 > t  ⇔  |alg| > t·‖l1‖/f1 ;  d0 > t  ⇔  |alg| > t·‖l0‖/f0  (NaN and E = 0 compare False)
+    s1 = torch.linalg.norm(l1[..., :2], dim=-1) * (min_px / data["epi_f1"].float())[:, None]
+    s0 = torch.linalg.norm(l0[..., :2], dim=-1) * (min_px / data["epi_f0"].float())[:, None]
+    alg = torch.bmm(l1, x1.transpose(1, 2)).abs_()
+    return (alg > s1[:, :, None]) & (alg > s0[:, None, :])
