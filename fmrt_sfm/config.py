@@ -119,6 +119,9 @@ class FMRTConfig:
     # epipolar lines, rows without labels included (0 = off; docs/design.md)
     coarse_epipolar_weight: float = _part("training", 0.0)
     coarse_epipolar_px: float = _part("training", 16.0)
+    # weight (times β) of the fine stage's epipolar term: for fine samples without a GT offset whose
+    # window the epipolar line crosses, the refined point's distance to that line (0 = off)
+    fine_epipolar_weight: float = _part("training", 0.0)
     train_coarse_percent: float = _part("training", 0.3)  # share of fine samples drawn from predictions
     train_pad_num_gt_min: int = _part("training", 64)  # GT matches always fed to the fine stage in training
 

@@ -290,6 +290,19 @@ def test_real_pairs_carry_epipolar_geometry_their_labels_obey(labels, mv_root):
         neg = epipolar_negatives(b, 16.0)
         assert not neg[spv["spv_b_ids"], spv["spv_i_ids"], spv["spv_j_ids"]].any()
         share.append(neg.float().mean())
+        if k == 0:  # the rays' Jacobian predicts the ray 3 px away from a centre
+            from fmrt_sfm.training.real_pairs import cell_rays, similarity, unproject
+
+            cam = ds.scenes[0].images[0].camera
+            A = similarity(np.array([cam.width / 2, cam.height / 2]), np.array([160.0, 120.0]), 0.6, 0.3)
+            ray, jac = cell_rays(cam, A, np.ones((240, 320), bool), (320, 240), jacobian=True)
+            cell, u = 17 * 40 + 21, np.array([3.0, -2.0])
+            from fmrt_sfm.training.real_pairs import apply, invert
+
+            p = np.array([21.0, 17.0]) * 8 + 4.5 + u
+            want = unproject(cam, apply(invert(A), p[None]))[0]
+            assert np.abs(ray[cell] + jac[cell] @ u - want).max() < 1e-5
+            assert np.abs(jac[cell] @ u).max() > 1e-3
     gt = torch.cat(gt)
     assert len(gt) > 50 and torch.isfinite(gt).all() and gt.max() < 6.0  # cell centres: ≤ a cell's half-diagonal
     assert float(torch.stack(share).mean()) > 0.3
@@ -340,6 +353,51 @@ def test_the_epipolar_term_penalises_only_matches_off_the_epipolar_lines():
     no_geometry = {k: v for k, v in one.items() if not k.startswith(("epi", "E_"))}
     assert epipolar_loss(log_conf, no_geometry, mask, mask, cfg) is None
     assert float(epipolar_loss(on_line, spv([]), mask, mask, cfg)) == 0.0  # no positives: no term
+
+
+def test_fine_epipolar_term_is_the_refined_points_distance_to_its_line():
+    """Known answer with a general pose and a pinhole view B at 2× (so the rays' Jacobian is
+    I / (2f)): a refined point on the epipolar line costs nothing, one moved δ px across it costs
+    δ / radius; samples with a GT offset and windows the line does not cross are left out."""
+    import cv2
+
+    from fmrt_sfm.training.losses import fine_epipolar_loss
+    from fmrt_sfm.training.real_pairs import essential
+
+    R = cv2.Rodrigues(np.array([0.05, 0.2, -0.1]))[0]
+    t = np.array([0.6, 0.1, 0.2])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    f, c, s = 150.0, np.array([80.0, 60.0]), 2.0  # view B's network px = 2 × its photo px
+    h, w = 15, 20  # coarse grid of a 160×120 view
+    grid = np.stack(np.meshgrid(np.arange(w), np.arange(h)), -1).reshape(-1, 2) * 8 + 4.5
+    rays = (grid / s - c) / f
+    X = np.array([[0.3, -0.2, 4.0]])
+    x0 = X[0, :2] / X[0, 2]
+    i = int(np.argmin(np.linalg.norm(rays - x0, axis=1)))
+    ray0 = rays.copy()
+    ray0[i] = x0  # cell i's ray is exactly X's
+    line = essential(T, np.array([4.0])) @ np.r_[x0, 1.0]
+    line_px = np.r_[line[:2] / (f * s), line[2] - line[:2] @ c / f]  # the line in B's network px
+    line_px /= np.linalg.norm(line_px[:2])
+    d_cells = np.abs(grid @ line_px[:2] + line_px[2])
+    j_near = int(np.argmin(d_cells))  # a window the line crosses
+    j_far = int(np.argmax(d_cells))
+    foot = grid[j_near] - (grid[j_near] @ line_px[:2] + line_px[2]) * line_px[:2]  # on the line
+    radius = 4.0
+    data = {"epi_ray0": torch.tensor(ray0).float()[None], "epi_ray1": torch.tensor(rays).float()[None],
+            "E_0to1": torch.from_numpy(essential(T, np.array([4.0]))).float()[None],
+            "epi_jac1": torch.from_numpy(np.tile(np.eye(2) / (f * s), (h * w, 1, 1))).float()[None]}
+    for delta in (0.0, 1.5):
+        target = foot + delta * line_px[:2]
+        expec = torch.tensor(np.stack([(target - grid[j_near]) / radius] * 3)).float()
+        out = {"batch_indexes": torch.zeros(3, dtype=torch.long), "i_ids": torch.tensor([i, i, i]),
+               "j_ids": torch.tensor([j_near, j_near, j_far]), "expec_f": expec}
+        ok = torch.tensor([False, True, False])  # the second has a GT offset; the third's window is off the line
+        got = fine_epipolar_loss(out, data, ok, w, radius)
+        assert abs(float(got) - delta / radius) < 1e-3
+    out["j_ids"] = torch.tensor([j_far] * 3)
+    assert fine_epipolar_loss(out, data, ok, w, radius) is None
 
 
 def test_real_validation_scores_exact_matches_perfectly(labels, mv_root):

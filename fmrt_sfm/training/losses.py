@@ -65,9 +65,36 @@ def fine_loss(out: Dict[str, torch.Tensor], spv: Dict[str, torch.Tensor], w1: in
     ok = torch.isfinite(gt).all(-1) & (off_px.abs().amax(-1) <= cfg.gamma)
     if not ok.any():
         z = out["expec_f"].sum() * 0
-        return {"loss_f": z, "num_fine": ok.sum()}
+        return {"loss_f": z, "num_fine": ok.sum(), "fine_ok": ok}
     err = torch.linalg.norm(out["expec_f"][ok] - gt[ok].clamp(-1, 1), dim=-1)
-    return {"loss_f": err.mean(), "num_fine": ok.sum()}
+    return {"loss_f": err.mean(), "num_fine": ok.sum(), "fine_ok": ok}
+
+
+def fine_epipolar_loss(out: Dict[str, torch.Tensor], data: Dict[str, torch.Tensor], ok: torch.Tensor, w1: int,
+                       radius_px: float) -> Optional[torch.Tensor]:
+    """Mean distance (window units) of the refined point P_B^f to the epipolar line of P_A^c, over
+    the fine samples without a GT offset (``ok`` False) whose window that line crosses. The line
+    is taken in view B's network pixels around the window centre (the rays' Jacobian
+    ``epi_jac1``: exact up to the lens distortion's curvature across ±4 px). None without
+    epipolar geometry or without such samples."""
+    if "E_0to1" not in data or "epi_jac1" not in data:
+        return None
+    b, i, j = out["batch_indexes"], out["i_ids"], out["j_ids"]
+    r0 = data["epi_ray0"][b, i].float()
+    r1 = data["epi_ray1"][b, j].float()
+    J = data["epi_jac1"][b, j].float()  # K×2×2
+    line = torch.einsum("kab,kb->ka", data["E_0to1"][b].float(), torch.cat([r0, torch.ones_like(r0[:, :1])], -1))
+    # ray(P) ≈ r1 + J·u, u = P − centre (network px): line·[ray, 1] = nᵀu + c with n = Jᵀ·line[:2]
+    n = torch.einsum("kab,ka->kb", J, line[:, :2])
+    c = (line[:, :2] * r1).sum(-1) + line[:, 2]
+    norm = torch.linalg.norm(n, dim=-1)
+    d_centre = c.abs() / norm  # distance of the window centre, px
+    use = ~ok & torch.isfinite(d_centre) & (norm > 0) & (d_centre < radius_px)
+    if not use.any():
+        return None
+    u = out["expec_f"][use] * radius_px  # P_B^f − P_B^c
+    d = ((n[use] * u).sum(-1) + c[use]).abs() / norm[use]
+    return (d / radius_px).mean()
 
 
 def fmrt_loss(out: Dict[str, torch.Tensor], data: Dict[str, torch.Tensor], cfg: FMRTConfig,
@@ -85,7 +112,14 @@ def fmrt_loss(out: Dict[str, torch.Tensor], data: Dict[str, torch.Tensor], cfg: 
             lc = lc + cfg.coarse_epipolar_weight * le
     if "expec_f" in out:
         res.update(fine_loss(out, data, w1, radius_px, cfg))
-        res["loss"] = lc + cfg.beta * res["loss_f"]
+        ok = res.pop("fine_ok")
+        lf = res["loss_f"]
+        if cfg.fine_epipolar_weight > 0:
+            lfe = fine_epipolar_loss(out, data, ok, w1, radius_px)
+            if lfe is not None:  # logged apart as loss_f_epi
+                res["loss_f_epi"] = lfe
+                lf = lf + cfg.fine_epipolar_weight * lfe
+        res["loss"] = lc + cfg.beta * lf
     else:
         res["loss"] = lc
     return res

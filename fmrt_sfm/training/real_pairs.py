@@ -20,8 +20,9 @@ negatives only in the rows and columns of labelled cells (an unlabelled cell may
 Every sample also carries the epipolar geometry of the pair at network resolution: ``epi_ray0`` /
 ``epi_ray1`` (N×2, the normalised camera coordinates of each cell centre, distortion removed;
 NaN outside the photo), ``E_0to1`` (the essential matrix, ray1ᵀ·E·ray0 = 0; zero where the
-baseline is too short to define it) and ``epi_f0`` / ``epi_f1`` (network pixels per normalised
-unit). :func:`~fmrt_sfm.training.supervision.epipolar_negatives` turns them into known negatives
+baseline is too short to define it), ``epi_f0`` / ``epi_f1`` (network pixels per normalised
+unit) and ``epi_jac1`` (N1×2×2: the rays' derivative by network pixels in view 1, for the fine
+stage's epipolar term). :func:`~fmrt_sfm.training.supervision.epipolar_negatives` turns them into known negatives
 for *every* row: a cell pair far from each other's epipolar lines cannot match, labelled or not.
 """
 from __future__ import annotations
@@ -117,9 +118,11 @@ def labelled_cell_warps(labels: SceneLabels, a: int, b: int, obs_a: np.ndarray, 
 MIN_BASELINE_RATIO = 0.02
 
 
-def cell_rays(camera, A: np.ndarray, valid: np.ndarray, size: Tuple[int, int]) -> np.ndarray:
+def cell_rays(camera, A: np.ndarray, valid: np.ndarray, size: Tuple[int, int], jacobian: bool = False):
     """Normalised camera coordinates (N×2) of the cell centres of a view ``A`` of a photo taken with
-    ``camera``; NaN where the centre is not photo content (``valid``, H×W)."""
+    ``camera``; NaN where the centre is not photo content (``valid``, H×W). With ``jacobian``
+    also their derivative by network pixels (N×2×2, d ray / d (x, y); central differences of
+    ±0.5 photo px through the camera model), so a ray near a centre is ray + J·(p − centre)."""
     W, H = size
     w, h = W // COARSE_STRIDE, H // COARSE_STRIDE
     ys, xs = np.mgrid[0:h, 0:w]
@@ -127,9 +130,18 @@ def cell_rays(camera, A: np.ndarray, valid: np.ndarray, size: Tuple[int, int]) -
     px = np.clip(np.round(centre).astype(int), 0, [W - 1, H - 1])
     inside = valid[px[:, 1], px[:, 0]]
     out = np.full((h * w, 2), np.nan)
+    jac = np.full((h * w, 2, 2), np.nan)
     if inside.any():
-        out[inside] = unproject(camera, apply(invert(A), centre[inside]))
-    return out
+        Ai = invert(A)
+        src = apply(Ai, centre[inside])
+        out[inside] = unproject(camera, src)
+        if jacobian:
+            cols = []
+            for e in np.eye(2) * 0.5:
+                cols.append((unproject(camera, src + e) - unproject(camera, src - e)) / 1.0)
+            J_photo = np.stack(cols, -1)  # n×2×2: d ray / d photo px
+            jac[inside] = J_photo @ Ai[:, :2]
+    return (out, jac) if jacobian else out
 
 
 def essential(T_ab: np.ndarray, depth: np.ndarray) -> np.ndarray:
@@ -241,6 +253,7 @@ class SfMLabelPairs(torch.utils.data.Dataset):
         E = essential(T_ab, depth[depth > 0])
         f0 = ia.camera.mean_focal_length() * math.sqrt(abs(np.linalg.det(A_a[:, :2])))
         f1 = ib.camera.mean_focal_length() * math.sqrt(abs(np.linalg.det(A_b[:, :2])))
+        ray1, jac1 = cell_rays(ib.camera, A_b, ok1, self.size, jacobian=True)
         i0 = photometric(v0, rng, 0.5 * self.strength) * ok0
         i1 = photometric(v1, rng, self.strength) * ok1
         W, H = self.size
@@ -253,7 +266,7 @@ class SfMLabelPairs(torch.utils.data.Dataset):
             "w_pt0": torch.from_numpy(w_pt0.astype(np.float32)),
             "w_pt1": torch.from_numpy(w_pt1.astype(np.float32)),
             "epi_ray0": torch.from_numpy(cell_rays(ia.camera, A_a, ok0, self.size).astype(np.float32)),
-            "epi_ray1": torch.from_numpy(cell_rays(ib.camera, A_b, ok1, self.size).astype(np.float32)),
+            "epi_ray1": torch.from_numpy(ray1.astype(np.float32)), "epi_jac1": torch.from_numpy(jac1.astype(np.float32)),
             "E_0to1": torch.from_numpy(E.astype(np.float32)),
             "epi_f0": torch.tensor(f0, dtype=torch.float32), "epi_f1": torch.tensor(f1, dtype=torch.float32),
             "source": "sfm_labels",
