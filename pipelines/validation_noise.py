@@ -8,7 +8,10 @@ no scale search by default, as configs/train_cpu_real_pool.json validates) with 
 permuted matches, and prints AUC@10 from the first run alone (the single-run protocol), from
 runs 1–8 and 9–16 (two independent 8-run estimates) and from all runs. --perturb N also scores
 N copies of the first file with every weight multiplied by 1 + N(0, 10⁻³) (about fp16's
-rounding): a score that moves under such a change cannot rank two checkpoints.
+rounding): a score that moves under such a change cannot rank two checkpoints. --skip N drops
+the first N pairs of the choice: with --skip 48 (the pairs training validates on) the rest are
+validation pairs no checkpoint choice has looked at, a second opinion on a small lead. They
+come mostly from the scene with most pairs (Herz-Jesu P25), so the check is fresh, not balanced.
 """
 from __future__ import annotations
 
@@ -32,6 +35,8 @@ def main(argv=None) -> int:
     ap.add_argument("--labels", type=Path, default=Path("data/labels/train_multiview"))
     ap.add_argument("--images", type=Path, default=Path("../shared/data/train_multiview"))
     ap.add_argument("--pairs", type=int, default=48)
+    ap.add_argument("--skip", type=int, default=0,
+                    help="drop the first N pairs of the choice (48: those that chose checkpoints)")
     ap.add_argument("--split", choices=["val", "train"], default="val",
                     help="train: pairs of the training scenes, to tell memorising them from a worse fit")
     ap.add_argument("--resize", type=int, default=840)
@@ -46,7 +51,13 @@ def main(argv=None) -> int:
             return 2
     tune_cpu_allocator()
     torch.set_num_threads(a.threads)
-    pairs = validation_pairs(a.labels, a.images, num_pairs=a.pairs, split=a.split)
+    if a.skip < 0:
+        print(f"error: --skip {a.skip}: must be ≥ 0", file=sys.stderr)
+        return 2
+    pairs = validation_pairs(a.labels, a.images, num_pairs=a.skip + a.pairs, split=a.split)[a.skip:]
+    if not pairs:
+        print(f"error: {a.labels}: no {a.split} pairs left after skipping {a.skip}", file=sys.stderr)
+        return 2
     cands = [(str(w), w, 0) for w in a.weights] + [(f"{a.weights[0]} perturbed {s}", a.weights[0], s)
                                                      for s in range(1, a.perturb + 1)]
     n = a.ransac_runs

@@ -400,6 +400,22 @@ def test_fine_epipolar_term_is_the_refined_points_distance_to_its_line():
     assert fine_epipolar_loss(out, data, ok, w, radius) is None
 
 
+def test_a_longer_validation_choice_starts_with_the_shorter_one(labels, mv_root, tmp_path):
+    """``validation_noise --skip 48`` relies on it: the pairs after the first N of a longer choice
+    are the ones the N-pair validation never scored."""
+    from fmrt_sfm.training.validation import validation_pairs
+
+    out, _ = labels
+    long = [p.name for p in validation_pairs(out, mv_root[0], num_pairs=12, split="all", min_shared=16)]
+    short = [p.name for p in validation_pairs(out, mv_root[0], num_pairs=5, split="all", min_shared=16)]
+    assert len(long) == 12 and long[:5] == short and not set(long[5:]) & set(short)
+    from pipelines.validation_noise import main
+
+    w = tmp_path / "w.pt"
+    w.write_bytes(b"")
+    assert main(["--weights", str(w), "--skip", "-1"]) == 2
+
+
 def test_real_validation_scores_exact_matches_perfectly(labels, mv_root):
     from fmrt_sfm.training.validation import evaluate_pair, summarize, validation_pairs
 
