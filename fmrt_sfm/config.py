@@ -139,6 +139,10 @@ class FMRTConfig:
             raise ValueError("resnetfpn: block_dims[2] must equal d_coarse")
         if self.coarse_loss not in ("bce", "focal"):
             raise ValueError(f"coarse_loss must be 'bce' or 'focal', got {self.coarse_loss!r}")
+        if self.coarse_epipolar_weight < 0 or self.fine_epipolar_weight < 0:
+            raise ValueError("coarse_epipolar_weight and fine_epipolar_weight must be ≥ 0 (0 = off)")
+        if self.coarse_epipolar_px <= 0:
+            raise ValueError(f"coarse_epipolar_px must be > 0, got {self.coarse_epipolar_px}")
 
     # -- (de)serialisation -------------------------------------------------------------------
     def to_dict(self) -> Dict[str, Any]:

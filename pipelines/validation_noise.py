@@ -45,15 +45,15 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
+    if a.skip < 0:
+        print(f"error: --skip {a.skip}: must be ≥ 0", file=sys.stderr)
+        return 2
     for w in a.weights:
         if not w.is_file():
             print(f"error: {w}: no such weight file", file=sys.stderr)
             return 2
     tune_cpu_allocator()
     torch.set_num_threads(a.threads)
-    if a.skip < 0:
-        print(f"error: --skip {a.skip}: must be ≥ 0", file=sys.stderr)
-        return 2
     pairs = validation_pairs(a.labels, a.images, num_pairs=a.skip + a.pairs, split=a.split)[a.skip:]
     if not pairs:
         print(f"error: {a.labels}: no {a.split} pairs left after skipping {a.skip}", file=sys.stderr)

@@ -390,14 +390,70 @@ def test_fine_epipolar_term_is_the_refined_points_distance_to_its_line():
             "epi_jac1": torch.from_numpy(np.tile(np.eye(2) / (f * s), (h * w, 1, 1))).float()[None]}
     for delta in (0.0, 1.5):
         target = foot + delta * line_px[:2]
-        expec = torch.tensor(np.stack([(target - grid[j_near]) / radius] * 3)).float()
+        elsewhere = target + 3.0 * line_px[:2]  # 3 px further off: counted, it would move the mean
+        expec = torch.tensor(np.stack([(target - grid[j_near]) / radius, (elsewhere - grid[j_near]) / radius,
+                                       (target - grid[j_near]) / radius])).float()
         out = {"batch_indexes": torch.zeros(3, dtype=torch.long), "i_ids": torch.tensor([i, i, i]),
                "j_ids": torch.tensor([j_near, j_near, j_far]), "expec_f": expec}
         ok = torch.tensor([False, True, False])  # the second has a GT offset; the third's window is off the line
-        got = fine_epipolar_loss(out, data, ok, w, radius)
+        got = fine_epipolar_loss(out, data, ok, radius)
         assert abs(float(got) - delta / radius) < 1e-3
     out["j_ids"] = torch.tensor([j_far] * 3)
-    assert fine_epipolar_loss(out, data, ok, w, radius) is None
+    assert fine_epipolar_loss(out, data, ok, radius) is None
+
+
+def test_fmrt_loss_adds_the_epipolar_terms_with_their_weights_and_logs_them_apart():
+    """L = L_c + w·L_epi + β·(L_f + w_f·L_f_epi); the parts are logged as loss_epi / loss_f_epi, only
+    for batches that carry epipolar geometry; the default weights give the earlier loss."""
+    import dataclasses
+
+    import cv2
+
+    from fmrt_sfm import get_config
+    from fmrt_sfm.training.losses import coarse_loss, epipolar_loss, fine_epipolar_loss, fine_loss, fmrt_loss
+    from fmrt_sfm.training.real_pairs import essential
+
+    g = torch.Generator().manual_seed(0)
+    h, w, f = 3, 4, 40.0
+    n = h * w
+    grid = torch.stack(torch.meshgrid(torch.arange(w), torch.arange(h), indexing="xy"), -1).reshape(-1, 2) * 8 + 4.5
+    rays = (grid - torch.tensor([16.0, 12.0])) / f
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = cv2.Rodrigues(np.array([0.02, 0.1, 0.0]))[0], np.array([0.5, 0.05, 0.1])
+    data = {"image0": torch.zeros(1, 1, 8 * h, 8 * w), "image1": torch.zeros(1, 1, 8 * h, 8 * w),
+            "spv_b_ids": torch.tensor([0, 0]), "spv_i_ids": torch.tensor([0, 5]), "spv_j_ids": torch.tensor([1, 5]),
+            "spv_w_pt0": torch.full((1, n, 2), float("nan")),
+            "epi_ray0": rays[None], "epi_ray1": rays[None], "epi_f0": torch.tensor([f]), "epi_f1": torch.tensor([f]),
+            "E_0to1": torch.from_numpy(essential(T, np.array([3.0]))).float()[None],
+            "epi_jac1": (torch.eye(2) / f).expand(n, 2, 2)[None]}
+    data["spv_w_pt0"][0, 0] = grid[1] + torch.tensor([0.5, -0.3])
+    data["spv_w_pt0"][0, 5] = grid[5]
+    log_conf = torch.log_softmax(torch.randn(1, n, n, generator=g), -1)
+    k = 6
+    out = {"log_conf_matrix": log_conf, "conf_matrix": log_conf.exp(), "batch_indexes": torch.zeros(k, dtype=torch.long),
+           "i_ids": torch.tensor([0, 5, 2, 3, 7, 9]), "j_ids": torch.tensor([1, 5, 2, 3, 6, 10]),
+           "expec_f": torch.rand(k, 2, generator=g) * 2 - 1}
+    cfg = dataclasses.replace(get_config("tiny"), coarse_epipolar_weight=0.7, fine_epipolar_weight=1.3,
+                              coarse_epipolar_px=6.0)
+    res = fmrt_loss(out, data, cfg, 4.0)
+    m = torch.ones(1, h, w, dtype=torch.bool)
+    lc = coarse_loss(log_conf, data, m, m, cfg)
+    le = epipolar_loss(log_conf, data, m, m, cfg)
+    fl = fine_loss(out, data, w, 4.0, cfg)
+    lfe = fine_epipolar_loss(out, data, fl["fine_ok"], 4.0)
+    assert le is not None and lfe is not None and float(le) > 0 and float(lfe) > 0
+    want = lc + 0.7 * le + cfg.beta * (fl["loss_f"] + 1.3 * lfe)
+    assert torch.allclose(res["loss"], want) and torch.allclose(res["loss_epi"], le)
+    assert torch.allclose(res["loss_f_epi"], lfe) and "fine_ok" not in res
+    plain = {k: v for k, v in data.items() if not k.startswith(("epi", "E_"))}
+    res0 = fmrt_loss(out, plain, cfg, 4.0)
+    assert "loss_epi" not in res0 and "loss_f_epi" not in res0
+    assert torch.allclose(res0["loss"], lc + cfg.beta * fl["loss_f"])
+    assert torch.allclose(fmrt_loss(out, data, get_config("tiny"), 4.0)["loss"], res0["loss"])
+    with pytest.raises(ValueError, match="coarse_epipolar_px"):
+        dataclasses.replace(cfg, coarse_epipolar_px=0.0)
+    with pytest.raises(ValueError, match="≥ 0"):
+        dataclasses.replace(cfg, fine_epipolar_weight=-1.0)
 
 
 def test_a_longer_validation_choice_starts_with_the_shorter_one(labels, mv_root, tmp_path):

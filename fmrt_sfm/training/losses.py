@@ -41,14 +41,14 @@ def epipolar_loss(log_conf: torch.Tensor, spv: Dict[str, torch.Tensor], mask0, m
     lines (``epipolar_negatives``), summed and divided by the number of GT positives: a confident
     false match costs what a missed positive does, in a labelled row or not (a mean over the ~10⁶
     pairs, nearly all at G ≈ 0, would dilute it to nothing; docs/design.md). None when the batch
-    carries no epipolar geometry; 0 when it has no positives."""
+    carries no epipolar geometry; 0 when it has no positives (and is then logged as 0)."""
     epi = epipolar_negatives(spv, cfg.coarse_epipolar_px)
     if epi is None:
         return None
     valid = mask0.flatten(1)[:, :, None] & mask1.flatten(1)[:, None, :]
     pos = torch.zeros_like(epi)
     pos[spv["spv_b_ids"], spv["spv_i_ids"], spv["spv_j_ids"]] = True
-    c = log_conf.exp().clamp(max=1 - 1e-6)[epi & valid & ~pos]
+    c = log_conf[epi & valid & ~pos].exp().clamp(max=1 - 1e-6)
     if cfg.coarse_loss == "focal":
         le = -(1 - cfg.focal_alpha) * c ** cfg.focal_gamma * torch.log1p(-c)
     else:
@@ -70,10 +70,11 @@ def fine_loss(out: Dict[str, torch.Tensor], spv: Dict[str, torch.Tensor], w1: in
     return {"loss_f": err.mean(), "num_fine": ok.sum(), "fine_ok": ok}
 
 
-def fine_epipolar_loss(out: Dict[str, torch.Tensor], data: Dict[str, torch.Tensor], ok: torch.Tensor, w1: int,
+def fine_epipolar_loss(out: Dict[str, torch.Tensor], data: Dict[str, torch.Tensor], ok: torch.Tensor,
                        radius_px: float) -> Optional[torch.Tensor]:
     """Mean distance (window units) of the refined point P_B^f to the epipolar line of P_A^c, over
-    the fine samples without a GT offset (``ok`` False) whose window that line crosses. The line
+    the fine samples that L_f does not supervise (``ok`` False: no GT offset, or one beyond γ)
+    whose window that line crosses. The line
     is taken in view B's network pixels around the window centre (the rays' Jacobian
     ``epi_jac1``: exact up to the lens distortion's curvature across ±4 px). None without
     epipolar geometry or without such samples."""
@@ -115,7 +116,7 @@ def fmrt_loss(out: Dict[str, torch.Tensor], data: Dict[str, torch.Tensor], cfg: 
         ok = res.pop("fine_ok")
         lf = res["loss_f"]
         if cfg.fine_epipolar_weight > 0:
-            lfe = fine_epipolar_loss(out, data, ok, w1, radius_px)
+            lfe = fine_epipolar_loss(out, data, ok, radius_px)
             if lfe is not None:  # logged apart as loss_f_epi
                 res["loss_f_epi"] = lfe
                 lf = lf + cfg.fine_epipolar_weight * lfe

@@ -215,7 +215,7 @@ def train(cfg: TrainConfig) -> Path:
         if old_cfg.architecture_dict() != mcfg.architecture_dict():
             raise RuntimeError(f"{ckpt}: checkpoint was trained with another model config; use a new --out")
         if old_cfg != mcfg and rank == 0:  # same architecture: inference/loss settings may change
-            changed = [k for k, v in mcfg.to_dict().items() if st["model_config"].get(k) != v]
+            changed = [k for k, v in mcfg.to_dict().items() if old_cfg.to_dict().get(k) != v]
             logger.warning("resuming with changed non-architecture settings: %s", changed)
         model.load_state_dict(st["model"])
         try:
