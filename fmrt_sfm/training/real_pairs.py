@@ -38,6 +38,7 @@ import torch
 from ..datasets.sfm_labels import (GT_AGREEMENT_DEG, VALIDATION_SCENES, SceneLabels, project,  # noqa: F401
                                    read_index, split_scenes, unproject)
 from ..errors import UserError
+from ..eval.metrics import essential_from_pose
 from ..model.fmb import CELL_OFFSET, COARSE_STRIDE
 from .homographic import photometric
 
@@ -136,10 +137,8 @@ def cell_rays(camera, A: np.ndarray, valid: np.ndarray, size: Tuple[int, int], j
         src = apply(Ai, centre[inside])
         out[inside] = unproject(camera, src)
         if jacobian:
-            cols = []
-            for e in np.eye(2) * 0.5:
-                cols.append((unproject(camera, src + e) - unproject(camera, src - e)) / 1.0)
-            J_photo = np.stack(cols, -1)  # n×2×2: d ray / d photo px
+            # n×2×2: d ray / d photo px, central differences over 1 px
+            J_photo = np.stack([unproject(camera, src + e) - unproject(camera, src - e) for e in np.eye(2) * 0.5], -1)
             jac[inside] = J_photo @ Ai[:, :2]
     return (out, jac) if jacobian else out
 
@@ -147,13 +146,12 @@ def cell_rays(camera, A: np.ndarray, valid: np.ndarray, size: Tuple[int, int], j
 def essential(T_ab: np.ndarray, depth: np.ndarray) -> np.ndarray:
     """E = [t]×R of the relative pose ``T_ab`` (x_bᵀ E x_a = 0), t normalised; zeros when the
     baseline is under MIN_BASELINE_RATIO of the median ``depth`` (a near-pure rotation)."""
-    t = T_ab[:3, 3]
-    n = np.linalg.norm(t)
+    n = np.linalg.norm(T_ab[:3, 3])
     if len(depth) == 0 or n < MIN_BASELINE_RATIO * float(np.median(depth)):
         return np.zeros((3, 3))
-    t = t / n
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    return tx @ T_ab[:3, :3]
+    T = np.array(T_ab, np.float64)
+    T[:3, 3] /= n
+    return essential_from_pose(T)
 
 
 class SfMLabelPairs(torch.utils.data.Dataset):

@@ -145,6 +145,15 @@ def fine_targets(spv_w_pt0: torch.Tensor, b_ids, i_ids, j_ids, w1: int, radius_p
     return off / radius_px, off
 
 
+def _epipolar_lines(ray0: torch.Tensor, ray1: torch.Tensor, E: torch.Tensor):
+    """Lines E·x0 in image 1 (B×N0×3), Eᵀ·x1 in image 0 (B×N1×3) and |x1ᵀ E x0| (B×N0×N1)."""
+    x0 = torch.cat([ray0, torch.ones_like(ray0[..., :1])], -1)
+    x1 = torch.cat([ray1, torch.ones_like(ray1[..., :1])], -1)
+    l1 = x0 @ E.transpose(1, 2)
+    l0 = x1 @ E
+    return l1, l0, torch.bmm(l1, x1.transpose(1, 2)).abs_()
+
+
 @torch.no_grad()
 def epipolar_distances(ray0: torch.Tensor, ray1: torch.Tensor, E: torch.Tensor, f0: torch.Tensor,
                        f1: torch.Tensor) -> torch.Tensor:
@@ -155,15 +164,9 @@ def epipolar_distances(ray0: torch.Tensor, ray1: torch.Tensor, E: torch.Tensor, 
     of j to the epipolar line of i (in image 1) and of i to the line of j (in image 0) — a pair
     is far from the geometry only if both are. NaN where a ray is NaN or E is zero.
     """
-    x0 = torch.cat([ray0, torch.ones_like(ray0[..., :1])], -1)
-    x1 = torch.cat([ray1, torch.ones_like(ray1[..., :1])], -1)
-    l1 = x0 @ E.transpose(1, 2)  # B×N0×3: lines in image 1, E x0
-    l0 = x1 @ E  # B×N1×3: lines in image 0, Eᵀ x1
-    alg = l1 @ x1.transpose(1, 2)  # B×N0×N1: x1ᵀ E x0
-    n1 = torch.linalg.norm(l1[..., :2], dim=-1)  # B×N0
-    n0 = torch.linalg.norm(l0[..., :2], dim=-1)  # B×N1
-    d1 = alg.abs() / n1[:, :, None] * f1[:, None, None]
-    d0 = alg.abs() / n0[:, None, :] * f0[:, None, None]
+    l1, l0, alg = _epipolar_lines(ray0, ray1, E)
+    d1 = alg / torch.linalg.norm(l1[..., :2], dim=-1)[:, :, None] * f1[:, None, None]
+    d0 = alg / torch.linalg.norm(l0[..., :2], dim=-1)[:, None, :] * f0[:, None, None]
     return torch.minimum(d0, d1)  # NaN propagates (0/0 where E is zero)
 
 
@@ -171,17 +174,12 @@ def epipolar_distances(ray0: torch.Tensor, ray1: torch.Tensor, E: torch.Tensor, 
 def epipolar_negatives(data: Dict[str, torch.Tensor], min_px: float) -> Optional[torch.Tensor]:
     """B×N0×N1: cell pairs whose epipolar distance (``epipolar_distances``: the smaller of the two
     point-to-line distances) exceeds ``min_px`` — known negatives in every row, labelled or not.
-    None when the batch has no epipolar geometry. Computed as two comparisons of one |x1ᵀEx0|
-    buffer against per-row and per-column bounds (one B×N0×N1 float instead of five)."""
+    None when the batch has no epipolar geometry. Computed as two comparisons of the one
+    |x1ᵀEx0| buffer against per-row and per-column bounds, without the distance matrices."""
     if "E_0to1" not in data:
         return None
-    ray0, ray1, E = data["epi_ray0"].float(), data["epi_ray1"].float(), data["E_0to1"].float()
-    x0 = torch.cat([ray0, torch.ones_like(ray0[..., :1])], -1)
-    x1 = torch.cat([ray1, torch.ones_like(ray1[..., :1])], -1)
-    l1 = x0 @ E.transpose(1, 2)
-    l0 = x1 @ E
+    l1, l0, alg = _epipolar_lines(data["epi_ray0"].float(), data["epi_ray1"].float(), data["E_0to1"].float())
     # d1 > t  ⇔  |alg| > t·‖l1‖/f1 ;  d0 > t  ⇔  |alg| > t·‖l0‖/f0  (NaN and E = 0 compare False)
     s1 = torch.linalg.norm(l1[..., :2], dim=-1) * (min_px / data["epi_f1"].float())[:, None]
     s0 = torch.linalg.norm(l0[..., :2], dim=-1) * (min_px / data["epi_f0"].float())[:, None]
-    alg = torch.bmm(l1, x1.transpose(1, 2)).abs_()
     return (alg > s1[:, :, None]) & (alg > s0[:, None, :])
