@@ -23,7 +23,8 @@ the outputs back, so ``keypoints0`` are refined and ``keypoints1`` lie on image 
 the grid of image 1 rescaled, where the scale search rescales it).
 
 The confs search as fmrt-sfm's matcher confs do (``scale_search`` in all three, plus
-``rotation_search`` in ``fmrt_rot``), through the same functions (:mod:`fmrt_sfm.model.search`).
+``rotation_search`` in ``fmrt_rot``), through the same functions (:mod:`fmrt_sfm.model.search`),
+and refine the points as they do (``subpixel``, :mod:`fmrt_sfm.matchers.subpixel`).
 """
 from __future__ import annotations
 
@@ -44,7 +45,7 @@ HLOC_CONFS: Dict[str, Dict[str, Any]] = {
     "fmrt": {
         "output": "matches-fmrt",
         "model": {"name": "fmrt", "weights": None, "match_threshold": None, "max_num_matches": None,
-                  "scale_search": True},
+                  "scale_search": True, "subpixel": "photometric"},
         "preprocessing": {"grayscale": True, "resize_max": 840, "dfactor": 8},
         "max_error": 1,  # max error for assigned keypoints (in px)
         "cell_size": 1,  # size of quantization patch (max 1 kp/patch)
@@ -52,7 +53,7 @@ HLOC_CONFS: Dict[str, Dict[str, Any]] = {
     "fmrt_aachen": {
         "output": "matches-fmrt_aachen",
         "model": {"name": "fmrt", "weights": None, "match_threshold": None, "max_num_matches": None,
-                  "scale_search": True},
+                  "scale_search": True, "subpixel": "photometric"},
         "preprocessing": {"grayscale": True, "resize_max": 840, "dfactor": 8},
         "max_error": 2,
         "cell_size": 8,
@@ -61,7 +62,7 @@ HLOC_CONFS: Dict[str, Dict[str, Any]] = {
     "fmrt_rot": {
         "output": "matches-fmrt_rot",
         "model": {"name": "fmrt", "weights": None, "match_threshold": None, "max_num_matches": None,
-                  "rotation_search": True, "scale_search": True},
+                  "rotation_search": True, "scale_search": True, "subpixel": "photometric"},
         "preprocessing": {"grayscale": True, "resize_max": 840, "dfactor": 8},
         "max_error": 1,
         "cell_size": 1,
@@ -73,7 +74,7 @@ class FMRTHlocMixin:
     """The hloc model body (combined with hloc's BaseModel by :func:`make_hloc_model_class`)."""
 
     default_conf = {"name": "fmrt", "weights": None, "match_threshold": None, "max_num_matches": None,
-                    "rotation_search": False, "scale_search": False}
+                    "rotation_search": False, "scale_search": False, "subpixel": None}
     required_inputs = ["image0", "image1"]
 
     def _init(self, conf):
@@ -111,6 +112,13 @@ class FMRTHlocMixin:
                 pred["keypoints0"] = to_original(pred["keypoints0"], f_a)
         else:
             pred = self.net({"image0": a, "image1": b, "mask0": mask_a, "mask1": mask_b})
+        if self.conf.get("subpixel") == "photometric":  # as the fmrt matcher (fmrt_sfm.matchers.subpixel)
+            from .matchers.subpixel import refine_photometric
+
+            pred = dict(pred, keypoints1=refine_photometric(a, b, pred["keypoints0"].float(),
+                                                            pred["keypoints1"].float())[0])
+        elif self.conf.get("subpixel") is not None:
+            raise ValueError(f"fmrt conf subpixel must be None or 'photometric', got {self.conf['subpixel']!r}")
         from .model.fmrt import finalize_matches
 
         h0, w0 = img0.shape[-2:]

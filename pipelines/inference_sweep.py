@@ -1,13 +1,15 @@
 """Choose the shipped matcher's inference settings on the validation pairs (issue #14).
 
     python -m pipelines.inference_sweep --labels LABELS --images ../shared/data/train_multiview \
-        [--thresholds 0.1,0.2,0.3] [--resizes 640,840] [--weights W.pt] [--json OUT.json]
+        [--thresholds 0.1,0.2,0.3] [--resizes 640,840] [--subpixels photometric,none] [--skip N]
+        [--weights W.pt] [--json OUT.json]
     python -m pipelines.inference_sweep --labels LABELS --images ... --turn-check [--resizes 840]
 
 Every (ρ = ``match_threshold``, ``resize_max``) cell runs the ``fmrt`` matcher plugin with that
 conf on the same validation pairs (fmrt_sfm.training.validation: the 5 validation scenes of the
 declared split, never the test sets) and prints pose AUC, epipolar precision against the SfM
-labels, matches per pair and seconds per pair. ``--turn-check`` instead measures the
+labels, matches per pair and seconds per pair (``--subpixels``: with and without the sub-pixel
+step; ``--skip 48``: the validation pairs after the 48 that training chooses on). ``--turn-check`` instead measures the
 ``rotation_search`` choice: image 1 of every validation pair is turned by 0–3 quarter turns and
 the share of pairs whose chosen turn undoes it is printed. Settings are chosen here only; the README's test
 tables are then re-run with the chosen ones.
@@ -23,7 +25,7 @@ import torch
 
 
 def fmrt_fn(threshold: float, resize: int, weights=None, rotation_search: bool = False, turn: int = 0,
-            scale_search: bool = False, precision: str = "fp32"):
+            scale_search: bool = False, precision: str = "fp32", subpixel="photometric"):
     from fmrt_sfm.matchers.fmrt import unturn_points
     from fmrt_sfm.matchers.registry import conf_for, load_matcher
 
@@ -31,6 +33,7 @@ def fmrt_fn(threshold: float, resize: int, weights=None, rotation_search: bool =
     conf["model"]["match_threshold"] = threshold
     conf["model"]["rotation_search"] = rotation_search
     conf["model"]["scale_search"] = scale_search
+    conf["model"]["subpixel"] = subpixel
     m = load_matcher(conf)
 
     def match(im0, im1):
@@ -87,6 +90,8 @@ def main(argv=None) -> int:
     ap.add_argument("--labels", type=Path, required=True)
     ap.add_argument("--images", type=Path, required=True)
     ap.add_argument("--pairs", type=int, default=48)
+    ap.add_argument("--skip", type=int, default=0, help="drop the first N pairs of the choice (--skip 48: "
+                    "validation pairs that training never chose on, as pipelines.validation_noise)")
     ap.add_argument("--thresholds", default="0.1,0.2,0.3")
     ap.add_argument("--resizes", default="640,840")
     ap.add_argument("--weights", type=Path, help="weight file (default: the shipped weights)")
@@ -100,13 +105,21 @@ def main(argv=None) -> int:
     ap.add_argument("--both-ways", action="store_true", help="--turn-check with the two-sided ratio test "
                     "(the scale search's count)")
     ap.add_argument("--precisions", default="fp32", help="comma-separated fmrt conf precisions (fp32, bf16)")
+    ap.add_argument("--subpixels", default="photometric", help="comma-separated fmrt conf subpixel steps "
+                    "(photometric, none)")
     ap.add_argument("--ransac-runs", type=int, default=16, help="pose estimates per pair on permuted matches, "
                     "AUC over all (docs/training.md, 'A smoother validation'; 1: the single-run protocol of "
                     "the logs before it)")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
+    if a.skip < 0:
+        ap.error(f"--skip {a.skip}: must be ≥ 0")
+    subpixels = [None if v.strip() == "none" else v.strip() for v in a.subpixels.split(",")]
+    bad = [v for v in subpixels if v not in (None, "photometric")]
+    if bad:
+        ap.error(f"--subpixels: unknown step {bad[0]!r} (known: photometric, none)")
     torch.set_num_threads(a.threads)
-    pairs = validation_pairs(a.labels, a.images, num_pairs=a.pairs)
+    pairs = validation_pairs(a.labels, a.images, num_pairs=a.skip + a.pairs)[a.skip:]
     print(f"{len(pairs)} validation pairs from {len({p.labels.scene for p in pairs})} scenes")
     if a.turn_check and a.precisions != "fp32":
         ap.error("--precisions applies to the sweep, not to --turn-check")
@@ -119,20 +132,21 @@ def main(argv=None) -> int:
             if a.json:
                 a.json.write_text(json.dumps(r) + "\n")
         return 0
-    print(f"{'rho':>5s} {'resize':>6s}  AUC@5  AUC@10 AUC@20  epi@1px epi@3px matches s/pair")
+    print(f"{'rho':>5s} {'resize':>6s}  AUC@5  AUC@10 AUC@20  epi@1px epi@3px matches s/pair precision subpixel")
     rows = []
     for resize in [int(r) for r in a.resizes.split(",")]:
-        for thr, prec in [(float(t), p.strip()) for t in a.thresholds.split(",") for p in a.precisions.split(",")]:
+        for thr, prec, sub in [(float(t), p.strip(), v) for t in a.thresholds.split(",")
+                               for p in a.precisions.split(",") for v in subpixels]:
             t0 = time.perf_counter()
-            s, _ = validate_real(fmrt_fn(thr, resize, a.weights, a.rotation_search, a.turn, a.scale_search, prec),
+            s, _ = validate_real(fmrt_fn(thr, resize, a.weights, a.rotation_search, a.turn, a.scale_search, prec, sub),
                                  pairs, ransac_runs=a.ransac_runs)
             s.update(match_threshold=thr, resize_max=resize, rotation_search=a.rotation_search, turn=a.turn,
-                     scale_search=a.scale_search, precision=prec,
+                     scale_search=a.scale_search, precision=prec, subpixel=sub, skip=a.skip,
                      wall_s=time.perf_counter() - t0)
             rows.append(s)
             print(f"{thr:5.2f} {resize:6d}  {s['real_auc@5']:5.1f}  {s['real_auc@10']:5.1f}  {s['real_auc@20']:5.1f}"
                   f"  {s['real_epi@1px']:7.2f} {s['real_epi@3px']:7.2f} {s['real_matches_per_pair']:7.0f}"
-                  f" {s['real_s_per_pair']:6.2f} {prec}", flush=True)
+                  f" {s['real_s_per_pair']:6.2f} {prec:>9s} {sub or 'none'}", flush=True)
             if a.json:  # rewritten after every cell, so an interrupted sweep keeps what it measured
                 a.json.write_text(json.dumps(rows, indent=1) + "\n")
     return 0

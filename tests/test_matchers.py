@@ -398,8 +398,10 @@ def test_fmrt_bf16_precision_stays_close_to_fp32_and_is_checked():
     demo = Path(__file__).resolve().parents[1] / "fmrt_sfm" / "demo" / "lund" / "images"
     ims = [read_image(demo / n, grayscale=True) for n in ("01.jpg", "03.jpg")]
     res = {}
-    for p in ("fp32", "bf16"):  # with the shipped conf's scale search (its views are extracted in autocast too)
-        m = load_matcher({"model": {"name": "fmrt", "precision": p, "scale_search": True},
+    # with the shipped conf's scale search (its views are extracted in autocast too); the network's
+    # own points: the sub-pixel step after it runs in float32 whatever the precision
+    for p in ("fp32", "bf16"):
+        m = load_matcher({"model": {"name": "fmrt", "precision": p, "scale_search": True, "subpixel": None},
                           "preprocessing": {"resize_max": 480}})
         f = [m.extract(m.prepare(im)) for im in ims]
         assert all(v.dtype == torch.float32 for x in f for v in x.values() if torch.is_tensor(v) and

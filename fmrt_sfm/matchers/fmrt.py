@@ -73,7 +73,12 @@ class FMRTMatcher(BaseMatcher):
       (dual softmax, mutual NN, ρ) and the fine stage's window correlation and expectation stay
       float32. An opt-in for CPUs with native bf16 (AMX / AVX512-BF16: faster there; elsewhere
       emulated, expect it slower); the matches are close to, not equal to, float32's
-      (docs/design.md "bfloat16")."""
+      (docs/design.md "bfloat16").
+    * ``subpixel``: ``"photometric"`` refines each image-1 point against image 0's pixels after the
+      fine stage (:func:`~fmrt_sfm.matchers.subpixel.refine_photometric`: an 11×11 patch pre-warped
+      by the match field's local affine map, normalised cross-correlation, Gauss–Newton; image 0's
+      cell centres never move), ``None`` keeps the fine stage's expectation (eq. 12) as it is. On
+      in the ``fmrt`` confs, off in the class default (docs/design.md "Sub-pixel refinement")."""
 
     default_conf = {
         "name": "fmrt",
@@ -84,8 +89,10 @@ class FMRTMatcher(BaseMatcher):
         "rotation_search": False,
         "scale_search": False,
         "precision": "fp32",
+        "subpixel": None,
     }
     detector_free = True
+    SUBPIXEL = (None, "photometric")
 
     def __init__(self, conf: Optional[Mapping[str, Any]] = None, model: Optional[FMRT] = None):
         object.__setattr__(self, "_given_model", model)  # before nn.Module.__init__ runs
@@ -115,6 +122,8 @@ class FMRTMatcher(BaseMatcher):
             self._weights_sha = state_dict_sha256(model)
         from .registry import PRECISIONS
 
+        if conf["subpixel"] not in self.SUBPIXEL:
+            raise ValueError(f"fmrt conf subpixel must be None or 'photometric', got {conf['subpixel']!r}")
         if conf["precision"] not in PRECISIONS:
             raise ValueError(f"fmrt conf precision must be 'fp32' or 'bf16', got {conf['precision']!r}")
         if conf["precision"] == "bf16":  # a model passed in is copied, never converted in place
@@ -202,7 +211,7 @@ class FMRTMatcher(BaseMatcher):
                 x.update(search_descriptors(self.model, img, mask, rot, scl, upright=x.pop("search_c")))
         if self.conf["precision"] != "fp32":  # cached, spilled and sent features are float32 whatever the precision
             x = {k: v.float() if torch.is_tensor(v) and v.is_floating_point() else v for k, v in x.items()}
-        if rot or scl:
+        if rot or scl or self.conf["subpixel"]:  # the searches and the sub-pixel step read the image
             x["image"], x["mask"] = img, mask
         x["scale"] = image_data.scale.to(dev)
         x["image_size"] = image_data.original_size  # (W, H) of the stored image, as every extract()
@@ -231,6 +240,12 @@ class FMRTMatcher(BaseMatcher):
         (original pixels; see :meth:`match`)."""
         if out is None:
             return empty_pair()
+        if self.conf["subpixel"] == "photometric":
+            from .subpixel import refine_photometric
+
+            k0 = out["keypoints0"] if f0 is None else to_original(out["keypoints0"], f0)  # image 0 as given
+            out = dict(out, keypoints1=refine_photometric(feats0["image"], feats1["image"], k0.float(),
+                                                          out["keypoints1"].float())[0])
         scale0 = feats0["scale"] if f0 is None else feats0["scale"] * f0
         k0, k1, sc = finalize_matches(to_original(out["keypoints0"], scale0).float(),
                                       to_original(out["keypoints1"], feats1["scale"]).float(),

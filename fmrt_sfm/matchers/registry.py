@@ -52,21 +52,22 @@ def default_precision_dropped(options: Mapping[str, Any]) -> Dict[str, Any]:
 _CONFS: Dict[str, Dict[str, Any]] = {
     "fmrt": {  # with the scale search (one image shrunk by 1/√2 or 1/2 where the trunk agrees best)
         "output": "matches-fmrt",
-        "model": {"name": "fmrt", "weights": None, "scale_search": True},
+        "model": {"name": "fmrt", "weights": None, "scale_search": True, "subpixel": "photometric"},
         "preprocessing": {"resize_max": 840},
         "cell_size": DEFAULT_CELL_SIZE,
         "max_error": DEFAULT_MAX_ERROR,
     },
     "fmrt-fast": {  # 640 px, no scale search
         "output": "matches-fmrt-r640",
-        "model": {"name": "fmrt", "weights": None},
+        "model": {"name": "fmrt", "weights": None, "subpixel": "photometric"},
         "preprocessing": {"resize_max": 640},
         "cell_size": DEFAULT_CELL_SIZE,
         "max_error": DEFAULT_MAX_ERROR,
     },
     "fmrt-rot": {  # fmrt that also tries image 1 turned by 90°, 180°, 270° (photos of unknown orientation)
         "output": "matches-fmrt-rot",
-        "model": {"name": "fmrt", "weights": None, "rotation_search": True, "scale_search": True},
+        "model": {"name": "fmrt", "weights": None, "rotation_search": True, "scale_search": True,
+                  "subpixel": "photometric"},
         "preprocessing": {"resize_max": 840},
         "cell_size": DEFAULT_CELL_SIZE,
         "max_error": DEFAULT_MAX_ERROR,

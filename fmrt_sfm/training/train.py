@@ -103,7 +103,7 @@ class TrainConfig:
         return cls(**d)
 
 
-VAL_REAL_KEYS = {"labels", "images", "pairs", "resize", "split", "scale_search", "ransac_runs"}
+VAL_REAL_KEYS = {"labels", "images", "pairs", "resize", "split", "scale_search", "subpixel", "ransac_runs"}
 
 
 def lr_at(step: int, cfg: TrainConfig, base_lr: float) -> float:
@@ -337,7 +337,8 @@ def train(cfg: TrainConfig) -> Path:
                     scored.eval()
                     with torch.inference_mode():
                         last_val.update(validate_real(fmrt_match_fn(scored, int(cfg.val_real.get("resize", 640)),
-                                                                    bool(cfg.val_real.get("scale_search", False))),
+                                                                    bool(cfg.val_real.get("scale_search", False)),
+                                                                    cfg.val_real.get("subpixel")),
                                                       val_real, ransac_runs=runs_now)[0])
                     scored.train()
                 log_f.write(json.dumps({"step": step, **last_val}) + "\n")

@@ -167,12 +167,14 @@ def validate_real(match: MatchFn, pairs: Sequence[RealPair], grayscale: bool = F
     return summary, records
 
 
-def fmrt_match_fn(model, resize: int = 640, scale_search: bool = False) -> MatchFn:
+def fmrt_match_fn(model, resize: int = 640, scale_search: bool = False, subpixel: Optional[str] = None) -> MatchFn:
     """``match`` for an FMRT model through the shipped matcher plugin (its preprocessing);
-    ``scale_search`` as the shipped ``fmrt`` conf, so that a checkpoint is chosen on what ships."""
+    ``scale_search`` and ``subpixel`` as the shipped ``fmrt`` conf, so that a checkpoint is chosen
+    on what ships."""
     from ..matchers.fmrt import FMRTMatcher
 
-    m = FMRTMatcher.from_model(model, {"preprocessing": {"resize_max": resize}, "scale_search": scale_search})
+    m = FMRTMatcher.from_model(model, {"preprocessing": {"resize_max": resize}, "scale_search": scale_search,
+                                       "subpixel": subpixel})
 
     def match(im0, im1):
         r = m.match(m.extract(m.prepare(im0)), m.extract(m.prepare(im1)))

@@ -1,0 +1,113 @@
+"""Photometric sub-pixel refinement of a dense matcher's refined points (not in the paper).
+
+FMRT's fine stage (§III-E, eq. 12) reads the offset as the expectation of a softmax over a 5×5
+window of the 1/2 map, i.e. over taps 2 px apart. That read-out pulls points towards the window
+centre and towards the taps: on a photo shifted by 3 px the shipped weights' points lie 0.5 px
+short of the truth, and their median error is 0.4–1.0 px on mild homographies
+(docs/design.md, "Sub-pixel refinement"). This step refines each image-1 point against image 0's
+pixels, the way a KLT tracker does, but with the patch pre-warped by the match field's local
+affine map, so rotation, scale and perspective between the views do not bias it:
+
+1. per match, the affine A of its ``knn`` nearest matches (in image 0) about it:
+   k1_j − k1_i ≈ A (k0_j − k0_i), by least squares with two Cauchy reweightings (outlier matches
+   among the neighbours lose their weight);
+2. the (2r+1)² patch of image 0 around k0_i is compared with image 1 sampled at k1_i + A·u + t;
+   both are normalised to zero mean and unit norm (gain and offset changes cancel) and t is found
+   by Gauss–Newton on the difference (``iters`` steps, each clamped to 1 px);
+3. a point moves only if the fit converged (last step < ``tol`` px), moved less than ``max_move``
+   px, its normalised cross-correlation is at least ``min_ncc``, and its neighbourhood gave a
+   well-conditioned A; every other point keeps the network's position.
+
+Image 0's points (the coarse cells' centres) never move, so the per-image keypoint grid that makes
+multi-view tracks is untouched. Everything runs in float32 on the images the matcher already has
+at network resolution.
+"""
+from __future__ import annotations
+
+from typing import Tuple
+
+import kornia
+import torch
+import torch.nn.functional as F
+
+
+def local_affine(k0: torch.Tensor, k1: torch.Tensor, knn: int = 12, reweight: int = 2,
+                 chunk: int = 2048) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Per match (K×2 points in each image), the 2×2 affine map of the match field about it from its
+    ``knn`` nearest matches in image 0. Returns (A: K×2×2, ok: K bool — enough inlying neighbours and
+    a determinant within [0.1, 10])."""
+    n = k0.shape[0]
+    eye = torch.eye(2, dtype=k0.dtype, device=k0.device)
+    if n < 4:
+        return eye.expand(n, 2, 2).clone(), torch.zeros(n, dtype=torch.bool, device=k0.device)
+    k = min(knn, n - 1)
+    idx = torch.cat([torch.cdist(k0[s:s + chunk], k0).topk(k + 1, largest=False).indices[:, 1:]
+                     for s in range(0, n, chunk)])
+    d0, d1 = k0[idx] - k0[:, None], k1[idx] - k1[:, None]  # K×k×2 neighbour offsets
+    scale = d0.norm(dim=-1).clamp(min=1.0)
+    w = torch.ones_like(scale)
+    for _ in range(reweight + 1):
+        m = torch.einsum("nk,nki,nkj->nij", w, d0, d0) + 1e-6 * eye
+        b = torch.einsum("nk,nki,nkj->nij", w, d1, d0)
+        a = b @ torch.linalg.inv(m)
+        r = (d1 - torch.einsum("nij,nkj->nki", a, d0)).norm(dim=-1)
+        w = 1.0 / (1.0 + (r / (0.1 * scale + 1.0)) ** 2)  # Cauchy weights, scale grows with distance
+    det = torch.linalg.det(a)
+    ok = (det > 0.1) & (det < 10.0) & (w.sum(1) > 0.5 * k)
+    return a, ok
+
+
+def _sample(img: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
+    """Bilinear samples of a 1×C×H×W image at ...×2 pixel positions (pixel (0, 0) has centre 0);
+    returns C×... (C = 1: ...)."""
+    h, w = img.shape[-2:]
+    g = torch.stack([(pts[..., 0] + 0.5) * (2.0 / w) - 1.0, (pts[..., 1] + 0.5) * (2.0 / h) - 1.0], -1)
+    out = F.grid_sample(img, g.reshape(1, 1, -1, 2), mode="bilinear", align_corners=False, padding_mode="zeros")
+    return out.reshape(img.shape[1], *pts.shape[:-1]).squeeze(0)
+
+
+def _normalised(p: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    c = p - p.mean(-1, keepdim=True)
+    s = c.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+    return c / s, s
+
+
+@torch.no_grad()
+def refine_photometric(image0: torch.Tensor, image1: torch.Tensor, kpts0: torch.Tensor, kpts1: torch.Tensor,
+                       radius: int = 5, iters: int = 8, max_move: float = 2.0, min_ncc: float = 0.5,
+                       tol: float = 0.05, knn: int = 12) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Refine ``kpts1`` (K×2, pixels of ``image1``) against ``image0``'s patches at ``kpts0``.
+
+    Images: H×W, 1×H×W or 1×1×H×W gray tensors (any value range; each patch is normalised).
+    Returns (refined K×2 points of image 1, K bool: which ones moved)."""
+    k0 = kpts0.detach().float().reshape(-1, 2)
+    k1 = kpts1.detach().float().reshape(-1, 2)
+    n = k0.shape[0]
+    if radius < 1 or iters < 1:
+        raise ValueError(f"refine_photometric: radius and iters must be ≥ 1, got {radius}, {iters}")
+    if n == 0:
+        return k1.clone(), torch.zeros(0, dtype=torch.bool, device=k1.device)
+    im0 = image0.detach().float().reshape(1, 1, *image0.shape[-2:]).to(k0.device)
+    im1 = image1.detach().float().reshape(1, 1, *image1.shape[-2:]).to(k0.device)
+    grad1 = kornia.filters.spatial_gradient(im1, mode="sobel", normalized=True)[:, 0]  # 1×2×H×W (d/dx, d/dy)
+    a, ok = local_affine(k0, k1, knn)
+    r = torch.arange(-radius, radius + 1, dtype=k0.dtype, device=k0.device)
+    u = torch.stack(torch.meshgrid(r, r, indexing="xy"), -1).reshape(-1, 2)  # P×2 patch offsets (x, y)
+    t0, _ = _normalised(_sample(im0, k0[:, None] + u))  # K×P template
+    au = torch.einsum("nij,pj->npi", a, u)  # the template's offsets mapped into image 1
+    t = torch.zeros_like(k1)
+    step = torch.full((n,), float("inf"), device=k1.device)
+    eye = 1e-6 * torch.eye(2, dtype=k0.dtype, device=k0.device)
+    for _ in range(iters):
+        p = k1[:, None] + au + t[:, None]
+        i1, s = _normalised(_sample(im1, p))
+        g = _sample(grad1, p)  # 2×K×P
+        jac = (g - g.mean(-1, keepdim=True)).permute(1, 2, 0) / s[..., None]  # K×P×2 (norm's own derivative left out)
+        h = torch.einsum("npi,npj->nij", jac, jac) + eye
+        dt = -torch.linalg.solve(h, torch.einsum("npi,np->ni", jac, i1 - t0)).clamp(-1.0, 1.0)
+        t = t + dt
+        step = dt.norm(dim=-1)
+    i1, _ = _normalised(_sample(im1, k1[:, None] + au + t[:, None]))
+    ncc = (i1 * t0).sum(-1)
+    moved = ok & (step < tol) & (t.norm(dim=-1) < max_move) & (ncc >= min_ncc) & torch.isfinite(t).all(-1)
+    return torch.where(moved[:, None], k1 + t, k1), moved

@@ -1,0 +1,122 @@
+"""Photometric sub-pixel refinement (fmrt_sfm/matchers/subpixel.py) and its use by the fmrt matcher."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from fmrt_sfm.matchers.fmrt import FMRTMatcher
+from fmrt_sfm.matchers.registry import conf_for, load_matcher
+from fmrt_sfm.matchers.subpixel import local_affine, refine_photometric
+
+
+def _photo(test_data, name="berlin__01.jpg"):
+    return cv2.imread(str(test_data / "photos" / name), cv2.IMREAD_GRAYSCALE)
+
+
+def _warp(img, H):
+    return cv2.warpPerspective(img, H, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR)
+
+
+def _project(H, p):
+    return cv2.perspectiveTransform(p[None].astype(np.float64), H)[0]
+
+
+def _about_centre(img, deg, scale, shift=(0.0, 0.0)):
+    h, w = img.shape
+    a = np.deg2rad(deg)
+    c = np.array([[1, 0, (w - 1) / 2], [0, 1, (h - 1) / 2], [0, 0, 1.0]])
+    r = np.array([[scale * np.cos(a), -scale * np.sin(a), shift[0]], [scale * np.sin(a), scale * np.cos(a), shift[1]],
+                  [0, 0, 1.0]])
+    return c @ r @ np.linalg.inv(c)
+
+
+def _grid(img, step=16, margin=24):
+    h, w = img.shape
+    ys, xs = np.mgrid[margin:h - margin:step, margin:w - margin:step]
+    return np.stack([xs.ravel(), ys.ravel()], -1).astype(np.float64)
+
+
+def test_local_affine_recovers_the_affine_of_the_match_field_despite_outliers():
+    rng = np.random.default_rng(0)
+    k0 = torch.from_numpy(rng.uniform(0, 300, (400, 2))).float()
+    a = torch.tensor([[0.8, -0.3], [0.25, 1.1]])
+    k1 = k0 @ a.T + torch.tensor([5.0, -7.0])
+    bad = torch.from_numpy(rng.random(400) < 0.15)
+    k1[bad] += torch.from_numpy(rng.uniform(-40, 40, (int(bad.sum()), 2))).float()
+    est, ok = local_affine(k0, k1, knn=12)
+    good = ok & ~bad
+    assert good.float().mean() > 0.7
+    err = (est[good] - a).abs().amax((1, 2))
+    assert float(err.median()) < 0.02, float(err.median())
+    assert local_affine(k0[:3], k1[:3])[1].sum() == 0  # too few matches: nothing is trusted
+
+
+@pytest.mark.parametrize("deg,scale,gain", [(0.0, 1.0, 1.0), (20.0, 1.0, 1.0), (0.0, 0.75, 1.0), (-15.0, 1.25, 0.6)])
+def test_refinement_recovers_known_homographies_under_rotation_scale_and_gain(test_data, deg, scale, gain):
+    """Image 1 = image 0 warped by a known H (and darkened by `gain`); points displaced by up to
+    1.2 px from the truth come back to within a small fraction of a pixel."""
+    img0 = _photo(test_data)
+    H = _about_centre(img0, deg, scale, shift=(3.3, -2.6))
+    img1 = np.clip(_warp(img0, H).astype(np.float32) * gain + 10, 0, 255).astype(np.uint8)
+    k0 = _grid(img0)
+    truth = _project(H, k0)
+    h, w = img1.shape
+    inside = (truth[:, 0] > 12) & (truth[:, 0] < w - 13) & (truth[:, 1] > 12) & (truth[:, 1] < h - 13)
+    k0, truth = k0[inside], truth[inside]
+    rng = np.random.default_rng(1)
+    start = truth + rng.uniform(-1.2, 1.2, truth.shape)
+    out, moved = refine_photometric(torch.from_numpy(img0), torch.from_numpy(img1), torch.from_numpy(k0).float(),
+                                    torch.from_numpy(start).float())
+    out, moved = out.numpy(), moved.numpy()
+    before = np.linalg.norm(start - truth, axis=1)
+    after = np.linalg.norm(out - truth, axis=1)
+    assert moved.mean() > 0.6, moved.mean()
+    assert np.median(after[moved]) < 0.15, np.median(after[moved])
+    assert np.median(after) < 0.3 * np.median(before)
+    assert np.array_equal(out[~moved], start[~moved].astype(np.float32))  # the rest keep their positions
+
+
+def test_refinement_leaves_flat_patches_and_far_starts_alone(test_data):
+    img0 = _photo(test_data)
+    k0 = _grid(img0)
+    # flat image 1: no texture to fit, nothing moves
+    flat = np.full_like(img0, 128)
+    out, moved = refine_photometric(torch.from_numpy(img0), torch.from_numpy(flat), torch.from_numpy(k0).float(),
+                                    torch.from_numpy(k0).float())
+    assert not moved.any() and torch.equal(out, torch.from_numpy(k0).float())
+    # starts 6 px off: a move of more than max_move (2 px) is refused
+    out, moved = refine_photometric(torch.from_numpy(img0), torch.from_numpy(img0), torch.from_numpy(k0).float(),
+                                    torch.from_numpy(k0 + 6.0).float())
+    assert (out - torch.from_numpy(k0 + 6.0).float()).norm(dim=1).max() < 2.0
+    empty, m = refine_photometric(torch.from_numpy(img0), torch.from_numpy(img0), torch.zeros(0, 2), torch.zeros(0, 2))
+    assert empty.shape == (0, 2) and m.shape == (0,)
+    with pytest.raises(ValueError, match="radius"):
+        refine_photometric(torch.from_numpy(img0), torch.from_numpy(img0), torch.zeros(1, 2), torch.zeros(1, 2),
+                           radius=0)
+
+
+def test_fmrt_conf_refines_image_1_only_and_more_precisely(test_data):
+    """The `fmrt` conf has the step on, the class default off; image 0's cell centres are the
+    same with and without it, image 1's points move by under max_move and land closer to the
+    truth on a photo shifted by a fraction of a pixel."""
+    img0 = _photo(test_data)
+    H = np.array([[1, 0, 2.6], [0, 1, -1.4], [0, 0, 1.0]])
+    img1 = _warp(img0, H)
+    assert conf_for("fmrt")["model"]["subpixel"] == "photometric"
+    assert FMRTMatcher.default_conf["subpixel"] is None
+    conf = conf_for("fmrt", resize=320)
+    on = load_matcher(conf)
+    conf["model"]["subpixel"] = None
+    off = load_matcher(conf)
+    a = on({"image0": img0, "image1": img1})
+    b = off({"image0": img0, "image1": img1})
+    assert np.array_equal(a["keypoints0"], b["keypoints0"]) and np.array_equal(a["scores"], b["scores"])
+    shift = np.linalg.norm(a["keypoints1"] - b["keypoints1"], axis=1)
+    assert shift.max() < 2.0 * max(img0.shape) / 320 and (shift > 0).mean() > 0.3
+    err_on = np.linalg.norm(a["keypoints1"] - _project(H, a["keypoints0"]), axis=1)
+    err_off = np.linalg.norm(b["keypoints1"] - _project(H, b["keypoints0"]), axis=1)
+    assert np.median(err_on) < 0.5 * np.median(err_off), (np.median(err_on), np.median(err_off))
+    with pytest.raises(ValueError, match="subpixel"):
+        FMRTMatcher({"subpixel": "lk"})
