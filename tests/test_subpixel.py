@@ -5,6 +5,8 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from fmrt_sfm.matchers.fmrt import FMRTMatcher
 from fmrt_sfm.matchers.registry import conf_for, load_matcher
@@ -51,6 +53,9 @@ def test_local_affine_recovers_the_affine_of_the_match_field_despite_outliers():
     err = (est[good] - a).abs().amax((1, 2))
     assert float(err.median()) < 0.02, float(err.median())
     assert local_affine(k0[:3], k1[:3])[1].sum() == 0  # too few matches: nothing is trusted
+    line = torch.arange(20.0, 220.0, 8.0)[:, None].repeat(1, 2)  # all matches on one diagonal line
+    est, ok = local_affine(line, line + 1.3)
+    assert not ok.any() and torch.equal(est, torch.eye(2).expand_as(est))
 
 
 @pytest.mark.parametrize("deg,scale,gain", [(0.0, 1.0, 1.0), (20.0, 1.0, 1.0), (0.0, 0.75, 1.0), (-15.0, 1.25, 0.6)])
@@ -120,3 +125,51 @@ def test_fmrt_conf_refines_image_1_only_and_more_precisely(test_data):
     assert np.median(err_on) < 0.5 * np.median(err_off), (np.median(err_on), np.median(err_off))
     with pytest.raises(ValueError, match="subpixel"):
         FMRTMatcher({"subpixel": "lk"})
+
+
+def test_near_flat_and_edge_only_patches_do_not_break_or_move(test_data):
+    """Patches of image 1 that are almost flat (one gray level of noise) or hold a single straight
+    edge (its position along the edge is undetermined) stay where the network put them, and the
+    textured rest of the image is still refined."""
+    img0 = _photo(test_data).astype(np.float32) / 255  # the matcher's network images: float in [0, 1]
+    img1 = img0.copy()
+    h, w = img1.shape
+    a, b = w // 3, 2 * w // 3
+    ys, xs = np.mgrid[:h, :a]
+    img1[:, :a] = 0.5 + 1e-6 * (xs + ys)  # near-flat third: a faint diagonal ramp (rank-1, tiny JᵀJ)
+    img1[:, a:b] = np.where(np.arange(b - a) < (b - a) // 2, 0.2, 0.8)[None]  # one vertical edge
+    k0 = _grid(img0)
+    start = k0 + 0.4
+    out, moved = refine_photometric(torch.from_numpy(img0), torch.from_numpy(img1), torch.from_numpy(k0).float(),
+                                    torch.from_numpy(start).float())
+    assert torch.isfinite(out).all()
+    left, middle = k0[:, 0] < w // 3 - 12, (k0[:, 0] > w // 3 + 12) & (k0[:, 0] < 2 * w // 3 - 12)
+    right = k0[:, 0] > 2 * w // 3 + 12
+    assert not moved.numpy()[left | middle].any()
+    assert moved.numpy()[right].mean() > 0.6
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(kind=st.sampled_from(["noise", "flat", "ramp", "edge"]), n=st.integers(0, 40),
+       layout=st.sampled_from(["random", "line", "duplicates", "outside"]), seed=st.integers(0, 2 ** 16))
+def test_any_image_and_points_give_finite_points_within_max_move(kind, n, layout, seed):
+    """Whatever the patches (noise, flat, a faint ramp, one edge) and the points (random, all on
+    one line, duplicated, partly outside the image), the step returns finite points, moves none
+    by max_move or more and leaves the unmoved ones exactly where they were."""
+    rng = np.random.default_rng(seed)
+    h, w = 48, 64
+    ys, xs = np.mgrid[:h, :w].astype(np.float32)
+    img = {"noise": rng.random((h, w), dtype=np.float32), "flat": np.full((h, w), 0.5, np.float32),
+           "ramp": 0.5 + 1e-6 * (xs + ys), "edge": (xs > w / 2).astype(np.float32)}[kind]
+    if layout == "line":
+        k0 = np.repeat(np.linspace(0, 40, max(n, 1))[:n, None], 2, 1)
+    elif layout == "duplicates":
+        k0 = np.repeat(rng.uniform(0, 40, (1, 2)), n, 0)
+    else:
+        k0 = rng.uniform(-20 if layout == "outside" else 0, 80 if layout == "outside" else 40, (n, 2))
+    k0 = torch.from_numpy(k0).float()
+    k1 = k0 + torch.from_numpy(rng.uniform(-1.5, 1.5, (n, 2))).float()
+    out, moved = refine_photometric(torch.from_numpy(img), torch.roll(torch.from_numpy(img), 1, 1), k0, k1)
+    assert out.shape == (n, 2) and moved.shape == (n,) and torch.isfinite(out).all()
+    assert ((out - k1).norm(dim=1) < 2.0).all()
+    assert torch.equal(out[~moved], k1[~moved])

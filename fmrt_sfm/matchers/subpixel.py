@@ -15,8 +15,9 @@ affine map, so rotation, scale and perspective between the views do not bias it:
    both are normalised to zero mean and unit norm (gain and offset changes cancel) and t is found
    by Gauss–Newton on the difference (``iters`` steps, each clamped to 1 px);
 3. a point moves only if the fit converged (last step < ``tol`` px), moved less than ``max_move``
-   px, its normalised cross-correlation is at least ``min_ncc``, and its neighbourhood gave a
-   well-conditioned A; every other point keeps the network's position.
+   px, its normalised cross-correlation is at least ``min_ncc``, its patch determined both
+   directions at every step (no flat or edge-only patch: det(JᵀJ) > 10⁻⁴ trace²), and its
+   neighbourhood gave a well-conditioned A; every other point keeps the network's position.
 
 Image 0's points (the coarse cells' centres) never move, so the per-image keypoint grid that makes
 multi-view tracks is untouched. Everything runs in float32 on the images the matcher already has
@@ -34,8 +35,8 @@ import torch.nn.functional as F
 def local_affine(k0: torch.Tensor, k1: torch.Tensor, knn: int = 12, reweight: int = 2,
                  chunk: int = 2048) -> Tuple[torch.Tensor, torch.Tensor]:
     """Per match (K×2 points in each image), the 2×2 affine map of the match field about it from its
-    ``knn`` nearest matches in image 0. Returns (A: K×2×2, ok: K bool — enough inlying neighbours and
-    a determinant within [0.1, 10])."""
+    ``knn`` nearest matches in image 0. Returns (A: K×2×2, ok: K bool — neighbours spread in two
+    directions, enough of them inlying, and a determinant within [0.1, 10]; the identity where not ok)."""
     n = k0.shape[0]
     eye = torch.eye(2, dtype=k0.dtype, device=k0.device)
     if n < 4:
@@ -47,14 +48,20 @@ def local_affine(k0: torch.Tensor, k1: torch.Tensor, knn: int = 12, reweight: in
     scale = d0.norm(dim=-1).clamp(min=1.0)
     w = torch.ones_like(scale)
     for _ in range(reweight + 1):
-        m = torch.einsum("nk,nki,nkj->nij", w, d0, d0) + 1e-6 * eye
+        m = torch.einsum("nk,nki,nkj->nij", w, d0, d0)
         b = torch.einsum("nk,nki,nkj->nij", w, d1, d0)
-        a = b @ torch.linalg.inv(m)
+        # 2×2 inverse in closed form: neighbours on one line (det ≪ trace²) determine no affine map
+        m00, m01, m11 = m[:, 0, 0], m[:, 0, 1], m[:, 1, 1]
+        det_m = m00 * m11 - m01 * m01
+        spread = det_m > 1e-4 * (m00 + m11) ** 2
+        inv_m = torch.stack([torch.stack([m11, -m01], -1), torch.stack([-m01, m00], -1)], -2)
+        inv_m = inv_m / torch.where(spread, det_m, torch.ones_like(det_m))[:, None, None]
+        a = torch.where(spread[:, None, None], b @ inv_m, eye)
         r = (d1 - torch.einsum("nij,nkj->nki", a, d0)).norm(dim=-1)
         w = 1.0 / (1.0 + (r / (0.1 * scale + 1.0)) ** 2)  # Cauchy weights, scale grows with distance
     det = torch.linalg.det(a)
-    ok = (det > 0.1) & (det < 10.0) & (w.sum(1) > 0.5 * k)
-    return a, ok
+    ok = spread & (det > 0.1) & (det < 10.0) & (w.sum(1) > 0.5 * k) & torch.isfinite(a).all(-1).all(-1)
+    return torch.where(ok[:, None, None], a, eye), ok
 
 
 def _sample(img: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
@@ -90,6 +97,7 @@ def refine_photometric(image0: torch.Tensor, image1: torch.Tensor, kpts0: torch.
     im0 = image0.detach().float().reshape(1, 1, *image0.shape[-2:]).to(k0.device)
     im1 = image1.detach().float().reshape(1, 1, *image1.shape[-2:]).to(k0.device)
     grad1 = kornia.filters.spatial_gradient(im1, mode="sobel", normalized=True)[:, 0]  # 1×2×H×W (d/dx, d/dy)
+    stack1 = torch.cat([im1, grad1], 1)  # image and gradients sampled in one pass
     a, ok = local_affine(k0, k1, knn)
     r = torch.arange(-radius, radius + 1, dtype=k0.dtype, device=k0.device)
     u = torch.stack(torch.meshgrid(r, r, indexing="xy"), -1).reshape(-1, 2)  # P×2 patch offsets (x, y)
@@ -97,17 +105,26 @@ def refine_photometric(image0: torch.Tensor, image1: torch.Tensor, kpts0: torch.
     au = torch.einsum("nij,pj->npi", a, u)  # the template's offsets mapped into image 1
     t = torch.zeros_like(k1)
     step = torch.full((n,), float("inf"), device=k1.device)
-    eye = 1e-6 * torch.eye(2, dtype=k0.dtype, device=k0.device)
+    solvable = torch.ones(n, dtype=torch.bool, device=k1.device)
     for _ in range(iters):
-        p = k1[:, None] + au + t[:, None]
-        i1, s = _normalised(_sample(im1, p))
-        g = _sample(grad1, p)  # 2×K×P
+        v = _sample(stack1, k1[:, None] + au + t[:, None])  # 3×K×P
+        i1, s = _normalised(v[0])
+        g = v[1:]
         jac = (g - g.mean(-1, keepdim=True)).permute(1, 2, 0) / s[..., None]  # K×P×2 (norm's own derivative left out)
-        h = torch.einsum("npi,npj->nij", jac, jac) + eye
-        dt = -torch.linalg.solve(h, torch.einsum("npi,np->ni", jac, i1 - t0)).clamp(-1.0, 1.0)
+        h = torch.einsum("npi,npj->nij", jac, jac)
+        b = torch.einsum("npi,np->ni", jac, i1 - t0)
+        # 2×2 normal equations in closed form; a flat or edge-only patch (one direction undetermined,
+        # det ≪ trace²) gets no step and does not move
+        h00, h01, h11 = h[:, 0, 0], h[:, 0, 1], h[:, 1, 1]
+        det = h00 * h11 - h01 * h01
+        ok_now = (det > 1e-4 * (h00 + h11) ** 2) & (s[:, 0] > 1e-3) & torch.isfinite(det)
+        solvable &= ok_now
+        inv = torch.where(ok_now, 1.0 / torch.where(ok_now, det, torch.ones_like(det)), torch.zeros_like(det))
+        dt = -torch.stack([h11 * b[:, 0] - h01 * b[:, 1], h00 * b[:, 1] - h01 * b[:, 0]], -1) * inv[:, None]
+        dt = torch.nan_to_num(dt).clamp(-1.0, 1.0)
         t = t + dt
         step = dt.norm(dim=-1)
     i1, _ = _normalised(_sample(im1, k1[:, None] + au + t[:, None]))
     ncc = (i1 * t0).sum(-1)
-    moved = ok & (step < tol) & (t.norm(dim=-1) < max_move) & (ncc >= min_ncc) & torch.isfinite(t).all(-1)
+    moved = ok & solvable & (step < tol) & (t.norm(dim=-1) < max_move) & (ncc >= min_ncc) & torch.isfinite(t).all(-1)
     return torch.where(moved[:, None], k1 + t, k1), moved
