@@ -24,7 +24,7 @@ the grid of image 1 rescaled, where the scale search rescales it).
 
 The confs search as fmrt-sfm's matcher confs do (``scale_search`` in all three, plus
 ``rotation_search`` in ``fmrt_rot``), through the same functions (:mod:`fmrt_sfm.model.search`),
-and refine the points as they do (``subpixel``, :mod:`fmrt_sfm.matchers.subpixel`).
+and refine the points as they do (``subpixel``, :mod:`fmrt_sfm.model.subpixel`).
 """
 from __future__ import annotations
 
@@ -112,8 +112,8 @@ class FMRTHlocMixin:
                 pred["keypoints0"] = to_original(pred["keypoints0"], f_a)
         else:
             pred = self.net({"image0": a, "image1": b, "mask0": mask_a, "mask1": mask_b})
-        if self.conf.get("subpixel") == "photometric":  # as the fmrt matcher (fmrt_sfm.matchers.subpixel)
-            from .matchers.subpixel import refine_photometric
+        if self.conf.get("subpixel") == "photometric":  # as the fmrt matcher (fmrt_sfm.model.subpixel)
+            from .model.subpixel import refine_photometric
 
             pred = dict(pred, keypoints1=refine_photometric(a, b, pred["keypoints0"].float(),
                                                             pred["keypoints1"].float())[0])

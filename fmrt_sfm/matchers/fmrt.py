@@ -75,7 +75,7 @@ class FMRTMatcher(BaseMatcher):
       emulated, expect it slower); the matches are close to, not equal to, float32's
       (docs/design.md "bfloat16").
     * ``subpixel``: ``"photometric"`` refines each image-1 point against image 0's pixels after the
-      fine stage (:func:`~fmrt_sfm.matchers.subpixel.refine_photometric`: an 11×11 patch pre-warped
+      fine stage (:func:`~fmrt_sfm.model.subpixel.refine_photometric`: an 11×11 patch pre-warped
       by the match field's local affine map, normalised cross-correlation, Gauss–Newton; image 0's
       cell centres never move), ``None`` keeps the fine stage's expectation (eq. 12) as it is. On
       in the ``fmrt`` confs, off in the class default (docs/design.md "Sub-pixel refinement")."""
@@ -241,7 +241,7 @@ class FMRTMatcher(BaseMatcher):
         if out is None:
             return empty_pair()
         if self.conf["subpixel"] == "photometric":
-            from .subpixel import refine_photometric
+            from ..model.subpixel import refine_photometric
 
             k0 = out["keypoints0"] if f0 is None else to_original(out["keypoints0"], f0)  # image 0 as given
             out = dict(out, keypoints1=refine_photometric(feats0["image"], feats1["image"], k0.float(),

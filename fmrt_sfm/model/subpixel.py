@@ -1,4 +1,4 @@
-"""Photometric sub-pixel refinement of a dense matcher's refined points (not in the paper).
+"""Photometric sub-pixel refinement of FMRT's refined points, after the FMB (not in the paper).
 
 FMRT's fine stage (§III-E, eq. 12) reads the offset as the expectation of a softmax over a 5×5
 window of the 1/2 map, i.e. over taps 2 px apart. That read-out pulls points towards the window
