@@ -86,6 +86,8 @@ class FMRTHlocMixin:
             stored, _, _ = read_weights(path)
             cfg = stored.replace(match_threshold=float(conf["match_threshold"]))
         self.net = load_model(path, config=cfg)
+        if conf.get("subpixel") not in (None, "photometric"):
+            raise ValueError(f"fmrt conf subpixel must be None or 'photometric', got {conf['subpixel']!r}")
 
     def _forward(self, data):
         img0, img1 = data["image0"], data["image1"]
@@ -116,9 +118,9 @@ class FMRTHlocMixin:
             from .model.subpixel import refine_photometric
 
             pred = dict(pred, keypoints1=refine_photometric(a, b, pred["keypoints0"].float(),
-                                                            pred["keypoints1"].float())[0])
-        elif self.conf.get("subpixel") is not None:
-            raise ValueError(f"fmrt conf subpixel must be None or 'photometric', got {self.conf['subpixel']!r}")
+                                                            pred["keypoints1"].float(),
+                                                            valid0=tuple(img1.shape[-2:])[::-1],
+                                                            valid1=tuple(img0.shape[-2:])[::-1])[0])
         from .model.fmrt import finalize_matches
 
         h0, w0 = img0.shape[-2:]

@@ -120,6 +120,8 @@ def main(argv=None) -> int:
         ap.error(f"--subpixels: unknown step {bad[0]!r} (known: photometric, none)")
     torch.set_num_threads(a.threads)
     pairs = validation_pairs(a.labels, a.images, num_pairs=a.skip + a.pairs)[a.skip:]
+    if not pairs:
+        ap.error(f"{a.labels}: no validation pairs left after skipping {a.skip}")
     print(f"{len(pairs)} validation pairs from {len({p.labels.scene for p in pairs})} scenes")
     if a.turn_check and a.precisions != "fp32":
         ap.error("--precisions applies to the sweep, not to --turn-check")

@@ -111,7 +111,8 @@ def test_register_makes_fmrt_loadable_like_match_dense(hloc_pkg, tiny_weights):
     Model = base_model.dynamic_load(matchers, conf["model"]["name"])
     assert issubclass(Model, base_model.BaseModel)
     assert conf["model"]["scale_search"] is True  # as fmrt-sfm's `fmrt` conf; the contract below is without it
-    model = Model({**conf["model"], "match_threshold": 0.0, "scale_search": False}).eval()
+    # the network's own points (the sub-pixel step, tested in test_subpixel.py, would move them)
+    model = Model({**conf["model"], "match_threshold": 0.0, "scale_search": False, "subpixel": None}).eval()
     image0, image1 = _images()
     with torch.no_grad():
         pred = model({"image0": image0, "image1": image1})

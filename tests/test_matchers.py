@@ -465,6 +465,14 @@ def test_bf16_recformer_layers_keep_a_float32_stream_and_a_passed_model_stays_fl
     assert (got - ref).norm() < 0.03 * delta and (auto.float() - ref).norm() < 0.03 * delta
 
 
+def test_fingerprint_names_the_step_only_when_it_is_on(tiny_weights):
+    """Outputs of releases before the key (the step off) resume; outputs with the step are told apart."""
+    base = {"name": "fmrt", "weights": str(tiny_weights)}
+    off = load_matcher({"model": {**base, "subpixel": None}}).fingerprint()
+    on = load_matcher({"model": {**base, "subpixel": "photometric"}}).fingerprint()
+    assert "subpixel" not in off["conf"] and on["conf"]["subpixel"] == "photometric"
+
+
 def test_fmrt_precision_reaches_the_conf_and_only_bf16_changes_the_fingerprint(tiny_weights):
     """``--precision`` (conf_for) sets the fmrt confs' precision and is refused for matchers without
     one; the default fp32 leaves the fingerprint as before the key existed, so earlier match

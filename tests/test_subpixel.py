@@ -173,3 +173,39 @@ def test_any_image_and_points_give_finite_points_within_max_move(kind, n, layout
     assert out.shape == (n, 2) and moved.shape == (n,) and torch.isfinite(out).all()
     assert ((out - k1).norm(dim=1) < 2.0).all()
     assert torch.equal(out[~moved], k1[~moved])
+
+
+def test_patches_that_leave_an_image_or_reach_its_padding_do_not_move(test_data):
+    """Image 1 = image 0 shifted by 20 px: points whose 11×11 patch would reach beyond image 0,
+    beyond image 1 or into the region past ``valid1`` (padding) keep the network's position;
+    interior points are refined."""
+    full = _photo(test_data)
+    img0, img1 = full[:, :-20], full[:, 20:]  # x1 = x0 − 20
+    h, w = img0.shape
+    ys, xs = np.mgrid[2:h - 2:6, 2:w - 2:6]
+    k0 = np.stack([xs.ravel(), ys.ravel()], -1).astype(np.float64)
+    truth = k0 - [20.0, 0.0]
+    keep = truth[:, 0] >= 2
+    k0, truth = k0[keep], truth[keep]
+    start = truth + np.random.default_rng(0).uniform(-0.7, 0.7, truth.shape)
+    t = torch.from_numpy
+    out, moved = refine_photometric(t(img0), t(img1), t(k0).float(), t(start).float(), valid1=(w - 40, h))
+    moved = moved.numpy()
+    r = 5
+    near0 = (k0[:, 0] < r) | (k0[:, 0] > w - 1 - r) | (k0[:, 1] < r) | (k0[:, 1] > h - 1 - r)
+    near1 = (truth[:, 0] < r + 2) | (truth[:, 0] > w - 41 - r + 2) | (truth[:, 1] < r + 2) | (truth[:, 1] > h - 1 - r - 2)
+    assert not moved[near0].any()
+    assert not moved[truth[:, 0] > w - 41 - r + 2].any()  # the patch would reach into the "padding"
+    interior = ~near0 & ~near1
+    assert moved[interior].mean() > 0.6
+    err = np.linalg.norm(out.numpy() - truth, axis=1)
+    assert np.median(err[moved]) < 0.1 and err[moved].max() < 1.0
+
+
+def test_every_fmrt_conf_with_the_step_keeps_the_image_it_needs(test_data):
+    img = _photo(test_data)
+    for name in ("fmrt", "fmrt-fast", "fmrt-rot"):
+        conf = conf_for(name, resize=160)
+        assert conf["model"]["subpixel"] == "photometric", name
+        m = load_matcher(conf)
+        assert "image" in m.extract(m.prepare(img)), name

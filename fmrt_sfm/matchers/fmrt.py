@@ -50,6 +50,14 @@ def bf16_transformers(model: FMRT) -> FMRT:
     return model
 
 
+def _valid(feats: Dict[str, Any]) -> tuple:
+    """(W, H) of an :meth:`FMRTMatcher.extract` image's valid region at network size (the rest is
+    the padding to multiples of 8)."""
+    w, h = feats["image_size"]
+    sx, sy = (float(v) for v in feats["scale"].reshape(-1)[:2])
+    return (w / sx, h / sy)
+
+
 class FMRTMatcher(BaseMatcher):
     """FMRT on one image pair. Conf:
 
@@ -157,6 +165,8 @@ class FMRTMatcher(BaseMatcher):
     def fingerprint(self) -> Dict[str, Any]:
         fp = super().fingerprint()
         fp["conf"].pop("weights", None)  # the file's hash identifies the weights, not its path
+        if fp["conf"].get("subpixel", "") is None:  # off (the class default): outputs of releases before the key resume
+            fp["conf"].pop("subpixel")
         if fp["conf"].get("precision") == "fp32":  # the default: outputs of releases before the key resume
             fp["conf"].pop("precision")
         fp["weights_sha256"] = self._weights_sha
@@ -245,7 +255,8 @@ class FMRTMatcher(BaseMatcher):
 
             k0 = out["keypoints0"] if f0 is None else to_original(out["keypoints0"], f0)  # image 0 as given
             out = dict(out, keypoints1=refine_photometric(feats0["image"], feats1["image"], k0.float(),
-                                                          out["keypoints1"].float())[0])
+                                                          out["keypoints1"].float(), valid0=_valid(feats0),
+                                                          valid1=_valid(feats1))[0])
         scale0 = feats0["scale"] if f0 is None else feats0["scale"] * f0
         k0, k1, sc = finalize_matches(to_original(out["keypoints0"], scale0).float(),
                                       to_original(out["keypoints1"], feats1["scale"]).float(),

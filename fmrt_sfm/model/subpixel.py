@@ -14,7 +14,7 @@ affine map, so rotation, scale and perspective between the views do not bias it:
 2. the (2r+1)² patch of image 0 around k0_i is compared with image 1 sampled at k1_i + A·u + t;
    both are normalised to zero mean and unit norm (gain and offset changes cancel) and t is found
    by Gauss–Newton on the difference (``iters`` steps, each clamped to 1 px);
-3. a point moves only if the fit converged (last step < ``tol`` px), moved less than ``max_move``
+3. a point moves only if both patches lie inside their images' valid regions, the fit converged (last step < ``tol`` px), moved less than ``max_move``
    px, its normalised cross-correlation is at least ``min_ncc``, its patch determined both
    directions at every step (no flat or edge-only patch: det(JᵀJ) > 10⁻⁴ trace²), and its
    neighbourhood gave a well-conditioned A; every other point keeps the network's position.
@@ -25,7 +25,7 @@ at network resolution.
 """
 from __future__ import annotations
 
-from typing import Tuple
+from typing import Optional, Tuple
 
 import kornia
 import torch
@@ -82,11 +82,25 @@ def _normalised(p: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
 @torch.no_grad()
 def refine_photometric(image0: torch.Tensor, image1: torch.Tensor, kpts0: torch.Tensor, kpts1: torch.Tensor,
                        radius: int = 5, iters: int = 8, max_move: float = 2.0, min_ncc: float = 0.5,
-                       tol: float = 0.05, knn: int = 12) -> Tuple[torch.Tensor, torch.Tensor]:
+                       tol: float = 0.05, knn: int = 12, valid0: Optional[Tuple[float, float]] = None,
+                       valid1: Optional[Tuple[float, float]] = None) -> Tuple[torch.Tensor, torch.Tensor]:
     """Refine ``kpts1`` (K×2, pixels of ``image1``) against ``image0``'s patches at ``kpts0``.
 
     Images: H×W, 1×H×W or 1×1×H×W gray tensors (any value range; each patch is normalised).
+    ``valid0`` / ``valid1``: (W, H) of each image's valid region from the top-left corner (the
+    rest is padding; default the whole image): a point whose patch leaves it does not move.
     Returns (refined K×2 points of image 1, K bool: which ones moved)."""
+    with torch.autocast(device_type=kpts1.device.type, enabled=False):  # float32 inside a caller's autocast too
+        return _refine(image0, image1, kpts0, kpts1, radius, iters, max_move, min_ncc, tol, knn, valid0, valid1)
+
+
+def _inside(p: torch.Tensor, valid: Tuple[float, float]) -> torch.Tensor:
+    """K×P×2 sample positions → K bool: every sample within [0, W−1] × [0, H−1]."""
+    w, h = valid
+    return ((p[..., 0] >= 0) & (p[..., 0] <= w - 1) & (p[..., 1] >= 0) & (p[..., 1] <= h - 1)).all(-1)
+
+
+def _refine(image0, image1, kpts0, kpts1, radius, iters, max_move, min_ncc, tol, knn, valid0, valid1):
     k0 = kpts0.detach().float().reshape(-1, 2)
     k1 = kpts1.detach().float().reshape(-1, 2)
     n = k0.shape[0]
@@ -124,7 +138,11 @@ def refine_photometric(image0: torch.Tensor, image1: torch.Tensor, kpts0: torch.
         dt = torch.nan_to_num(dt).clamp(-1.0, 1.0)
         t = t + dt
         step = dt.norm(dim=-1)
-    i1, _ = _normalised(_sample(im1, k1[:, None] + au + t[:, None]))
+    p1 = k1[:, None] + au + t[:, None]
+    i1, _ = _normalised(_sample(im1, p1))
     ncc = (i1 * t0).sum(-1)
-    moved = ok & solvable & (step < tol) & (t.norm(dim=-1) < max_move) & (ncc >= min_ncc) & torch.isfinite(t).all(-1)
+    # patches that reach beyond an image (or into its padding) compare against made-up zeros
+    inside = _inside(k0[:, None] + u, valid0 or (im0.shape[-1], im0.shape[-2])) & \
+        _inside(torch.nan_to_num(p1, nan=-1.0), valid1 or (im1.shape[-1], im1.shape[-2]))
+    moved = inside & ok & solvable & (step < tol) & (t.norm(dim=-1) < max_move) & (ncc >= min_ncc) & torch.isfinite(t).all(-1)
     return torch.where(moved[:, None], k1 + t, k1), moved

@@ -169,8 +169,8 @@ def validate_real(match: MatchFn, pairs: Sequence[RealPair], grayscale: bool = F
 
 def fmrt_match_fn(model, resize: int = 640, scale_search: bool = False, subpixel: Optional[str] = None) -> MatchFn:
     """``match`` for an FMRT model through the shipped matcher plugin (its preprocessing);
-    ``scale_search`` and ``subpixel`` as the shipped ``fmrt`` conf, so that a checkpoint is chosen
-    on what ships."""
+    ``scale_search`` and ``subpixel`` (the shipped ``fmrt`` conf: True and "photometric"; the
+    defaults here are the network alone) choose a checkpoint on what ships."""
     from ..matchers.fmrt import FMRTMatcher
 
     m = FMRTMatcher.from_model(model, {"preprocessing": {"resize_max": resize}, "scale_search": scale_search,
