@@ -86,8 +86,9 @@ class FMRTHlocMixin:
             stored, _, _ = read_weights(path)
             cfg = stored.replace(match_threshold=float(conf["match_threshold"]))
         self.net = load_model(path, config=cfg)
-        if conf.get("subpixel") not in (None, "photometric"):
-            raise ValueError(f"fmrt conf subpixel must be None or 'photometric', got {conf['subpixel']!r}")
+        from .model.subpixel import check_step
+
+        check_step(conf.get("subpixel"))
 
     def _forward(self, data):
         img0, img1 = data["image0"], data["image1"]

@@ -114,8 +114,10 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.skip < 0:
         ap.error(f"--skip {a.skip}: must be ≥ 0")
+    from fmrt_sfm.model.subpixel import STEPS
+
     subpixels = [None if v.strip() == "none" else v.strip() for v in a.subpixels.split(",")]
-    bad = [v for v in subpixels if v not in (None, "photometric")]
+    bad = [v for v in subpixels if v not in STEPS]
     if bad:
         ap.error(f"--subpixels: unknown step {bad[0]!r} (known: photometric, none)")
     torch.set_num_threads(a.threads)

@@ -100,7 +100,6 @@ class FMRTMatcher(BaseMatcher):
         "subpixel": None,
     }
     detector_free = True
-    SUBPIXEL = (None, "photometric")
 
     def __init__(self, conf: Optional[Mapping[str, Any]] = None, model: Optional[FMRT] = None):
         object.__setattr__(self, "_given_model", model)  # before nn.Module.__init__ runs
@@ -130,8 +129,9 @@ class FMRTMatcher(BaseMatcher):
             self._weights_sha = state_dict_sha256(model)
         from .registry import PRECISIONS
 
-        if conf["subpixel"] not in self.SUBPIXEL:
-            raise ValueError(f"fmrt conf subpixel must be None or 'photometric', got {conf['subpixel']!r}")
+        from ..model.subpixel import check_step
+
+        check_step(conf["subpixel"])
         if conf["precision"] not in PRECISIONS:
             raise ValueError(f"fmrt conf precision must be 'fp32' or 'bf16', got {conf['precision']!r}")
         if conf["precision"] == "bf16":  # a model passed in is copied, never converted in place

@@ -32,6 +32,24 @@ import torch
 import torch.nn.functional as F
 
 
+STEPS = (None, "photometric")  # values of the matchers' ``subpixel`` conf key
+
+
+def check_step(value) -> None:
+    """One clear error for a ``subpixel`` conf value that names no step."""
+    if value not in STEPS:
+        raise ValueError(f"fmrt conf subpixel must be None or 'photometric', got {value!r}")
+
+
+def _inv_sym2(m00: torch.Tensor, m01: torch.Tensor, m11: torch.Tensor):
+    """Entries (i00, i01, i11) of the inverses of symmetric 2×2 matrices [[m00, m01], [m01, m11]],
+    and which are well conditioned (det > 10⁻⁴ trace², finite); the others get 0 entries."""
+    det = m00 * m11 - m01 * m01
+    ok = (det > 1e-4 * (m00 + m11) ** 2) & torch.isfinite(det)
+    inv_det = torch.where(ok, 1.0 / torch.where(ok, det, torch.ones_like(det)), torch.zeros_like(det))
+    return (m11 * inv_det, -m01 * inv_det, m00 * inv_det), ok
+
+
 def local_affine(k0: torch.Tensor, k1: torch.Tensor, knn: int = 12, reweight: int = 2,
                  chunk: int = 2048) -> Tuple[torch.Tensor, torch.Tensor]:
     """Per match (K×2 points in each image), the 2×2 affine map of the match field about it from its
@@ -50,12 +68,9 @@ def local_affine(k0: torch.Tensor, k1: torch.Tensor, knn: int = 12, reweight: in
     for _ in range(reweight + 1):
         m = torch.einsum("nk,nki,nkj->nij", w, d0, d0)
         b = torch.einsum("nk,nki,nkj->nij", w, d1, d0)
-        # 2×2 inverse in closed form: neighbours on one line (det ≪ trace²) determine no affine map
-        m00, m01, m11 = m[:, 0, 0], m[:, 0, 1], m[:, 1, 1]
-        det_m = m00 * m11 - m01 * m01
-        spread = det_m > 1e-4 * (m00 + m11) ** 2
-        inv_m = torch.stack([torch.stack([m11, -m01], -1), torch.stack([-m01, m00], -1)], -2)
-        inv_m = inv_m / torch.where(spread, det_m, torch.ones_like(det_m))[:, None, None]
+        # neighbours on one line (det ≪ trace²) determine no affine map
+        (i00, i01, i11), spread = _inv_sym2(m[:, 0, 0], m[:, 0, 1], m[:, 1, 1])
+        inv_m = torch.stack([torch.stack([i00, i01], -1), torch.stack([i01, i11], -1)], -2)
         a = torch.where(spread[:, None, None], b @ inv_m, eye)
         r = (d1 - torch.einsum("nij,nkj->nki", a, d0)).norm(dim=-1)
         w = 1.0 / (1.0 + (r / (0.1 * scale + 1.0)) ** 2)  # Cauchy weights, scale grows with distance
@@ -129,13 +144,10 @@ def _refine(image0, image1, kpts0, kpts1, radius, iters, max_move, min_ncc, tol,
         b = torch.einsum("npi,np->ni", jac, i1 - t0)
         # 2×2 normal equations in closed form; a flat or edge-only patch (one direction undetermined,
         # det ≪ trace²) gets no step and does not move
-        h00, h01, h11 = h[:, 0, 0], h[:, 0, 1], h[:, 1, 1]
-        det = h00 * h11 - h01 * h01
-        ok_now = (det > 1e-4 * (h00 + h11) ** 2) & (s[:, 0] > 1e-3) & torch.isfinite(det)
-        solvable &= ok_now
-        inv = torch.where(ok_now, 1.0 / torch.where(ok_now, det, torch.ones_like(det)), torch.zeros_like(det))
-        dt = -torch.stack([h11 * b[:, 0] - h01 * b[:, 1], h00 * b[:, 1] - h01 * b[:, 0]], -1) * inv[:, None]
-        dt = torch.nan_to_num(dt).clamp(-1.0, 1.0)
+        (i00, i01, i11), ok_now = _inv_sym2(h[:, 0, 0], h[:, 0, 1], h[:, 1, 1])
+        solvable &= ok_now & (s[:, 0] > 1e-3)
+        dt = -torch.stack([i00 * b[:, 0] + i01 * b[:, 1], i01 * b[:, 0] + i11 * b[:, 1]], -1)
+        dt = torch.nan_to_num(dt).clamp(-1.0, 1.0)  # no step where the system is ill-conditioned (zero inverse)
         t = t + dt
         step = dt.norm(dim=-1)
     p1 = k1[:, None] + au + t[:, None]
@@ -144,5 +156,5 @@ def _refine(image0, image1, kpts0, kpts1, radius, iters, max_move, min_ncc, tol,
     # patches that reach beyond an image (or into its padding) compare against made-up zeros
     inside = _inside(k0[:, None] + u, valid0 or (im0.shape[-1], im0.shape[-2])) & \
         _inside(torch.nan_to_num(p1, nan=-1.0), valid1 or (im1.shape[-1], im1.shape[-2]))
-    moved = inside & ok & solvable & (step < tol) & (t.norm(dim=-1) < max_move) & (ncc >= min_ncc) & torch.isfinite(t).all(-1)
+    moved = inside & ok & solvable & (step < tol) & (t.norm(dim=-1) < max_move) & (ncc >= min_ncc)
     return torch.where(moved[:, None], k1 + t, k1), moved
