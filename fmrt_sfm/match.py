@@ -52,6 +52,8 @@ from .io.stage import OutputExistsError, file_signature, open_stage  # noqa: F40
 from .matchers.base import BaseMatcher, canonical_json
 from .matchers.registry import get_conf, load_matcher
 from .pairs import Pair, check_pairs, kind_of, list_images, pairs_from_spec, unique_pairs, write_pairs_file
+from .image import read_image
+from .keypoint_adjustment import adjust_keypoints, check_method
 from .quantize import aggregate_pairs
 
 STATE_FORMAT = "fmrt-sfm-match/1"
@@ -243,11 +245,18 @@ def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf
     max_error = float(conf["max_error"] if max_error is None else max_error)
     if matcher.detector_free and (cell_size <= 0 or max_error < 0):
         raise UserError(f"quantization: cell size must be > 0 and max error ≥ 0 (got {cell_size}, {max_error})")
+    adjustment = conf.get("keypoint_adjustment") if matcher.detector_free else None
+    try:
+        check_method(adjustment)
+    except ValueError as e:
+        raise UserError(f"matcher conf: {e}") from None
+    quantization = {"cell_size": cell_size, "max_error": max_error, "unquantized": unquantized}
+    if adjustment is not None:  # runs from before the adjustment existed (or without it) still resume
+        quantization["keypoint_adjustment"] = adjustment
     fingerprint = {
         "state_format": STATE_FORMAT, "h5_format": h5io.FORMAT_VERSION,
         "matcher": matcher.fingerprint(), "detector_free": matcher.detector_free,
-        "quantization": ({"cell_size": cell_size, "max_error": max_error, "unquantized": unquantized}
-                         if matcher.detector_free else None),
+        "quantization": quantization if matcher.detector_free else None,
         "pairs_sha256": hashlib.sha256(canonical_json(pairs).encode()).hexdigest(), "num_pairs": len(pairs),
     }
     fp_sha = hashlib.sha256(canonical_json(fingerprint).encode()).hexdigest()
@@ -299,7 +308,8 @@ def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf
         stats = _raw_stage(matcher, image_dir, pairs, raw, cache_mb, progress, client, conf)
         stats["raw_stage_s"] = time.perf_counter() - t0
         t1 = time.perf_counter()
-        _final_stage(matcher, pairs, raw, features_path, matches_path, cell_size, max_error, unquantized, progress)
+        _final_stage(matcher, image_dir, pairs, raw, features_path, matches_path, cell_size, max_error, unquantized,
+                     adjustment, progress, stats)
         stats["file_stage_s"] = time.perf_counter() - t1
         write_pairs_file(pairs_path, pairs)
         run.finish(files={FEATURES_FILE: file_signature(features_path), MATCHES_FILE: file_signature(matches_path)})
@@ -465,8 +475,9 @@ def _raw_stage_cluster(client, conf, matcher: BaseMatcher, image_dir: Path, pair
     return stats
 
 
-def _final_stage(matcher: BaseMatcher, pairs: List[Pair], raw: Path, features_path: Path, matches_path: Path,
-                 cell_size: float, max_error: float, unquantized: Sequence[str], progress: bool) -> None:
+def _final_stage(matcher: BaseMatcher, image_dir: Path, pairs: List[Pair], raw: Path, features_path: Path,
+                 matches_path: Path, cell_size: float, max_error: float, unquantized: Sequence[str],
+                 adjustment: Optional[str], progress: bool, stats: Dict[str, Any]) -> None:
     prog = (lambda it, **kw: tqdm(it, disable=not progress, leave=False, **kw))
     pair_file = [raw / "pairs" / f"{_hash_name(a, b)}.npz" for a, b in pairs]
     sizes: Dict[str, np.ndarray] = {}
@@ -477,6 +488,15 @@ def _final_stage(matcher: BaseMatcher, pairs: List[Pair], raw: Path, features_pa
             return r
 
         feats, pair_matches = aggregate_pairs(pairs, load, cell_size, max_error, unquantized, progress=prog)
+        if adjustment == "photometric":
+            t = time.perf_counter()
+            adjusted, ka = adjust_keypoints(
+                feats, pairs, pair_matches, lambda n: read_image(image_dir / n, grayscale=True),
+                load_pair=lambda i: _npz(pair_file[i]), fixed=unquantized, max_move=max_error, progress=prog)
+            for n, k in adjusted.items():
+                feats[n]["keypoints"] = k
+            stats.update(keypoints_in_tracks=ka["in_tracks"], keypoints_moved=ka["moved"],
+                         keypoint_adjustment_s=round(time.perf_counter() - t, 3))
         images = {n: {"keypoints": f["keypoints"], "scores": f["scores"], "image_size": sizes[n]}
                   for n, f in feats.items()}
     else:

@@ -32,6 +32,15 @@ def add_precision_arg(p) -> None:
                         "layers in bfloat16, faster on CPUs with AMX / AVX512-BF16, matches close to fp32's")
 
 
+def add_adjustment_arg(p) -> None:
+    """``--keypoint-adjustment`` of the commands that write multi-view tracks (match, reconstruct)."""
+    from ..matchers.registry import ADJUSTMENTS
+
+    p.add_argument("--keypoint-adjustment", choices=list(ADJUSTMENTS),
+                   help="after the quantization, refine each track's keypoints photometrically against one "
+                        "anchor observation (fmrt confs: photometric; none keeps the cell positions)")
+
+
 def add_parser(sub):
     p = sub.add_parser("match", help="match image pairs into hloc-layout features.h5 / matches.h5",
                        description=DESCRIPTION, formatter_class=_formatter())
@@ -46,6 +55,7 @@ def add_parser(sub):
     p.add_argument("--resize", type=int, metavar="PX",
                    help="longer image side for matching (fmrt: 840; 0 keeps the original size)")
     add_precision_arg(p)
+    add_adjustment_arg(p)
     p.add_argument("--cell-size", type=float, metavar="PX",
                    help="quantization cell size for detector-free matches (default 4)")
     p.add_argument("--max-error", type=float, metavar="PX",
@@ -73,7 +83,8 @@ def run(args) -> int:
     from ..matchers.registry import conf_for
     from ..pairs import list_images
 
-    conf = conf_for(args.matcher, args.weights, args.resize, precision=args.precision)
+    conf = conf_for(args.matcher, args.weights, args.resize, precision=args.precision,
+                    keypoint_adjustment=args.keypoint_adjustment)
     unquantized = []
     if args.unquantized:
         names = list_images(args.images)

@@ -4,7 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ._cluster import add_cluster_args, cluster_client
-from .match import add_precision_arg
+from .match import add_adjustment_arg, add_precision_arg
 
 
 def add_parser(sub):
@@ -35,6 +35,7 @@ def add_parser(sub):
     p.add_argument("--weights", type=Path, help="FMRT weight file (default: the shipped fmrt_cpu.pt)")
     p.add_argument("--resize", type=int, help="longer side given to the matcher (default: the conf's)")
     add_precision_arg(p)
+    add_adjustment_arg(p)
     p.add_argument("--min-inliers", type=int, default=15, help="verified matches a pair needs (default 15)")
     p.add_argument("--plots", type=int, default=0, metavar="N", help="write match plots of N pairs to OUT/plots")
     p.add_argument("--export", choices=["colmap-undistorted", "nerfstudio"],
@@ -59,7 +60,7 @@ def run(args) -> int:
                               reference=str(args.reference) if args.reference else None,
                               matches=str(args.matches.resolve()) if args.matches else None,
                               weights=str(args.weights) if args.weights else None, resize=args.resize,
-                              precision=args.precision,
+                              precision=args.precision, keypoint_adjustment=args.keypoint_adjustment,
                               min_num_inliers=args.min_inliers, plots=args.plots, device=args.device,
                               mapping_threads=args.mapping_threads,
                               verbose=args.verbose)

@@ -118,7 +118,9 @@ def file_signature(p: Path) -> List[Any]:
 def matcher_conf(opts: LocalizeOptions) -> Dict[str, Any]:
     from ..matchers.registry import conf_for
 
-    return conf_for(opts.matcher, opts.weights, opts.resize, precision=opts.precision)
+    # no keypoint adjustment: database keypoints are lifted to the model's 3D points by position
+    # (--lift-radius), and a query has no track to be consistent with
+    return conf_for(opts.matcher, opts.weights, opts.resize, precision=opts.precision, keypoint_adjustment="none")
 
 
 # -- queries -----------------------------------------------------------------------------------

@@ -12,7 +12,8 @@ Named confs are plain dicts in hloc's layout::
     {"output": "matches-fmrt",                       # stem used in logs / by pipelines
      "model": {"name": "fmrt", ...},                  # the matcher's own options (its default_conf)
      "preprocessing": {"resize_max": 840, ...},       # merged into the matcher's "preprocessing"
-     "cell_size": 4, "max_error": 2}                  # dense → sparse quantization (detector-free)
+     "cell_size": 4, "max_error": 2,                  # dense → sparse quantization (detector-free)
+     "keypoint_adjustment": "photometric"}            # track-level keypoint adjustment after it (or None)
 
 :func:`get_conf` always returns a fresh copy, so callers may edit it.
 """
@@ -42,12 +43,20 @@ _REGISTERED: Dict[str, Type[BaseMatcher]] = {}
 DEFAULT_CELL_SIZE = 4.0
 DEFAULT_MAX_ERROR = 2.0
 PRECISIONS = ("fp32", "bf16")  # FMRT compute precisions (FMRTMatcher conf "precision")
+ADJUSTMENTS = ("photometric", "none")  # --keypoint-adjustment (conf "keypoint_adjustment": the method or None)
 
 
 def default_precision_dropped(options: Mapping[str, Any]) -> Dict[str, Any]:
     """An options dict for a stage fingerprint without ``precision`` where it is the default (None
     or fp32): runs started before the option existed, or with it spelled out, still resume."""
     return {k: v for k, v in options.items() if not (k == "precision" and v in (None, "fp32"))}
+
+
+def unset_adjustment_dropped(conf: Mapping[str, Any]) -> Dict[str, Any]:
+    """A conf for a stage fingerprint without ``keypoint_adjustment`` where it is None: runs started
+    before the key existed still resume."""
+    return {k: v for k, v in conf.items() if not (k == "keypoint_adjustment" and v is None)}
+
 
 _CONFS: Dict[str, Dict[str, Any]] = {
     "fmrt": {  # with the scale search (one image shrunk by 1/√2 or 1/2 where the trunk agrees best)
@@ -56,6 +65,7 @@ _CONFS: Dict[str, Dict[str, Any]] = {
         "preprocessing": {"resize_max": 840},
         "cell_size": DEFAULT_CELL_SIZE,
         "max_error": DEFAULT_MAX_ERROR,
+        "keypoint_adjustment": "photometric",  # fmrt_sfm.keypoint_adjustment
     },
     "fmrt-fast": {  # 640 px, no scale search
         "output": "matches-fmrt-r640",
@@ -63,6 +73,7 @@ _CONFS: Dict[str, Dict[str, Any]] = {
         "preprocessing": {"resize_max": 640},
         "cell_size": DEFAULT_CELL_SIZE,
         "max_error": DEFAULT_MAX_ERROR,
+        "keypoint_adjustment": "photometric",  # fmrt_sfm.keypoint_adjustment
     },
     "fmrt-rot": {  # fmrt that also tries image 1 turned by 90°, 180°, 270° (photos of unknown orientation)
         "output": "matches-fmrt-rot",
@@ -71,6 +82,7 @@ _CONFS: Dict[str, Dict[str, Any]] = {
         "preprocessing": {"resize_max": 840},
         "cell_size": DEFAULT_CELL_SIZE,
         "max_error": DEFAULT_MAX_ERROR,
+        "keypoint_adjustment": "photometric",  # fmrt_sfm.keypoint_adjustment
     },
     "trunk-mnn": {  # FMRT's frozen trunk alone (mutual NN at 1/8): what the trained layers add to
         "output": "matches-trunk-mnn",
@@ -98,7 +110,7 @@ _CONFS: Dict[str, Dict[str, Any]] = {
     },
 }
 _TOP_LEVEL_DEFAULTS = {"output": None, "model": {}, "preprocessing": {}, "cell_size": DEFAULT_CELL_SIZE,
-                       "max_error": DEFAULT_MAX_ERROR}
+                       "max_error": DEFAULT_MAX_ERROR, "keypoint_adjustment": None}
 
 
 def register_matcher(name: str, cls: Type[BaseMatcher]) -> None:
@@ -166,7 +178,7 @@ def get_conf(name_or_conf: Union[str, Mapping[str, Any]]) -> Dict[str, Any]:
             return conf
         if name in available_matchers():
             return {"output": f"matches-{name}", "model": {"name": name}, "preprocessing": {},
-                    "cell_size": DEFAULT_CELL_SIZE, "max_error": DEFAULT_MAX_ERROR}
+                    "cell_size": DEFAULT_CELL_SIZE, "max_error": DEFAULT_MAX_ERROR, "keypoint_adjustment": None}
         raise UserError(f"unknown matcher {name!r}; available: {', '.join(sorted(available_confs()))}")
     conf = to_plain(name_or_conf)
     model = conf.get("model") or {}
@@ -186,7 +198,8 @@ def get_conf(name_or_conf: Union[str, Mapping[str, Any]]) -> Dict[str, Any]:
 
 
 def conf_for(name: Union[str, Mapping[str, Any]], weights: Union[str, Path, None] = None, resize: Optional[int] = None, *,
-             weights_only_where_used: bool = False, precision: Optional[str] = None) -> Dict[str, Any]:
+             weights_only_where_used: bool = False, precision: Optional[str] = None,
+             keypoint_adjustment: Optional[str] = None) -> Dict[str, Any]:
     """The named conf (or a conf dict, completed by :func:`get_conf`) with a user's ``--weights``
     file and ``--resize`` longer side applied — the
     one place the CLI's matcher options reach a conf (match, reconstruct, localize, evaluate).
@@ -196,6 +209,8 @@ def conf_for(name: Union[str, Mapping[str, Any]], weights: Union[str, Path, None
     others. ``resize``: None keeps the conf's, 0 means the original size, > 0 the longer side.
     ``precision`` (``fp32`` / ``bf16``, None keeps the conf's): FMRT's compute precision, for the
     ``fmrt`` confs only (ignored for the others with ``weights_only_where_used``).
+    ``keypoint_adjustment`` (``photometric`` / ``none``, None keeps the conf's): the match stage's
+    track-level keypoint adjustment (fmrt_sfm.keypoint_adjustment; detector-free matchers only).
     """
     conf = get_conf(name)
     if weights:
@@ -220,6 +235,10 @@ def conf_for(name: Union[str, Mapping[str, Any]], weights: Union[str, Path, None
                 conf["model"]["precision"] = precision
         elif not weights_only_where_used and precision != "fp32":
             raise UserError(f"--precision applies to the fmrt matchers; {name!r} has none")
+    if keypoint_adjustment is not None:
+        if keypoint_adjustment not in ADJUSTMENTS:
+            raise UserError(f"--keypoint-adjustment {keypoint_adjustment}: must be one of {', '.join(ADJUSTMENTS)}")
+        conf["keypoint_adjustment"] = None if keypoint_adjustment == "none" else keypoint_adjustment
     return conf
 
 

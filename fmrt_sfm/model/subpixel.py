@@ -62,7 +62,28 @@ def local_affine(k0: torch.Tensor, k1: torch.Tensor, knn: int = 12, reweight: in
     k = min(knn, n - 1)
     idx = torch.cat([torch.cdist(k0[s:s + chunk], k0).topk(k + 1, largest=False).indices[:, 1:]
                      for s in range(0, n, chunk)])
-    d0, d1 = k0[idx] - k0[:, None], k1[idx] - k1[:, None]  # K×k×2 neighbour offsets
+    return _fit_affine(k0[idx] - k0[:, None], k1[idx] - k1[:, None], reweight)
+
+
+def affine_at(q: torch.Tensor, ref0: torch.Tensor, ref1: torch.Tensor, knn: int = 12, reweight: int = 2,
+              chunk: int = 2048) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The 2×2 affine map of the match field ``ref0 → ref1`` (R×2 each) about each of the Q×2 query
+    points of image 0, from the query's ``knn`` nearest matches (offsets from their centroid, so the
+    query need not be a match). Returns (A: Q×2×2, ok: Q bool) as :func:`local_affine`."""
+    eye = torch.eye(2, dtype=q.dtype, device=q.device)
+    if ref0.shape[0] < 4 or q.shape[0] == 0:
+        return eye.expand(q.shape[0], 2, 2).clone(), torch.zeros(q.shape[0], dtype=torch.bool, device=q.device)
+    k = min(knn, ref0.shape[0])
+    idx = torch.cat([torch.cdist(q[s:s + chunk], ref0).topk(k, largest=False).indices
+                     for s in range(0, q.shape[0], chunk)])
+    n0, n1 = ref0[idx], ref1[idx]
+    return _fit_affine(n0 - n0.mean(1, keepdim=True), n1 - n1.mean(1, keepdim=True), reweight)
+
+
+def _fit_affine(d0: torch.Tensor, d1: torch.Tensor, reweight: int) -> Tuple[torch.Tensor, torch.Tensor]:
+    """A (K×2×2) with d1 ≈ A d0 for K×k×2 neighbour offsets, Cauchy-reweighted; and which are ok."""
+    k = d0.shape[1]
+    eye = torch.eye(2, dtype=d0.dtype, device=d0.device)
     scale = d0.norm(dim=-1).clamp(min=1.0)
     w = torch.ones_like(scale)
     for _ in range(reweight + 1):
@@ -77,6 +98,13 @@ def local_affine(k0: torch.Tensor, k1: torch.Tensor, knn: int = 12, reweight: in
     det = torch.linalg.det(a)
     ok = spread & (det > 0.1) & (det < 10.0) & (w.sum(1) > 0.5 * k) & torch.isfinite(a).all(-1).all(-1)
     return torch.where(ok[:, None, None], a, eye), ok
+
+
+def gradient(image: torch.Tensor) -> torch.Tensor:
+    """1×2×H×W Sobel gradient (d/dx, d/dy) of an H×W / 1×H×W / 1×1×H×W gray image, as
+    :func:`refine_photometric` uses it."""
+    im = image.detach().float().reshape(1, 1, *image.shape[-2:])
+    return kornia.filters.spatial_gradient(im, mode="sobel", normalized=True)[:, 0]
 
 
 def _sample(img: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
@@ -98,15 +126,21 @@ def _normalised(p: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
 def refine_photometric(image0: torch.Tensor, image1: torch.Tensor, kpts0: torch.Tensor, kpts1: torch.Tensor,
                        radius: int = 5, iters: int = 8, max_move: float = 2.0, min_ncc: float = 0.5,
                        tol: float = 0.05, knn: int = 12, valid0: Optional[Tuple[float, float]] = None,
-                       valid1: Optional[Tuple[float, float]] = None) -> Tuple[torch.Tensor, torch.Tensor]:
+                       valid1: Optional[Tuple[float, float]] = None,
+                       affine: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
+                       gradient1: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, torch.Tensor]:
     """Refine ``kpts1`` (K×2, pixels of ``image1``) against ``image0``'s patches at ``kpts0``.
 
     Images: H×W, 1×H×W or 1×1×H×W gray tensors (any value range; each patch is normalised).
     ``valid0`` / ``valid1``: (W, H) of each image's valid region from the top-left corner (the
     rest is padding; default the whole image): a point whose patch leaves it does not move.
+    ``affine``: (K×2×2 maps, K bool ok) from :func:`local_affine` on a larger match set than the
+    K points given (default: fitted on the K matches themselves). ``gradient1``: :func:`gradient`
+    of ``image1``, for callers that refine many point sets against one image.
     Returns (refined K×2 points of image 1, K bool: which ones moved)."""
     with torch.autocast(device_type=kpts1.device.type, enabled=False):  # float32 inside a caller's autocast too
-        return _refine(image0, image1, kpts0, kpts1, radius, iters, max_move, min_ncc, tol, knn, valid0, valid1)
+        return _refine(image0, image1, kpts0, kpts1, radius, iters, max_move, min_ncc, tol, knn, valid0, valid1,
+                       affine, gradient1)
 
 
 def _inside(p: torch.Tensor, valid: Tuple[float, float]) -> torch.Tensor:
@@ -115,7 +149,8 @@ def _inside(p: torch.Tensor, valid: Tuple[float, float]) -> torch.Tensor:
     return ((p[..., 0] >= 0) & (p[..., 0] <= w - 1) & (p[..., 1] >= 0) & (p[..., 1] <= h - 1)).all(-1)
 
 
-def _refine(image0, image1, kpts0, kpts1, radius, iters, max_move, min_ncc, tol, knn, valid0, valid1):
+def _refine(image0, image1, kpts0, kpts1, radius, iters, max_move, min_ncc, tol, knn, valid0, valid1, affine=None,
+            gradient1=None):
     k0 = kpts0.detach().float().reshape(-1, 2)
     k1 = kpts1.detach().float().reshape(-1, 2)
     n = k0.shape[0]
@@ -125,9 +160,9 @@ def _refine(image0, image1, kpts0, kpts1, radius, iters, max_move, min_ncc, tol,
         return k1.clone(), torch.zeros(0, dtype=torch.bool, device=k1.device)
     im0 = image0.detach().float().reshape(1, 1, *image0.shape[-2:]).to(k0.device)
     im1 = image1.detach().float().reshape(1, 1, *image1.shape[-2:]).to(k0.device)
-    grad1 = kornia.filters.spatial_gradient(im1, mode="sobel", normalized=True)[:, 0]  # 1×2×H×W (d/dx, d/dy)
+    grad1 = gradient(im1) if gradient1 is None else gradient1.float().to(k0.device)
     stack1 = torch.cat([im1, grad1], 1)  # image and gradients sampled in one pass
-    a, ok = local_affine(k0, k1, knn)
+    a, ok = local_affine(k0, k1, knn) if affine is None else (affine[0].float().to(k0.device), affine[1].to(k0.device))
     r = torch.arange(-radius, radius + 1, dtype=k0.dtype, device=k0.device)
     u = torch.stack(torch.meshgrid(r, r, indexing="xy"), -1).reshape(-1, 2)  # P×2 patch offsets (x, y)
     t0, _ = _normalised(_sample(im0, k0[:, None] + u))  # K×P template

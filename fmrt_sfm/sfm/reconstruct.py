@@ -59,6 +59,7 @@ class ReconstructOptions:
     weights: Optional[str] = None  # FMRT weight file (fmrt matcher)
     resize: Optional[int] = None  # longer side at the matcher (None: the conf's)
     precision: Optional[str] = None  # FMRT compute precision, fp32 | bf16 (None: the conf's, fp32)
+    keypoint_adjustment: Optional[str] = None  # photometric | none (None: the conf's; fmrt_sfm.keypoint_adjustment)
     min_num_inliers: int = 15
     # two-view verification RANSAC (COLMAP's defaults; hloc uses 0.1 and 20000: see sfm/colmap.py)
     verify_min_inlier_ratio: float = C.VERIFY_OPTIONS["min_inlier_ratio"]
@@ -84,7 +85,8 @@ def _file_sig(p: Path) -> List[Any]:
 def _matcher_conf(opts: ReconstructOptions) -> Dict[str, Any]:
     from ..matchers.registry import conf_for
 
-    return conf_for(opts.matcher, opts.weights, opts.resize, precision=opts.precision)
+    return conf_for(opts.matcher, opts.weights, opts.resize, precision=opts.precision,
+                    keypoint_adjustment=opts.keypoint_adjustment)
 
 
 def resolve_pairs(spec: str, image_dir: Path, names: Sequence[str], auto_max: int) -> Tuple[str, List[Tuple[str, str]]]:
@@ -196,7 +198,8 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
 
     conf = _matcher_conf(opts)
     options_fp = {k: v for k, v in default_precision_dropped(asdict(opts)).items()
-                  if k not in ("plots", "verbose", "device", "mapping_threads")}
+                  if k not in ("plots", "verbose", "device", "mapping_threads")
+                  and not (k == "keypoint_adjustment" and v is None)}  # runs from before it existed resume
     options_fp.update(images=sorted(names), version=__version__, image_dir=str(image_dir.resolve()))
     inputs: List[Path] = [image_dir]
     ref = None
