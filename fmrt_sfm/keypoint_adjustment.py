@@ -208,9 +208,10 @@ def adjust_keypoints(features: Mapping[str, Mapping[str, np.ndarray]], pairs: Se
         n0, n1 = pairs[i]
         src, dst = (n0, n1) if forward else (n1, n0)
         p_par = torch.from_numpy(out[par]).float()
-        aff, ok = affine_at(p_par, *field(i, forward))
-        # start: the quantized position, shifted by the parent's own adjustment through the map
-        init = pos[ch] + np.einsum("kij,kj->ki", aff.double().numpy(), out[par] - pos[par])
+        aff, ok, field_pos = affine_at(p_par, *field(i, forward))
+        # start: where the pair's raw match field puts the parent's adjusted position (independent
+        # of how either end was snapped to its cell); the quantized position where the field fails
+        init = np.where(ok.numpy()[:, None], field_pos.double().numpy(), pos[ch])
         (im0, _), (im1, g1) = image(src), image(dst)
         new, moved = refine_photometric(im0, im1, p_par, torch.from_numpy(init).float(), max_move=max_move,
                                         affine=(aff, ok), gradient1=g1)

@@ -251,7 +251,7 @@ def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf
     except ValueError as e:
         raise UserError(f"matcher conf: {e}") from None
     quantization = {"cell_size": cell_size, "max_error": max_error, "unquantized": unquantized}
-    if adjustment is not None:  # runs from before the adjustment existed (or without it) still resume
+    if adjustment is not None:  # runs without it (non-fmrt confs, --keypoint-adjustment none) keep their state
         quantization["keypoint_adjustment"] = adjustment
     fingerprint = {
         "state_format": STATE_FORMAT, "h5_format": h5io.FORMAT_VERSION,

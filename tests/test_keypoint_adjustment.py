@@ -111,6 +111,59 @@ def test_adjusted_tracks_are_sub_pixel_consistent(three_views):
     assert np.median(np.linalg.norm(adj_q["v1"] - true["v1"], axis=1)) < 0.15
 
 
+def test_a_chain_of_two_links_and_the_backward_direction(three_views):
+    """v0 fixed, pairs v0–v1 and v1–v2 only: v2 is two links from its anchor. Then v2 fixed in the
+    three-pair graph: v0 and v1 are image 0 of their links (children refined backward)."""
+    views, true, quant = three_views
+    feats, pairs, m0, raw = _graph(true, quant)
+    chain = [0, 2]  # (v0, v1), (v1, v2)
+    adj, _ = adjust_keypoints(feats, [pairs[i] for i in chain], [m0[i] for i in chain], lambda n: views[n],
+                              load_pair=lambda i: raw[chain[i]], fixed=["v0"])
+    for k in ("v1", "v2"):
+        err = np.linalg.norm(adj[k] - true[k], axis=1)
+        assert np.median(err) < 0.15, (k, np.median(err))
+        assert (err < 0.5).mean() > 0.8
+    adj, _ = adjust_keypoints(feats, pairs, m0, lambda n: views[n], load_pair=lambda i: raw[i], fixed=["v2"])
+    assert np.array_equal(adj["v2"], feats["v2"]["keypoints"])
+    # the anchor (v2) is itself off by up to 1.5 px: the others must agree with *it*, not with the truth
+    off = {k: quant["v2"] - true["v2"] for k in ("v0", "v1")}
+    for k in ("v0", "v1"):
+        # where v2's snapped keypoint really lies in view k (the maps are near-similarities: offsets
+        # carry over through the local Jacobian, approximated here by pulling back through the truth)
+        target = _pull_back(true[k], true["v2"], quant["v2"])
+        err = np.linalg.norm(adj[k] - target, axis=1)
+        assert np.median(err) < 0.15, (k, np.median(err), float(np.median(np.linalg.norm(off[k], axis=1))))
+
+
+def _pull_back(tk, t2, q2):
+    """Per track, view-k position of view-2 point q2, from the local affine of the true map t2 → tk."""
+    out = np.empty_like(tk)
+    for i in range(len(tk)):
+        d = np.linalg.norm(t2 - t2[i], axis=1)
+        nb = np.argsort(d)[:9]
+        a2 = np.c_[t2[nb] - t2[i], np.ones(len(nb))]
+        coef, *_ = np.linalg.lstsq(a2, tk[nb] - tk[i], rcond=None)
+        out[i] = tk[i] + (q2[i] - t2[i]) @ coef[:2]
+    return out
+
+
+def test_affine_at_keeps_its_fit_despite_an_outlying_neighbour():
+    from fmrt_sfm.model.subpixel import affine_at
+    import torch
+
+    ys, xs = np.mgrid[0:100:10, 0:100:10]
+    ref0 = torch.tensor(np.stack([xs.ravel(), ys.ravel()], -1), dtype=torch.float32)
+    a = torch.tensor([[0.9, -0.2], [0.3, 1.05]])
+    ref1 = ref0 @ a.T + torch.tensor([3.0, -4.0])
+    q = torch.tensor([[44.5, 47.0]])
+    bad = ref1.clone()
+    bad[torch.cdist(q, ref0).argmin()] += torch.tensor([25.0, -30.0])  # the nearest match is wrong
+    for r1 in (ref1, bad):
+        est, ok, p1 = affine_at(q, ref0, r1)
+        assert bool(ok[0]) and float((est[0] - a).abs().max()) < 0.01
+        assert float((p1[0] - (q[0] @ a.T + torch.tensor([3.0, -4.0]))).norm()) < 0.05
+
+
 def test_fixed_images_flat_images_and_single_observations_do_not_move(three_views):
     views, true, quant = three_views
     feats, pairs, m0, raw = _graph(true, quant)

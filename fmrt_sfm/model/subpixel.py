@@ -66,18 +66,40 @@ def local_affine(k0: torch.Tensor, k1: torch.Tensor, knn: int = 12, reweight: in
 
 
 def affine_at(q: torch.Tensor, ref0: torch.Tensor, ref1: torch.Tensor, knn: int = 12, reweight: int = 2,
-              chunk: int = 2048) -> Tuple[torch.Tensor, torch.Tensor]:
-    """The 2×2 affine map of the match field ``ref0 → ref1`` (R×2 each) about each of the Q×2 query
-    points of image 0, from the query's ``knn`` nearest matches (offsets from their centroid, so the
-    query need not be a match). Returns (A: Q×2×2, ok: Q bool) as :func:`local_affine`."""
+              chunk: int = 2048) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The affine map of the match field ``ref0 → ref1`` (R×2 each) about each of the Q×2 query points
+    of image 0, from the query's ``knn`` nearest matches; the query need not be a match.
+
+    Fitted as n1 − c1 ≈ A (n0 − c0) with c0, c1 the neighbours' weighted centroids, recomputed at
+    each Cauchy reweighting so that an outlying neighbour loses its pull on the centroid too.
+    Returns (A: Q×2×2, ok: Q bool as :func:`local_affine`, p1: Q×2 the field's position of each
+    query in image 1, c1 + A (q − c0))."""
+    nq = q.shape[0]
     eye = torch.eye(2, dtype=q.dtype, device=q.device)
-    if ref0.shape[0] < 4 or q.shape[0] == 0:
-        return eye.expand(q.shape[0], 2, 2).clone(), torch.zeros(q.shape[0], dtype=torch.bool, device=q.device)
+    if ref0.shape[0] < 4 or nq == 0:
+        return (eye.expand(nq, 2, 2).clone(), torch.zeros(nq, dtype=torch.bool, device=q.device), q.clone())
     k = min(knn, ref0.shape[0])
     idx = torch.cat([torch.cdist(q[s:s + chunk], ref0).topk(k, largest=False).indices
-                     for s in range(0, q.shape[0], chunk)])
-    n0, n1 = ref0[idx], ref1[idx]
-    return _fit_affine(n0 - n0.mean(1, keepdim=True), n1 - n1.mean(1, keepdim=True), reweight)
+                     for s in range(0, nq, chunk)])
+    n0, n1 = ref0[idx], ref1[idx]  # Q×k×2
+    scale = (n0 - q[:, None]).norm(dim=-1).clamp(min=1.0)
+    w = torch.ones_like(scale)
+    for _ in range(reweight + 1):
+        ws = w.sum(1, keepdim=True).clamp(min=1e-9)
+        c0 = (w[..., None] * n0).sum(1) / ws
+        c1 = (w[..., None] * n1).sum(1) / ws
+        d0, d1 = n0 - c0[:, None], n1 - c1[:, None]
+        m = torch.einsum("nk,nki,nkj->nij", w, d0, d0)
+        b = torch.einsum("nk,nki,nkj->nij", w, d1, d0)
+        (i00, i01, i11), spread = _inv_sym2(m[:, 0, 0], m[:, 0, 1], m[:, 1, 1])
+        inv_m = torch.stack([torch.stack([i00, i01], -1), torch.stack([i01, i11], -1)], -2)
+        a = torch.where(spread[:, None, None], b @ inv_m, eye)
+        r = (d1 - torch.einsum("nij,nkj->nki", a, d0)).norm(dim=-1)
+        w = 1.0 / (1.0 + (r / (0.1 * scale + 1.0)) ** 2)  # Cauchy weights, scale grows with distance
+    det = torch.linalg.det(a)
+    ok = spread & (det > 0.1) & (det < 10.0) & (w.sum(1) > 0.5 * k) & torch.isfinite(a).all(-1).all(-1)
+    p1 = c1 + torch.einsum("nij,nj->ni", a, q - c0)
+    return torch.where(ok[:, None, None], a, eye), ok, torch.where(ok[:, None], p1, q)
 
 
 def _fit_affine(d0: torch.Tensor, d1: torch.Tensor, reweight: int) -> Tuple[torch.Tensor, torch.Tensor]:
