@@ -82,33 +82,28 @@ def affine_at(q: torch.Tensor, ref0: torch.Tensor, ref1: torch.Tensor, knn: int 
     idx = torch.cat([torch.cdist(q[s:s + chunk], ref0).topk(k, largest=False).indices
                      for s in range(0, nq, chunk)])
     n0, n1 = ref0[idx], ref1[idx]  # Q×k×2
-    scale = (n0 - q[:, None]).norm(dim=-1).clamp(min=1.0)
-    w = torch.ones_like(scale)
-    for _ in range(reweight + 1):
-        ws = w.sum(1, keepdim=True).clamp(min=1e-9)
-        c0 = (w[..., None] * n0).sum(1) / ws
-        c1 = (w[..., None] * n1).sum(1) / ws
-        d0, d1 = n0 - c0[:, None], n1 - c1[:, None]
-        m = torch.einsum("nk,nki,nkj->nij", w, d0, d0)
-        b = torch.einsum("nk,nki,nkj->nij", w, d1, d0)
-        (i00, i01, i11), spread = _inv_sym2(m[:, 0, 0], m[:, 0, 1], m[:, 1, 1])
-        inv_m = torch.stack([torch.stack([i00, i01], -1), torch.stack([i01, i11], -1)], -2)
-        a = torch.where(spread[:, None, None], b @ inv_m, eye)
-        r = (d1 - torch.einsum("nij,nkj->nki", a, d0)).norm(dim=-1)
-        w = 1.0 / (1.0 + (r / (0.1 * scale + 1.0)) ** 2)  # Cauchy weights, scale grows with distance
-    det = torch.linalg.det(a)
-    ok = spread & (det > 0.1) & (det < 10.0) & (w.sum(1) > 0.5 * k) & torch.isfinite(a).all(-1).all(-1)
+    a, ok, (c0, c1) = _fit_affine(n0, n1, reweight, (n0 - q[:, None]).norm(dim=-1), centre=True)
     p1 = c1 + torch.einsum("nij,nj->ni", a, q - c0)
-    return torch.where(ok[:, None, None], a, eye), ok, torch.where(ok[:, None], p1, q)
+    return a, ok, torch.where(ok[:, None], p1, q)
 
 
-def _fit_affine(d0: torch.Tensor, d1: torch.Tensor, reweight: int) -> Tuple[torch.Tensor, torch.Tensor]:
-    """A (K×2×2) with d1 ≈ A d0 for K×k×2 neighbour offsets, Cauchy-reweighted; and which are ok."""
+def _fit_affine(d0: torch.Tensor, d1: torch.Tensor, reweight: int, dist: Optional[torch.Tensor] = None,
+                centre: bool = False):
+    """A (K×2×2) with d1 ≈ A d0 for K×k×2 neighbour offsets, Cauchy-reweighted, and which are ok.
+    ``dist`` (K×k): each neighbour's distance from the point the map is for (default |d0|): the
+    residual a neighbour may have grows with it. With ``centre``, d0 / d1 are positions, centred
+    on their weighted centroids at every reweighting; the centroids (c0, c1: K×2) are returned too."""
     k = d0.shape[1]
     eye = torch.eye(2, dtype=d0.dtype, device=d0.device)
-    scale = d0.norm(dim=-1).clamp(min=1.0)
+    scale = (d0.norm(dim=-1) if dist is None else dist).clamp(min=1.0)
+    n0, n1 = d0, d1
     w = torch.ones_like(scale)
+    c0 = c1 = None
     for _ in range(reweight + 1):
+        if centre:
+            ws = w.sum(1, keepdim=True).clamp(min=1e-9)
+            c0, c1 = (w[..., None] * n0).sum(1) / ws, (w[..., None] * n1).sum(1) / ws
+            d0, d1 = n0 - c0[:, None], n1 - c1[:, None]
         m = torch.einsum("nk,nki,nkj->nij", w, d0, d0)
         b = torch.einsum("nk,nki,nkj->nij", w, d1, d0)
         # neighbours on one line (det ≪ trace²) determine no affine map
@@ -119,7 +114,8 @@ def _fit_affine(d0: torch.Tensor, d1: torch.Tensor, reweight: int) -> Tuple[torc
         w = 1.0 / (1.0 + (r / (0.1 * scale + 1.0)) ** 2)  # Cauchy weights, scale grows with distance
     det = torch.linalg.det(a)
     ok = spread & (det > 0.1) & (det < 10.0) & (w.sum(1) > 0.5 * k) & torch.isfinite(a).all(-1).all(-1)
-    return torch.where(ok[:, None, None], a, eye), ok
+    a = torch.where(ok[:, None, None], a, eye)
+    return (a, ok, (c0, c1)) if centre else (a, ok)
 
 
 def gradient(image: torch.Tensor) -> torch.Tensor:
