@@ -167,8 +167,12 @@ def adjust_keypoints(features: Mapping[str, Mapping[str, np.ndarray]], pairs: Se
         kids = np.nonzero((depth == d) & ~fixed_node)[0]
         pair_of = epair[via[kids]]
         fwd = image_of[kids] == image1_of[pair_of]  # child in image 1 of its pair, parent in image 0
-        for i, forward in sorted(set(zip(pair_of.tolist(), fwd.tolist()))):
-            groups.append((i, forward, kids[(pair_of == i) & (fwd == forward)]))
+        order = np.lexsort((fwd, pair_of))  # by (pair, direction), kids ascending within (stable)
+        key = pair_of[order] * 2 + fwd[order]
+        cuts = np.flatnonzero(np.diff(key)) + 1
+        for grp in np.split(order, cuts):
+            if len(grp):
+                groups.append((int(pair_of[grp[0]]), bool(fwd[grp[0]]), kids[grp]))
     images: "OrderedDict[str, Tuple[torch.Tensor, torch.Tensor]]" = OrderedDict()
     held = [0]
 
