@@ -286,7 +286,8 @@ def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf
         if run.previously_done:
             damage = _check_outputs(features_path, matches_path, names, pairs, run.previous.get("files") or {})
             if damage is None and not changed:
-                shutil.rmtree(raw, ignore_errors=True)
+                if not keep_raw:  # kept raw pairs stay kept when an up-to-date run is repeated
+                    shutil.rmtree(raw, ignore_errors=True)
                 logger.info("%s: up to date (%d pairs); nothing to do", out, len(pairs))
                 result.stats["up_to_date"] = True
                 return result

@@ -79,6 +79,17 @@ def test_files_are_hloc_readable_and_match_the_raw_matches(images, tiny_weights,
             assert d.min() <= 4.0 + 1e-4
 
 
+def test_kept_raw_pairs_survive_a_repeated_up_to_date_run(images, tiny_weights, tmp_path):
+    out = tmp_path / "out"
+    run_match_stage(images, "exhaustive", conf(tiny_weights), out, keep_raw=True, progress=False)
+    kept = sorted(p.name for p in (out / "raw" / "pairs").iterdir())
+    assert len(kept) == 15
+    r = run_match_stage(images, "exhaustive", conf(tiny_weights), out, keep_raw=True, progress=False)
+    assert r.stats.get("up_to_date") and sorted(p.name for p in (out / "raw" / "pairs").iterdir()) == kept
+    r = run_match_stage(images, "exhaustive", conf(tiny_weights), out, progress=False)  # not kept: cleaned up
+    assert r.stats.get("up_to_date") and not (out / "raw").exists()
+
+
 def test_backbone_runs_once_per_image(images, tiny_weights, tmp_path):
     from fmrt_sfm.weights import load_model
 
