@@ -188,6 +188,11 @@ def test_conf_values_and_the_cli_option():
     assert conf_for("fmrt", keypoint_adjustment="none")["keypoint_adjustment"] is None
     with pytest.raises(UserError, match="--keypoint-adjustment"):
         conf_for("fmrt", keypoint_adjustment="bundle")
+    # a detector-based matcher's keypoints never move: asking for it is an error, not a silent no-op
+    with pytest.raises(UserError, match="detector-free.*'sift'"):
+        conf_for("sift", keypoint_adjustment="photometric")
+    assert conf_for("sift", keypoint_adjustment="none")["keypoint_adjustment"] is None
+    assert conf_for("trunk-mnn", keypoint_adjustment="photometric")["keypoint_adjustment"] == "photometric"
     with pytest.raises(ValueError, match="keypoint_adjustment"):
         check_method("yes")
     from fmrt_sfm.localize.run import LocalizeOptions, matcher_conf
