@@ -9,12 +9,17 @@ observations of one 3D point that disagree by up to 2 px. The same problem, and 
 Pixel-Perfect SfM's keypoint adjustment and Detector-Free SfM's track refinement address; this
 one uses the photometric fit of the sub-pixel step instead of learnt feature maps:
 
-1. the tracks: connected components of the keypoint match graph (all pairs);
+1. the tracks: connected components of the keypoint match graph (all pairs), after
+   :func:`consistent_tracks` has set aside each match that would put two keypoints of one image
+   into one track (joined most confident first; the set-aside matches stay in ``matches0``, they
+   only take no part in the adjustment). Without it the quantization's merges and wrong matches on
+   repeated structure chain tracks into a few very large components, and a keypoint is refined
+   against another point's observation;
 2. per track one anchor, the keypoint with the most matches (ties: highest score, then the
    smallest index), which keeps its position; unquantized keypoints (queries) are never moved;
 3. a breadth-first tree from the anchor over the matches (per keypoint the most confident match
-   to the previous level), at most ``max_depth`` = 6 links deep: the quantization's merges chain
-   tracks into a few very large components, whose far keypoints keep their positions;
+   to the previous level), at most ``max_depth`` = 6 links deep (a bound on the cost, and on the
+   error that every chained link adds);
 4. level by level, each keypoint is refined against its parent's (already adjusted) position with
    :func:`fmrt_sfm.model.subpixel.refine_photometric` on the original images, its patch pre-warped
    by the local affine map of that pair's match field; a keypoint whose fit fails any of that
@@ -57,6 +62,63 @@ def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         if np.array_equal(new, lab):
             return lab
         lab = new
+
+
+def consistent_tracks(features: Mapping[str, Mapping[str, np.ndarray]], pairs: Sequence[Tuple[str, str]],
+                      pair_matches: Sequence[Tuple[np.ndarray, np.ndarray]]
+                      ) -> Tuple[List[Tuple[np.ndarray, np.ndarray]], Dict[str, int]]:
+    """Drop the matches that would put two keypoints of one image into one track.
+
+    A track (a connected component of the keypoint match graph) holds at most one keypoint per
+    image; the quantization's cell merges (fmrt_sfm.quantize) and wrong matches on repeated
+    structure chain tracks into components with several. Matches are joined most confident first (union–find);
+    a match whose two tracks already hold keypoints of a common image is dropped — the stronger
+    matches decided that those are different points. The result does not depend on the order of
+    ``pairs``. Returns the filtered ``(matches0, matching_scores0)`` per pair and counts
+    (``matches``, ``dropped``).
+    """
+    names = sorted(features)
+    start, img_of = {}, []
+    for k, n in enumerate(names):
+        start[n] = len(img_of)
+        img_of += [k] * len(features[n]["keypoints"])
+    rows = []
+    for i, ((a, b), (m0, s0)) in enumerate(zip(pairs, pair_matches)):
+        q = np.nonzero(np.asarray(m0) >= 0)[0]
+        ga, gb = start[a] + q, start[b] + np.asarray(m0)[q]
+        rows.append(np.stack([np.full(len(q), i), q, np.minimum(ga, gb), np.maximum(ga, gb)], 1))
+    if not rows or not sum(len(r) for r in rows):
+        return [(np.array(m0), np.array(s0)) for m0, s0 in pair_matches], {"matches": 0, "dropped": 0}
+    allr = np.concatenate(rows)
+    score = np.concatenate([np.asarray(s0, np.float64)[np.asarray(m0) >= 0] for m0, s0 in pair_matches])
+    # most confident first; ties by the two keypoints' global ids (independent of the pair order)
+    order = np.lexsort((allr[:, 3], allr[:, 2], -score))
+    parent = list(range(len(img_of)))
+    mask = [1 << k for k in img_of]  # images present in each root's track, as a bit set
+
+    def root(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    keep = np.ones(len(allr), bool)
+    for r in order.tolist():
+        ra, rb = root(int(allr[r, 2])), root(int(allr[r, 3]))
+        if ra == rb:
+            continue
+        if mask[ra] & mask[rb]:
+            keep[r] = False
+            continue
+        if ra < rb:
+            ra, rb = rb, ra
+        parent[ra] = rb
+        mask[rb] |= mask[ra]
+    out = [(np.array(m0), np.array(s0)) for m0, s0 in pair_matches]
+    for i, q in allr[~keep][:, :2].tolist():
+        out[i][0][q] = -1
+        out[i][1][q] = 0
+    return out, {"matches": int(len(allr)), "dropped": int((~keep).sum())}
 
 
 def track_trees(n: int, a: np.ndarray, b: np.ndarray, score: np.ndarray, fixed: np.ndarray,
@@ -107,7 +169,7 @@ def adjust_keypoints(features: Mapping[str, Mapping[str, np.ndarray]], pairs: Se
                      pair_matches: Sequence[Tuple[np.ndarray, np.ndarray]],
                      load_image: Callable[[str], np.ndarray], *, load_pair: Optional[Callable[[int], Mapping]] = None,
                      fixed: Collection[str] = (),
-                     max_move: float = 2.0, max_depth: int = 6,
+                     max_move: float = 2.0, max_depth: int = 6, consistent: bool = True,
                      image_cache_mb: float = 2048, progress: Callable = lambda it, **kw: it
                      ) -> Tuple[Dict[str, np.ndarray], Dict[str, int]]:
     """Adjusted keypoint positions of every image (see the module docstring).
@@ -123,10 +185,13 @@ def adjust_keypoints(features: Mapping[str, Mapping[str, np.ndarray]], pairs: Se
         max_depth: keypoints farther than this many links from their anchor keep their positions
             (each link adds the fit's error; the quantization's merges chain a few tracks into
             components of 10⁵ keypoints and depth 80 on a 25-image exhaustive set).
+        consistent: build the track trees on :func:`consistent_tracks`'s matches (the shipped
+            behaviour); False uses every match, as the first release did.
         image_cache_mb: memory for decoded images and their gradients (least recently used go
             first; the work is ordered by image pair so that consecutive groups share images).
     Returns:
-        ({name: N×2 float32 adjusted keypoints}, statistics: keypoints, in tracks, moved).
+        ({name: N×2 float32 adjusted keypoints}, statistics: keypoints, in tracks, moved, and the
+        matches the consistency step set aside).
     """
     names = sorted(features)
     start, off = {}, 0
@@ -143,6 +208,10 @@ def adjust_keypoints(features: Mapping[str, Mapping[str, np.ndarray]], pairs: Se
         node_score[start[nm]:start[nm] + len(k)] = np.asarray(features[nm]["scores"], np.float64).reshape(-1)
         if nm in fixed:
             fixed_node[start[nm]:start[nm] + len(k)] = True
+    set_aside = 0
+    if consistent:
+        pair_matches, st = consistent_tracks(features, pairs, pair_matches)
+        set_aside = st["dropped"]
     ea, eb, es, ep = [], [], [], []
     for i, ((n0, n1), (m0, s0)) in enumerate(zip(pairs, pair_matches)):
         m0 = np.asarray(m0).reshape(-1)
@@ -155,7 +224,7 @@ def adjust_keypoints(features: Mapping[str, Mapping[str, np.ndarray]], pairs: Se
     a, b, s, epair = cat(ea, np.int64), cat(eb, np.int64), cat(es, np.float64), cat(ep, np.int64)
     depth, parent, via = track_trees(n, a, b, s, fixed_node, node_score)
     out = pos.copy()
-    stats = {"keypoints": int(n), "in_tracks": int((depth >= 0).sum()), "moved": 0}
+    stats = {"keypoints": int(n), "in_tracks": int((depth >= 0).sum()), "moved": 0, "links_set_aside": set_aside}
     if n == 0 or depth.max() < 1:
         return _split(out, names, start, features), stats
     idx_of = {nm: j for j, nm in enumerate(names)}

@@ -497,6 +497,7 @@ def _final_stage(matcher: BaseMatcher, image_dir: Path, pairs: List[Pair], raw: 
             for n, k in adjusted.items():
                 feats[n]["keypoints"] = k
             stats.update(keypoints_in_tracks=ka["in_tracks"], keypoints_moved=ka["moved"],
+                         track_links_set_aside=ka["links_set_aside"],
                          keypoint_adjustment_s=round(time.perf_counter() - t, 3))
         images = {n: {"keypoints": f["keypoints"], "scores": f["scores"], "image_size": sizes[n]}
                   for n, f in feats.items()}

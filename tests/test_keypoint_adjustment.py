@@ -230,3 +230,27 @@ def test_match_stage_moves_keypoints_within_max_error_and_keeps_the_matches(lund
     state = {k: json.loads((tmp_path / k / "match_state.json").read_text()) for k in runs}
     text = {k: json.dumps(s) for k, s in state.items()}
     assert '"keypoint_adjustment": "photometric"' in text["photometric"] and "keypoint_adjustment" not in text["none"]
+
+
+def test_wrong_links_between_tracks_do_not_steer_the_adjustment(three_views):
+    """Weak wrong matches in (v1, v2) swap neighbouring tracks' v2 keypoints (repeated structure
+    one grid step over): without the consistency step each swapped pair of tracks is one component
+    holding two v0 keypoints, and one of v0's exact keypoints is refined against another point. With it the wrong links take no part, and the tracks stay as sub-pixel as without them."""
+    views, true, quant = three_views
+    feats, pairs, m0, raw = _graph(true, quant)
+    n = len(true["v0"])
+    wrong_m0 = m0[2][0].copy()
+    wrong_s0 = m0[2][1].copy()
+    odd = np.arange(1, n - 1, 4)
+    # v1's keypoints i and i + 1 matched to v2's i + 1 and i (swapped; still one-to-one)
+    wrong_m0[odd], wrong_m0[odd + 1] = odd + 1, odd
+    wrong_s0[odd], wrong_s0[odd + 1] = 0.1, 0.1
+    bad = [m0[0], m0[1], (wrong_m0, wrong_s0)]
+    adj, stats = adjust_keypoints(feats, pairs, bad, lambda n_: views[n_], load_pair=lambda i: raw[i])
+    assert np.array_equal(adj["v0"], feats["v0"]["keypoints"])  # still every track's anchor
+    for k in ("v1", "v2"):
+        assert np.median(np.linalg.norm(adj[k] - true[k], axis=1)) < 0.15
+    # the first release's trees on every link: the components chain, and v0's anchors move
+    adj_all, _ = adjust_keypoints(feats, pairs, bad, lambda n_: views[n_], load_pair=lambda i: raw[i],
+                                  consistent=False)
+    assert not np.array_equal(adj_all["v0"], feats["v0"]["keypoints"])

@@ -1,9 +1,13 @@
 """Dense → sparse aggregation: consistent keypoint ids across pairs (tracks), order independence,
-unquantized images, max_error, one-to-one matches."""
+unquantized images, max_error, one-to-one matches, tracks with one keypoint per image."""
 from __future__ import annotations
 
 import numpy as np
 
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fmrt_sfm.keypoint_adjustment import consistent_tracks
 from fmrt_sfm.quantize import aggregate_pairs, one_to_one, quantize_image
 
 
@@ -117,3 +121,50 @@ def test_matches0_index_the_written_keypoints():
         assert m0[valid].max() < len(feats[b]["keypoints"])
         assert len(np.unique(m0[valid])) == valid.sum()  # one-to-one
         assert np.all(s0[valid] > 0) and np.all(s0[~valid] == 0)
+
+
+def test_consistent_tracks_drop_the_weaker_match_of_a_conflict():
+    pairs, raw = _scene(seed=5)
+    feats, matches = aggregate_pairs(pairs, lambda i: raw[i], 4, 2)
+    # a wrong, weak match in (A, C): A's keypoint of track t to C's keypoint of another full track
+    full = [dict(t) for t in _tracks(pairs, matches) if len(t) == 3 and len({img for img, _ in t}) == 3]
+    t0, t1 = full[0], full[1]
+    m0, s0 = (x.copy() for x in matches[2])
+    m0[t0["A"]], s0[t0["A"]] = t1["C"], 0.01
+    bad = [matches[0], matches[1], (m0, s0)]
+    assert any(len({img for img, _ in t}) < len(t) for t in _tracks(pairs, bad))  # two C keypoints in one track
+    out, st_ = consistent_tracks(feats, pairs, bad)
+    assert st_["dropped"] >= 1 and out[2][0][t0["A"]] == -1 and out[2][1][t0["A"]] == 0
+    for t in _tracks(pairs, out):
+        assert len({img for img, _ in t}) == len(t)
+    # the correct matches all stay (this scene has no other conflict)
+    assert st_["dropped"] == sum((a[0] >= 0).sum() - (b[0] >= 0).sum() for a, b in zip(bad, out))
+    np.testing.assert_array_equal(out[0][0], matches[0][0])
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2 ** 31 - 1), st.integers(2, 5), st.integers(1, 12))
+def test_consistent_tracks_hold_one_keypoint_per_image_and_only_drop(seed, n_images, n_kp):
+    rng = np.random.default_rng(seed)
+    names = [f"im{k}" for k in range(n_images)]
+    feats = {n: {"keypoints": np.zeros((n_kp, 2), np.float32)} for n in names}
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+    matches = []
+    for _ in pairs:  # random one-to-one matches with random scores (ties included)
+        m0 = np.full(n_kp, -1, np.int32)
+        q = rng.permutation(n_kp)[:rng.integers(0, n_kp + 1)]
+        m0[q] = rng.permutation(n_kp)[:len(q)]
+        matches.append((m0, np.where(m0 >= 0, rng.integers(1, 4, n_kp) / 4, 0).astype(np.float32)))
+    out, st_ = consistent_tracks(feats, pairs, matches)
+    for t in _tracks(pairs, out):
+        assert len({img for img, _ in t}) == len(t)
+    for (m0, s0), (o0, os0) in zip(matches, out):
+        kept = o0 >= 0
+        np.testing.assert_array_equal(o0[kept], m0[kept])
+        np.testing.assert_array_equal(os0[kept], s0[kept])
+    assert st_["dropped"] == sum(int((m[0] >= 0).sum() - (o[0] >= 0).sum()) for m, o in zip(matches, out))
+    # the same drops whatever the order of the pairs
+    perm = rng.permutation(len(pairs))
+    out2, _ = consistent_tracks(feats, [pairs[i] for i in perm], [matches[i] for i in perm])
+    for j, i in enumerate(perm):
+        np.testing.assert_array_equal(out2[j][0], out[i][0])
