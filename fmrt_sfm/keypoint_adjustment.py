@@ -71,30 +71,38 @@ def consistent_tracks(features: Mapping[str, Mapping[str, np.ndarray]], pairs: S
 
     A track (a connected component of the keypoint match graph) holds at most one keypoint per
     image; the quantization's cell merges (fmrt_sfm.quantize) and wrong matches on repeated
-    structure chain tracks into components with several. Matches are joined most confident first (union–find);
-    a match whose two tracks already hold keypoints of a common image is dropped — the stronger
-    matches decided that those are different points. The result does not depend on the order of
-    ``pairs``. Returns the filtered ``(matches0, matching_scores0)`` per pair and counts
+    structure chain tracks into components with several. Matches are joined most confident first
+    (union–find); a match whose two tracks already hold keypoints of a common image is dropped —
+    the stronger matches decided that those are different points. Ties are broken by the
+    keypoints, so the result does not depend on the order of ``pairs``. Unquantized images (queries)
+    are treated like the others: where one holds two near-identical keypoints of one point, the
+    weaker link through them is dropped. The inputs are not modified. Returns copies of the
+    ``(matches0, matching_scores0)`` per pair with the dropped matches at −1 / 0, and counts
     (``matches``, ``dropped``).
     """
     names = sorted(features)
-    start, img_of = {}, []
-    for k, n in enumerate(names):
-        start[n] = len(img_of)
-        img_of += [k] * len(features[n]["keypoints"])
-    rows = []
-    for i, ((a, b), (m0, s0)) in enumerate(zip(pairs, pair_matches)):
-        q = np.nonzero(np.asarray(m0) >= 0)[0]
-        ga, gb = start[a] + q, start[b] + np.asarray(m0)[q]
+    start, sizes = {}, []
+    for n in names:
+        start[n] = sum(sizes)
+        sizes.append(len(features[n]["keypoints"]))
+    img_of = np.repeat(np.arange(len(names)), sizes).tolist()
+    flat = [(np.asarray(m0).reshape(-1).astype(np.int64), np.asarray(s0, np.float64).reshape(-1))
+            for m0, s0 in pair_matches]
+    rows, scores = [], []
+    for i, ((a, b), (m0, s0)) in enumerate(zip(pairs, flat)):
+        q = np.nonzero(m0 >= 0)[0]
+        ga, gb = start[a] + q, start[b] + m0[q]
         rows.append(np.stack([np.full(len(q), i), q, np.minimum(ga, gb), np.maximum(ga, gb)], 1))
-    if not rows or not sum(len(r) for r in rows):
-        return [(np.array(m0), np.array(s0)) for m0, s0 in pair_matches], {"matches": 0, "dropped": 0}
-    allr = np.concatenate(rows)
-    score = np.concatenate([np.asarray(s0, np.float64)[np.asarray(m0) >= 0] for m0, s0 in pair_matches])
+        scores.append(s0[q])
+    out = [(np.array(m0).reshape(-1), np.array(s0).reshape(-1)) for m0, s0 in pair_matches]
+    allr = np.concatenate(rows) if rows else np.zeros((0, 4), np.int64)
+    if not len(allr):
+        return out, {"matches": 0, "dropped": 0}
+    score = np.concatenate(scores)
     # most confident first; ties by the two keypoints' global ids (independent of the pair order)
     order = np.lexsort((allr[:, 3], allr[:, 2], -score))
     parent = list(range(len(img_of)))
-    mask = [1 << k for k in img_of]  # images present in each root's track, as a bit set
+    mask: Dict[int, int] = {}  # root → the images in its track, as a bit set (absent: its own image only)
 
     def root(x: int) -> int:
         while parent[x] != x:
@@ -103,23 +111,21 @@ def consistent_tracks(features: Mapping[str, Mapping[str, np.ndarray]], pairs: S
         return x
 
     keep = np.ones(len(allr), bool)
-    for r in order.tolist():
-        ra, rb = root(int(allr[r, 2])), root(int(allr[r, 3]))
+    for r, (x, y) in zip(order.tolist(), allr[order, 2:].tolist()):
+        ra, rb = root(x), root(y)
         if ra == rb:
             continue
-        if mask[ra] & mask[rb]:
+        ma, mb = mask.pop(ra, 1 << img_of[ra]), mask.get(rb, 1 << img_of[rb])
+        if ma & mb:
             keep[r] = False
+            mask[ra] = ma
             continue
-        if ra < rb:
-            ra, rb = rb, ra
         parent[ra] = rb
-        mask[rb] |= mask[ra]
-    out = [(np.array(m0), np.array(s0)) for m0, s0 in pair_matches]
+        mask[rb] = ma | mb
     for i, q in allr[~keep][:, :2].tolist():
         out[i][0][q] = -1
         out[i][1][q] = 0
     return out, {"matches": int(len(allr)), "dropped": int((~keep).sum())}
-
 
 def track_trees(n: int, a: np.ndarray, b: np.ndarray, score: np.ndarray, fixed: np.ndarray,
                 node_score: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -246,6 +246,9 @@ def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf
     if matcher.detector_free and (cell_size <= 0 or max_error < 0):
         raise UserError(f"quantization: cell size must be > 0 and max error ≥ 0 (got {cell_size}, {max_error})")
     adjustment = conf.get("keypoint_adjustment") if matcher.detector_free else None
+    if not matcher.detector_free and conf.get("keypoint_adjustment"):
+        logger.warning("detector-based matcher %s: its keypoints are never adjusted, 'keypoint_adjustment' "
+                       "has no effect", conf["model"]["name"])
     try:
         check_method(adjustment)
     except ValueError as e:
@@ -288,6 +291,9 @@ def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf
             if damage is None and not changed:
                 if not keep_raw:  # kept raw pairs stay kept when an up-to-date run is repeated
                     shutil.rmtree(raw, ignore_errors=True)
+                elif not (raw / "pairs").is_dir():
+                    logger.warning("%s: up to date, but its raw pairs were not kept by the run that wrote it; "
+                                   "--keep-raw keeps nothing here (pass --overwrite to match again)", out)
                 logger.info("%s: up to date (%d pairs); nothing to do", out, len(pairs))
                 result.stats["up_to_date"] = True
                 return result

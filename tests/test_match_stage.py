@@ -4,6 +4,7 @@ one clear error (with nothing written) for each kind of bad input."""
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 import signal
@@ -79,7 +80,7 @@ def test_files_are_hloc_readable_and_match_the_raw_matches(images, tiny_weights,
             assert d.min() <= 4.0 + 1e-4
 
 
-def test_kept_raw_pairs_survive_a_repeated_up_to_date_run(images, tiny_weights, tmp_path):
+def test_kept_raw_pairs_survive_a_repeated_up_to_date_run(images, tiny_weights, tmp_path, caplog):
     out = tmp_path / "out"
     run_match_stage(images, "exhaustive", conf(tiny_weights), out, keep_raw=True, progress=False)
     kept = sorted(p.name for p in (out / "raw" / "pairs").iterdir())
@@ -88,6 +89,9 @@ def test_kept_raw_pairs_survive_a_repeated_up_to_date_run(images, tiny_weights, 
     assert r.stats.get("up_to_date") and sorted(p.name for p in (out / "raw" / "pairs").iterdir()) == kept
     r = run_match_stage(images, "exhaustive", conf(tiny_weights), out, progress=False)  # not kept: cleaned up
     assert r.stats.get("up_to_date") and not (out / "raw").exists()
+    with caplog.at_level(logging.WARNING, logger="fmrt_sfm"):  # nothing left to keep: said, not silent
+        run_match_stage(images, "exhaustive", conf(tiny_weights), out, keep_raw=True, progress=False)
+    assert "raw pairs were not kept" in caplog.text
 
 
 def test_backbone_runs_once_per_image(images, tiny_weights, tmp_path):

@@ -137,9 +137,12 @@ def test_consistent_tracks_drop_the_weaker_match_of_a_conflict():
     assert st_["dropped"] >= 1 and out[2][0][t0["A"]] == -1 and out[2][1][t0["A"]] == 0
     for t in _tracks(pairs, out):
         assert len({img for img, _ in t}) == len(t)
-    # the correct matches all stay (this scene has no other conflict)
-    assert st_["dropped"] == sum((a[0] >= 0).sum() - (b[0] >= 0).sum() for a, b in zip(bad, out))
-    np.testing.assert_array_equal(out[0][0], matches[0][0])
+    # the wrong match is the only one dropped: the correct matches all stay
+    assert st_["dropped"] == 1
+    for i in (0, 1):
+        np.testing.assert_array_equal(out[i][0], bad[i][0])
+    keep = np.arange(len(m0)) != t0["A"]
+    np.testing.assert_array_equal(out[2][0][keep], m0[keep])
 
 
 @settings(max_examples=40, deadline=None)
@@ -163,6 +166,17 @@ def test_consistent_tracks_hold_one_keypoint_per_image_and_only_drop(seed, n_ima
         np.testing.assert_array_equal(o0[kept], m0[kept])
         np.testing.assert_array_equal(os0[kept], s0[kept])
     assert st_["dropped"] == sum(int((m[0] >= 0).sum() - (o[0] >= 0).sum()) for m, o in zip(matches, out))
+    # and only what had to go: each dropped match joins two kept tracks that share an image
+    track_of = {node: k for k, t in enumerate(_tracks(pairs, out)) for node in t}
+    members = {}
+    for node, k in track_of.items():
+        members.setdefault(k, set()).add(node[0])
+    for (a, b), (m0, _), (o0, _) in zip(pairs, matches, out):
+        for i in np.nonzero((m0 >= 0) & (o0 < 0))[0]:
+            na, nb = (a, int(i)), (b, int(m0[i]))
+            ia = members[track_of[na]] if na in track_of else {a}
+            ib = members[track_of[nb]] if nb in track_of else {b}
+            assert track_of.get(na, na) != track_of.get(nb, nb) and ia & ib
     # the same drops whatever the order of the pairs
     perm = rng.permutation(len(pairs))
     out2, _ = consistent_tracks(feats, [pairs[i] for i in perm], [matches[i] for i in perm])

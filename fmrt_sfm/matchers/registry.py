@@ -241,8 +241,8 @@ def conf_for(name: Union[str, Mapping[str, Any]], weights: Union[str, Path, None
         if (keypoint_adjustment != "none" and not weights_only_where_used
                 and not get_matcher_class(conf["model"]["name"]).detector_free):
             raise UserError(f"--keypoint-adjustment {keypoint_adjustment} applies to detector-free matchers "
-                            f"(fmrt, trunk-mnn); {conf['model']['name']!r} detects its own keypoints, which "
-                            f"are never moved: leave the option out")
+                            f"(such as fmrt and trunk-mnn); {conf['model']['name']!r} detects its own keypoints, "
+                            f"which are never moved: leave the option out")
         conf["keypoint_adjustment"] = None if keypoint_adjustment == "none" else keypoint_adjustment
     return conf
 
