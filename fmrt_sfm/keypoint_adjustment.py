@@ -64,6 +64,36 @@ def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         lab = new
 
 
+def _consistent_edges(a: np.ndarray, b: np.ndarray, score: np.ndarray, image_of: Sequence[int]) -> np.ndarray:
+    """Keep-mask of the edges (global keypoint ids ``a``–``b``) that :func:`consistent_tracks`
+    joins: most confident first, ties by the two ids; an edge whose two tracks already hold a
+    keypoint of a common image (``image_of``: node → image) is not kept."""
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    order = np.lexsort((hi, lo, -np.asarray(score, np.float64)))
+    parent = list(range(len(image_of)))
+    mask: Dict[int, int] = {}  # root → the images in its track, as a bit set (absent: its own image only)
+
+    def root(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    keep = np.ones(len(a), bool)
+    for r, x, y in zip(order.tolist(), lo[order].tolist(), hi[order].tolist()):
+        ra, rb = root(x), root(y)
+        if ra == rb:
+            continue
+        ma, mb = mask.pop(ra, 1 << image_of[ra]), mask.get(rb, 1 << image_of[rb])
+        if ma & mb:
+            keep[r] = False
+            mask[ra] = ma
+            continue
+        parent[ra] = rb
+        mask[rb] = ma | mb
+    return keep
+
+
 def consistent_tracks(features: Mapping[str, Mapping[str, np.ndarray]], pairs: Sequence[Tuple[str, str]],
                       pair_matches: Sequence[Tuple[np.ndarray, np.ndarray]]
                       ) -> Tuple[List[Tuple[np.ndarray, np.ndarray]], Dict[str, int]]:
@@ -81,51 +111,26 @@ def consistent_tracks(features: Mapping[str, Mapping[str, np.ndarray]], pairs: S
     (``matches``, ``dropped``).
     """
     names = sorted(features)
-    start, sizes = {}, []
-    for n in names:
-        start[n] = sum(sizes)
-        sizes.append(len(features[n]["keypoints"]))
-    img_of = np.repeat(np.arange(len(names)), sizes).tolist()
-    flat = [(np.asarray(m0).reshape(-1).astype(np.int64), np.asarray(s0, np.float64).reshape(-1))
-            for m0, s0 in pair_matches]
-    rows, scores = [], []
-    for i, ((a, b), (m0, s0)) in enumerate(zip(pairs, flat)):
-        q = np.nonzero(m0 >= 0)[0]
-        ga, gb = start[a] + q, start[b] + m0[q]
-        rows.append(np.stack([np.full(len(q), i), q, np.minimum(ga, gb), np.maximum(ga, gb)], 1))
-        scores.append(s0[q])
+    sizes = [len(features[n]["keypoints"]) for n in names]
+    start = dict(zip(names, np.cumsum([0] + sizes[:-1]).tolist()))
+    image_of = np.repeat(np.arange(len(names)), sizes).tolist()
     out = [(np.array(m0).reshape(-1), np.array(s0).reshape(-1)) for m0, s0 in pair_matches]
-    allr = np.concatenate(rows) if rows else np.zeros((0, 4), np.int64)
-    if not len(allr):
+    ep, eq, ea, eb, es = [], [], [], [], []
+    for i, ((n0, n1), (m0, s0)) in enumerate(zip(pairs, out)):
+        q = np.nonzero(m0 >= 0)[0]
+        ep.append(np.full(len(q), i))
+        eq.append(q)
+        ea.append(start[n0] + q)
+        eb.append(start[n1] + m0[q].astype(np.int64))
+        es.append(s0[q].astype(np.float64))
+    if not sum(len(q) for q in eq):
         return out, {"matches": 0, "dropped": 0}
-    score = np.concatenate(scores)
-    # most confident first; ties by the two keypoints' global ids (independent of the pair order)
-    order = np.lexsort((allr[:, 3], allr[:, 2], -score))
-    parent = list(range(len(img_of)))
-    mask: Dict[int, int] = {}  # root → the images in its track, as a bit set (absent: its own image only)
-
-    def root(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    keep = np.ones(len(allr), bool)
-    for r, (x, y) in zip(order.tolist(), allr[order, 2:].tolist()):
-        ra, rb = root(x), root(y)
-        if ra == rb:
-            continue
-        ma, mb = mask.pop(ra, 1 << img_of[ra]), mask.get(rb, 1 << img_of[rb])
-        if ma & mb:
-            keep[r] = False
-            mask[ra] = ma
-            continue
-        parent[ra] = rb
-        mask[rb] = ma | mb
-    for i, q in allr[~keep][:, :2].tolist():
+    cat = np.concatenate
+    keep = _consistent_edges(cat(ea), cat(eb), cat(es), image_of)
+    for i, q in zip(cat(ep)[~keep].tolist(), cat(eq)[~keep].tolist()):
         out[i][0][q] = -1
         out[i][1][q] = 0
-    return out, {"matches": int(len(allr)), "dropped": int((~keep).sum())}
+    return out, {"matches": int(len(keep)), "dropped": int((~keep).sum())}
 
 def track_trees(n: int, a: np.ndarray, b: np.ndarray, score: np.ndarray, fixed: np.ndarray,
                 node_score: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -214,10 +219,6 @@ def adjust_keypoints(features: Mapping[str, Mapping[str, np.ndarray]], pairs: Se
         node_score[start[nm]:start[nm] + len(k)] = np.asarray(features[nm]["scores"], np.float64).reshape(-1)
         if nm in fixed:
             fixed_node[start[nm]:start[nm] + len(k)] = True
-    set_aside = 0
-    if consistent:
-        pair_matches, st = consistent_tracks(features, pairs, pair_matches)
-        set_aside = st["dropped"]
     ea, eb, es, ep = [], [], [], []
     for i, ((n0, n1), (m0, s0)) in enumerate(zip(pairs, pair_matches)):
         m0 = np.asarray(m0).reshape(-1)
@@ -228,6 +229,12 @@ def adjust_keypoints(features: Mapping[str, Mapping[str, np.ndarray]], pairs: Se
         ep.append(np.full(len(q), i, np.int64))
     cat = (lambda xs, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt))
     a, b, s, epair = cat(ea, np.int64), cat(eb, np.int64), cat(es, np.float64), cat(ep, np.int64)
+    image_of = np.repeat(np.arange(len(names)), [len(features[nm]["keypoints"]) for nm in names])
+    set_aside = 0
+    if consistent and len(a):  # the trees on consistent tracks only (the matches stay as they are)
+        keep = _consistent_edges(a, b, s, image_of.tolist())
+        set_aside = int((~keep).sum())
+        a, b, s, epair = a[keep], b[keep], s[keep], epair[keep]
     depth, parent, via = track_trees(n, a, b, s, fixed_node, node_score)
     out = pos.copy()
     stats = {"keypoints": int(n), "in_tracks": int((depth >= 0).sum()), "moved": 0, "links_set_aside": set_aside}
@@ -235,7 +242,6 @@ def adjust_keypoints(features: Mapping[str, Mapping[str, np.ndarray]], pairs: Se
         return _split(out, names, start, features), stats
     idx_of = {nm: j for j, nm in enumerate(names)}
     image1_of = np.asarray([idx_of[p[1]] for p in pairs], np.int64)
-    image_of = np.repeat(np.arange(len(names)), [len(features[nm]["keypoints"]) for nm in names])
     # the work: per tree level, per pair and direction, the children whose parent link is that pair
     groups = []
     for d in range(1, min(int(depth.max()), max_depth) + 1):
