@@ -309,3 +309,21 @@ def test_every_shipped_training_config_parses_and_names_real_validation_keys():
             assert cfg.val_real.get("ransac_runs") == 16, p.name  # the protocol that can rank checkpoints
     with pytest.raises(KeyError, match="unknown val_real keys: \\['ransac_run'\\]"):
         TrainConfig.from_dict({"val_real": {"labels": "x", "images": "y", "ransac_run": 16}})
+
+
+def test_train_only_moves_the_named_modules_and_nothing_else(tmp_path):
+    """train_only = ["fmb"]: the fine block's weights learn; every other parameter and every batch-norm
+    statistic outside it (the ResNet-FPN's) stays at its initial value, and the card says what
+    trained. A prefix that names no module is one error line listing the model's modules."""
+    cfg = _cfg(tmp_path / "r", max_steps=3, train_only=["fmb"])
+    torch.manual_seed(cfg.seed)  # the initial weights train() builds
+    init = FMRT(get_config("tiny")).state_dict()
+    train(cfg)
+    st = torch.load(tmp_path / "r" / "last.pt", weights_only=True)["model"]
+    moved = {k for k in init if init[k].is_floating_point() and not torch.equal(init[k], st[k])}
+    assert moved and all(k.startswith("fmb.") for k in moved), sorted(moved)[:5]
+    assert any(k.startswith("backbone.") and "running_mean" in k for k in init)  # the check covers BN statistics
+    _, _, card = read_weights(tmp_path / "r" / "fmrt_cpu.pt")
+    assert card["trained_modules"] == ["fmb"]
+    with pytest.raises(UserError, match=r"train_only prefix 'fmbx' names no parameter .*fmb\.recformer"):
+        train(_cfg(tmp_path / "bad", train_only=["fmbx"]))

@@ -84,6 +84,10 @@ class TrainConfig:
     # optimizer step: 0 = off; e.g. 0.998 averages over ≈ 500 steps. When on, validation, the
     # best-checkpoint choice and the exported weights use the average, not the raw weights
     ema_decay: float = 0.0
+    # train only the parameters under these module-name prefixes (e.g. the fine path: "fmb",
+    # "backbone.fine_res", ...); the rest keep their weights and run in eval mode. Empty: all
+    # trainable parameters train, as before the key existed
+    train_only: List[str] = field(default_factory=list)
 
     def __post_init__(self):
         if not 0 <= self.ema_decay < 1:
@@ -195,6 +199,10 @@ def train(cfg: TrainConfig) -> Path:
         if rank == 0:
             logger.info("XFeat trunk initialised from %s", p)
     model.to(device).train()
+    frozen = freeze_all_but(model, cfg.train_only)
+    if frozen and rank == 0:
+        logger.info("train_only %s: %d modules keep their weights (%s, ...)", cfg.train_only, len(frozen),
+                    ", ".join(n for n, _ in frozen[:3]))
     trunk = getattr(model.backbone, "trunk", None)
     trunk_ids = {id(p) for p in trunk.parameters()} if trunk is not None else set()
     groups = [{"params": [p for p in model.parameters() if p.requires_grad and id(p) not in trunk_ids],
@@ -302,6 +310,8 @@ def train(cfg: TrainConfig) -> Path:
             lr = lr_at(step, cfg, base_lr)
             for g in opt.param_groups:
                 g["lr"] = lr * g.get("lr_scale", 1.0)  # checkpoints before v10 have one group, no scale
+            for _, m in frozen:  # validation's train() calls must not switch them back
+                m.eval()
             batch = _to(batch, device)
             batch.update(coarse_supervision(batch))
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.amp and device.type == "cuda"):
@@ -395,6 +405,45 @@ def train(cfg: TrainConfig) -> Path:
     return out / cfg.export_name
 
 
+def freeze_all_but(model: torch.nn.Module, prefixes: List[str]) -> List[tuple]:
+    """``train_only``: stop the gradient of every parameter outside the module-name ``prefixes``
+    and return the (name, module) of the largest submodules left without a trainable parameter
+    (the loop keeps them in eval mode: their batch-norm statistics stay too). No prefixes: nothing
+    changes. A prefix that names no parameter is an error naming the model's top-level modules."""
+    if not prefixes:
+        return []
+    from ..errors import UserError
+
+    names = [n for n, _ in model.named_parameters()]
+    for pre in prefixes:
+        if not any(n == pre or n.startswith(pre + ".") for n in names):
+            tops = sorted({n.split(".")[0] + "." + n.split(".")[1] for n in names if "." in n})
+            raise UserError(f"training config: train_only prefix {pre!r} names no parameter of this model "
+                            f"(its modules: {', '.join(tops)})")
+
+    def kept(n: str) -> bool:
+        return any(n == pre or n.startswith(pre + ".") for pre in prefixes)
+
+    for n, p in model.named_parameters():
+        if not kept(n):
+            p.requires_grad_(False)
+    frozen: List[tuple] = []
+
+    def visit(prefix: str, mod: torch.nn.Module):
+        own = [f"{prefix}.{n}" for n, _ in mod.named_parameters()]
+        if not own:  # nothing to freeze (a parameterless layer keeps its parent's mode)
+            return
+        if not any(kept(n) for n in own):
+            frozen.append((prefix, mod))
+            return
+        for n, child in mod.named_children():
+            visit(f"{prefix}.{n}", child)
+
+    for n, child in model.named_children():
+        visit(n, child)
+    return frozen
+
+
 def load_init_weights(model: torch.nn.Module, sd: Dict[str, torch.Tensor], path) -> List[str]:
     """Load ``sd`` into ``model``; the model may have modules the weights lack (a network grown
     by a config option such as ``backbone.fine_blocks``), which keep their initialisation.
@@ -469,6 +518,8 @@ def training_card(cfg: TrainConfig, step: int, wall: float, val: Dict[str, float
                    f"×{cfg.decay_gamma:g} every {every:g} steps after it, clip {cfg.clip:g}, "
                    f"β {get_config(cfg.preset, **cfg.model_overrides).beta:g}"),
     }
+    if cfg.train_only:
+        card["trained_modules"] = list(cfg.train_only)  # the rest kept their initial weights
     split = declared_split(cfg)
     if split:
         card["split"] = split
