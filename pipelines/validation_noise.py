@@ -12,6 +12,7 @@ rounding): a score that moves under such a change cannot rank two checkpoints. -
 the first N pairs of the choice: with --skip 48 (the pairs training validates on) the rest are
 validation pairs no checkpoint choice has looked at, a second opinion on a small lead. They
 come mostly from the scene with most pairs (Herz-Jesu P25), so the check is fresh, not balanced.
+--subpixel photometric and --scale-search score through those steps of the shipped `fmrt` conf.
 """
 from __future__ import annotations
 
@@ -42,6 +43,9 @@ def main(argv=None) -> int:
     ap.add_argument("--resize", type=int, default=840)
     ap.add_argument("--ransac-runs", type=int, default=16)
     ap.add_argument("--perturb", type=int, default=0, help="perturbed copies of the first weight file")
+    ap.add_argument("--subpixel", choices=["photometric"], default=None,
+                    help="score through the shipped conf's sub-pixel step (default: the network alone)")
+    ap.add_argument("--scale-search", action="store_true", help="score with the shipped conf's scale search")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
@@ -72,7 +76,7 @@ def main(argv=None) -> int:
                     p.mul_(1 + 1e-3 * torch.randn(p.shape, generator=g))
         t = time.perf_counter()
         with torch.inference_mode():
-            s, recs = validate_real(fmrt_match_fn(model, a.resize), pairs, ransac_runs=n)
+            s, recs = validate_real(fmrt_match_fn(model, a.resize, a.scale_search, a.subpixel), pairs, ransac_runs=n)
         errs = [[round(e, 4) for e in r["errs"]] for r in recs]
 
         def auc(sl):
@@ -81,7 +85,8 @@ def main(argv=None) -> int:
 
         row = {"weights": name, "seed": seed, "auc@10_run1": auc(slice(0, 1)), "auc@10_runs1-8": auc(slice(0, 8)),
                "auc@10_runs9-16": auc(slice(8, 16)), "auc@10_all": s["real_auc@10"], "auc@5_all": s["real_auc@5"],
-               "epi@1px": s["real_epi@1px"], "ransac_runs": n, "seconds": time.perf_counter() - t,
+               "epi@1px": s["real_epi@1px"], "ransac_runs": n, "subpixel": a.subpixel,
+               "scale_search": a.scale_search, "seconds": time.perf_counter() - t,
                "pairs": [r["pair"] for r in recs], "errs": errs}
         rows.append(row)
         print(f"{name:48s} {row['auc@10_run1']:5.1f} | {row['auc@10_runs1-8']:5.1f} | {row['auc@10_runs9-16']:5.1f}"
