@@ -312,18 +312,27 @@ def test_every_shipped_training_config_parses_and_names_real_validation_keys():
 
 
 def test_train_only_moves_the_named_modules_and_nothing_else(tmp_path):
-    """train_only = ["fmb"]: the fine block's weights learn; every other parameter and every batch-norm
-    statistic outside it (the ResNet-FPN's) stays at its initial value, and the card says what
-    trained. A prefix that names no module is one error line listing the model's modules."""
-    cfg = _cfg(tmp_path / "r", max_steps=3, train_only=["fmb"])
+    """train_only = ["backbone.layer1", "fmb"]: those modules' weights learn (and layer1's batch-norm
+    statistics); every other parameter and statistic stays at its initial value through steps and
+    validations (which switch the model back to train mode) — also backbone.layer1_outconv, whose
+    name merely starts with the prefix. The card says what trained; a resume with another
+    train_only, a prefix that names no module, and a non-list are one error each."""
+    prefixes = ["backbone.layer1", "fmb"]
+    cfg = _cfg(tmp_path / "r", max_steps=3, train_only=prefixes, val_every=1, val_pairs=2)
     torch.manual_seed(cfg.seed)  # the initial weights train() builds
     init = FMRT(get_config("tiny")).state_dict()
     train(cfg)
     st = torch.load(tmp_path / "r" / "last.pt", weights_only=True)["model"]
     moved = {k for k in init if init[k].is_floating_point() and not torch.equal(init[k], st[k])}
-    assert moved and all(k.startswith("fmb.") for k in moved), sorted(moved)[:5]
-    assert any(k.startswith("backbone.") and "running_mean" in k for k in init)  # the check covers BN statistics
+    assert moved and all(k.startswith(("fmb.", "backbone.layer1.")) for k in moved), sorted(moved)[:5]
+    assert any(k.startswith("fmb.") for k in moved)
+    assert any(k.startswith("backbone.layer1.") and "running_mean" in k for k in moved)  # kept BN updates
+    assert any(k.startswith("backbone.layer1_outconv2.") and "running_mean" in k for k in init)  # frozen BN exists
     _, _, card = read_weights(tmp_path / "r" / "fmrt_cpu.pt")
-    assert card["trained_modules"] == ["fmb"]
+    assert card["trained_modules"] == prefixes
+    with pytest.raises(RuntimeError, match=r"train_only \['backbone.layer1', 'fmb'\], this config has \['fmb'\]"):
+        train(_cfg(tmp_path / "r", max_steps=4, train_only=["fmb"]))
     with pytest.raises(UserError, match=r"train_only prefix 'fmbx' names no parameter .*fmb\.recformer"):
         train(_cfg(tmp_path / "bad", train_only=["fmbx"]))
+    with pytest.raises(UserError, match="train_only must be a list of module-name prefixes"):
+        _cfg(tmp_path / "bad2", train_only="fmb")

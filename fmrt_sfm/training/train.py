@@ -94,6 +94,11 @@ class TrainConfig:
             from ..errors import UserError
 
             raise UserError(f"training config: ema_decay must be in [0, 1) (0 = off), got {self.ema_decay}")
+        if not isinstance(self.train_only, list) or not all(isinstance(x, str) and x for x in self.train_only):
+            from ..errors import UserError
+
+            raise UserError(f"training config: train_only must be a list of module-name prefixes, e.g. "
+                            f'["fmb"], got {self.train_only!r}')
 
     @classmethod
     def from_dict(cls, d: Dict[str, Any]) -> "TrainConfig":
@@ -225,6 +230,9 @@ def train(cfg: TrainConfig) -> Path:
         if old_cfg != mcfg and rank == 0:  # same architecture: inference/loss settings may change
             changed = [k for k, v in mcfg.to_dict().items() if old_cfg.to_dict().get(k) != v]
             logger.warning("resuming with changed non-architecture settings: %s", changed)
+        if list(st.get("train_only", [])) != list(cfg.train_only):
+            raise RuntimeError(f"{ckpt}: checkpoint was trained with train_only {st.get('train_only', [])}, this "
+                               f"config has {cfg.train_only}; use a new --out")
         model.load_state_dict(st["model"])
         try:
             opt.load_state_dict(st["optim"])
@@ -375,7 +383,8 @@ def train(cfg: TrainConfig) -> Path:
                 _atomic_save({"model": model.state_dict(), "optim": opt.state_dict(), "step": step,
                               "wall": wall, "rng": torch.get_rng_state(), "model_config": mcfg.to_dict(),
                               "parent_json": json.dumps(parent) if parent else "", "best": best,
-                              "ema": ema.state_dict() if ema is not None else None}, ckpt)
+                              "ema": ema.state_dict() if ema is not None else None,
+                              "train_only": list(cfg.train_only)}, ckpt)
                 save_weights(scored, out / cfg.export_name, card=training_card(cfg, step, wall, last_val, world,
                                                                              device, base_lr, parent, val_step))
             if stop:
@@ -407,9 +416,10 @@ def train(cfg: TrainConfig) -> Path:
 
 def freeze_all_but(model: torch.nn.Module, prefixes: List[str]) -> List[tuple]:
     """``train_only``: stop the gradient of every parameter outside the module-name ``prefixes``
-    and return the (name, module) of the largest submodules left without a trainable parameter
-    (the loop keeps them in eval mode: their batch-norm statistics stay too). No prefixes: nothing
-    changes. A prefix that names no parameter is an error naming the model's top-level modules."""
+    and return the (name, module) of the largest submodules outside them (judged by name: no
+    parameter of theirs lies under a prefix; a parameterless one only if it holds buffers). The
+    loop keeps those in eval mode, so their batch-norm statistics stay too. No prefixes: nothing
+    changes. A prefix that names no parameter is an error listing the model's modules."""
     if not prefixes:
         return []
     from ..errors import UserError
@@ -431,7 +441,9 @@ def freeze_all_but(model: torch.nn.Module, prefixes: List[str]) -> List[tuple]:
 
     def visit(prefix: str, mod: torch.nn.Module):
         own = [f"{prefix}.{n}" for n, _ in mod.named_parameters()]
-        if not own:  # nothing to freeze (a parameterless layer keeps its parent's mode)
+        if not own:  # a parameterless layer keeps its parent's mode, unless it holds statistics
+            if next(mod.buffers(), None) is not None and not kept(prefix):  # of its own (BN, affine=False)
+                frozen.append((prefix, mod))
             return
         if not any(kept(n) for n in own):
             frozen.append((prefix, mod))
