@@ -25,7 +25,6 @@ pairwise relative-pose error against the scene's ground-truth cameras, else the 
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import sys
 import tempfile
@@ -107,6 +106,7 @@ def map_variant(feats, pairs, pm, images: Path, seed: int, work: Path):
 
 
 def main(argv=None) -> int:
+    from fmrt_sfm.io.atomic import write_json_atomic
     from fmrt_sfm.datasets.sfm_labels import read_index, split_scenes
     from fmrt_sfm.eval.model_agreement import camera_agreement
     from pipelines.mapping_options import reference_poses
@@ -156,8 +156,7 @@ def main(argv=None) -> int:
                 print(f"{s:24s} {v:10s} {seed:4d} {r.get('registered', 0):4d}  {aucs:26s} {stats['matches']:8d} "
                       f"{stats.get('tracks_dropped', stats.get('links_set_aside', 0)):8d} {stats.get('moved', 0):6d}  {attempts}", flush=True)
     if a.json:
-        a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps(rows, indent=1) + "\n")
+        write_json_atomic(a.json, rows)
     return 0
 
 

@@ -18,7 +18,6 @@ Run: ``python -m pipelines.fine_precision [--weights W] [--scene DIR] [--pairs a
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Dict, List
 
@@ -29,6 +28,7 @@ from fmrt_sfm.matchers.registry import conf_for
 from fmrt_sfm.datasets.multiview import MultiViewDataset
 from fmrt_sfm.eval import metrics as M
 from fmrt_sfm.eval.runner import resized_hw
+from fmrt_sfm.io.atomic import write_json_atomic
 from fmrt_sfm.io.paths import SHARED_DATA
 from fmrt_sfm.matchers.registry import load_matcher
 from fmrt_sfm.model.fmrt import to_original
@@ -116,8 +116,7 @@ def main(argv=None) -> int:
     for s, c in zip(res["by_std"], res["by_confidence"]):
         print(f"| {s['fifth']} | {s['median_px']:.2f} | {s['within_1px']:.2f} | {c['median_px']:.2f} | {c['within_1px']:.2f} |")
     if a.json:
-        a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps(res, indent=1))
+        write_json_atomic(a.json, res)
     return 0
 
 

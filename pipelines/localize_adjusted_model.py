@@ -22,6 +22,7 @@ from pathlib import Path
 
 
 def main(argv=None) -> int:
+    from fmrt_sfm.io.atomic import write_json_atomic
     import pycolmap
 
     from fmrt_sfm.datasets.sfm_labels import gt_cameras
@@ -72,8 +73,7 @@ def main(argv=None) -> int:
         rows[ka] = row
         print(f"adjustment {ka:11s} {json.dumps(row)}", flush=True)
     if a.json:
-        a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps(rows, indent=1) + "\n")
+        write_json_atomic(a.json, rows)
     return 0
 
 

@@ -17,13 +17,13 @@ come mostly from the scene with most pairs (Herz-Jesu P25), so the check is fres
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 
 def main(argv=None) -> int:
+    from fmrt_sfm.io.atomic import write_json_atomic
     import torch
 
     from fmrt_sfm.device import tune_cpu_allocator
@@ -92,7 +92,7 @@ def main(argv=None) -> int:
         print(f"{name:48s} {row['auc@10_run1']:5.1f} | {row['auc@10_runs1-8']:5.1f} | {row['auc@10_runs9-16']:5.1f}"
               f" | {row['auc@10_all']:5.1f}   epi@1px {row['epi@1px']:.3f}  {row['seconds']:.0f} s", flush=True)
         if a.json:
-            a.json.write_text(json.dumps(rows, indent=1) + "\n")
+            write_json_atomic(a.json, rows)
     return 0
 
 
