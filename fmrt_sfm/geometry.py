@@ -38,3 +38,21 @@ def angle_error_vec(v1: np.ndarray, v2: np.ndarray) -> float:
     if n == 0:
         return float("inf")
     return float(np.rad2deg(np.arccos(np.clip(np.dot(v1, v2) / n, -1.0, 1.0))))
+
+
+def fundamental_matrix(pts0: np.ndarray, pts1: np.ndarray, max_error: float, seed: int = 0):
+    """(F, inlier count) of matches pts0 ↔ pts1 (N×2 pixels, either convention as long as both
+    share it) by pycolmap's LO-RANSAC with Sampson refinement, seeded (the same matches give the
+    same F); None with fewer than 8 matches or no model. F maps image-0 points to image-1 lines."""
+    pts0, pts1 = np.asarray(pts0, np.float64).reshape(-1, 2), np.asarray(pts1, np.float64).reshape(-1, 2)
+    if len(pts0) < 8:
+        return None
+    opts = pycolmap.RANSACOptions()
+    opts.max_error = float(max_error)
+    opts.random_seed = int(seed)
+    opts.confidence = 0.9999
+    opts.max_num_trials = 10000
+    r = pycolmap.estimate_fundamental_matrix(pts0, pts1, opts)
+    if r is None:
+        return None
+    return np.asarray(r["F"], np.float64), int(r["num_inliers"])

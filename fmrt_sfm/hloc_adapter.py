@@ -40,7 +40,8 @@ import torch.nn.functional as F
 from .errors import UserError
 
 # Mirrors hloc.match_dense.confs["loftr"] / ["loftr_aachen"] (same keys, FMRT's resolution 840),
-# with fmrt-sfm's `fmrt` conf's scale search (docs/design.md "Scale search")
+# with fmrt-sfm's `fmrt` conf's scale search and sub-pixel step (docs/design.md "Scale search");
+# model conf "guided_matching": "epipolar" adds fmrt-guided's second pass
 HLOC_CONFS: Dict[str, Dict[str, Any]] = {
     "fmrt": {
         "output": "matches-fmrt",
@@ -74,7 +75,7 @@ class FMRTHlocMixin:
     """The hloc model body (combined with hloc's BaseModel by :func:`make_hloc_model_class`)."""
 
     default_conf = {"name": "fmrt", "weights": None, "match_threshold": None, "max_num_matches": None,
-                    "rotation_search": False, "scale_search": False, "subpixel": None}
+                    "rotation_search": False, "scale_search": False, "subpixel": None, "guided_matching": None}
     required_inputs = ["image0", "image1"]
 
     def _init(self, conf):
@@ -89,6 +90,9 @@ class FMRTHlocMixin:
         from .model.subpixel import check_step
 
         check_step(conf.get("subpixel"))
+        from .model.search import guide_options
+
+        self._guide = guide_options(conf.get("guided_matching"))
 
     def _forward(self, data):
         img0, img1 = data["image0"], data["image1"]
@@ -98,16 +102,20 @@ class FMRTHlocMixin:
         a, mask_a = _pad8(img1)
         b, mask_b = _pad8(img0)
         rot, scl = bool(self.conf.get("rotation_search")), bool(self.conf.get("scale_search"))
-        if rot or scl:  # the fmrt matcher's searches: turn / rescale, and the network decides
+        if rot or scl or self._guide:  # the fmrt matcher's searches (turn / rescale, and the network
+            # decides) and its epipolar-guided second pass
             from .model.fmrt import to_original
             from .model.search import match_views, search_descriptors, search_views
 
-            x_a, x_b = self.net.extract(a, mask_a, search_map=True), self.net.extract(b, mask_b, search_map=True)
-            views = search_views(search_descriptors(self.net, a, mask_a, rot, scl, upright=x_a.pop("search_c")),
-                                 search_descriptors(self.net, b, mask_b, rot, scl, upright=x_b.pop("search_c")),
-                                 rot, scl)
+            if rot or scl:
+                x_a, x_b = self.net.extract(a, mask_a, search_map=True), self.net.extract(b, mask_b, search_map=True)
+                views = search_views(search_descriptors(self.net, a, mask_a, rot, scl, upright=x_a.pop("search_c")),
+                                     search_descriptors(self.net, b, mask_b, rot, scl, upright=x_b.pop("search_c")),
+                                     rot, scl)
+            else:
+                x_a, x_b, views = self.net.extract(a, mask_a), self.net.extract(b, mask_b), [(0, 0, 0)]
             pred, f_a = match_views(self.net, x_a, x_b, (a, mask_a), (b, mask_b), views,
-                                    self.conf.get("max_num_matches"))
+                                    self.conf.get("max_num_matches"), guide=self._guide)
             if pred is None:
                 empty = img0.new_zeros(0, 2)
                 return {"keypoints0": empty, "keypoints1": empty.clone(), "scores": img0.new_zeros(0)}

@@ -12,11 +12,13 @@ rounding): a score that moves under such a change cannot rank two checkpoints. -
 the first N pairs of the choice: with --skip 48 (the pairs training validates on) the rest are
 validation pairs no checkpoint choice has looked at, a second opinion on a small lead. They
 come mostly from the scene with most pairs (Herz-Jesu P25), so the check is fresh, not balanced.
---subpixel photometric and --scale-search score through those steps of the shipped `fmrt` conf.
+--subpixel photometric, --scale-search and --guided epipolar score through those steps of the
+shipped `fmrt` conf.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -46,6 +48,9 @@ def main(argv=None) -> int:
     ap.add_argument("--subpixel", choices=["photometric"], default=None,
                     help="score through the shipped conf's sub-pixel step (default: the network alone)")
     ap.add_argument("--scale-search", action="store_true", help="score with the shipped conf's scale search")
+    ap.add_argument("--guided", default=None, metavar="JSON",
+                    help="score with the epipolar-guided second pass: 'epipolar' (the shipped conf's) or a JSON "
+                         "dict of band / max_error / min_inliers")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
@@ -55,6 +60,13 @@ def main(argv=None) -> int:
     for w in a.weights:
         if not w.is_file():
             print(f"error: {w}: no such weight file", file=sys.stderr)
+            return 2
+    guided = a.guided
+    if guided is not None and guided != "epipolar":
+        try:
+            guided = json.loads(guided)
+        except ValueError:
+            print(f"error: --guided {a.guided!r}: not 'epipolar' or a JSON dict", file=sys.stderr)
             return 2
     tune_cpu_allocator()
     torch.set_num_threads(a.threads)
@@ -76,7 +88,8 @@ def main(argv=None) -> int:
                     p.mul_(1 + 1e-3 * torch.randn(p.shape, generator=g))
         t = time.perf_counter()
         with torch.inference_mode():
-            s, recs = validate_real(fmrt_match_fn(model, a.resize, a.scale_search, a.subpixel), pairs, ransac_runs=n)
+            s, recs = validate_real(fmrt_match_fn(model, a.resize, a.scale_search, a.subpixel, guided), pairs,
+                                    ransac_runs=n)
         errs = [[round(e, 4) for e in r["errs"]] for r in recs]
 
         def auc(sl):
@@ -86,7 +99,7 @@ def main(argv=None) -> int:
         row = {"weights": name, "seed": seed, "auc@10_run1": auc(slice(0, 1)), "auc@10_runs1-8": auc(slice(0, 8)),
                "auc@10_runs9-16": auc(slice(8, 16)), "auc@10_all": s["real_auc@10"], "auc@5_all": s["real_auc@5"],
                "epi@1px": s["real_epi@1px"], "ransac_runs": n, "subpixel": a.subpixel,
-               "scale_search": a.scale_search, "seconds": time.perf_counter() - t,
+               "scale_search": a.scale_search, "guided_matching": guided, "seconds": time.perf_counter() - t,
                "pairs": [r["pair"] for r in recs], "errs": errs}
         rows.append(row)
         print(f"{name:48s} {row['auc@10_run1']:5.1f} | {row['auc@10_runs1-8']:5.1f} | {row['auc@10_runs9-16']:5.1f}"

@@ -14,8 +14,8 @@ import textwrap
 import pytest
 import torch
 
-from fmrt_sfm.model.cmb import (border_mask, chunked_coarse_matches, dual_softmax, log_dual_softmax,
-                                mutual_nn_matches, score_matrix)
+from fmrt_sfm.model.cmb import (border_mask, chunked_coarse_matches, dual_softmax, epipolar_outside,
+                                log_dual_softmax, mutual_nn_matches, score_matrix)
 
 
 def _planted(b, l, s, c, n_true, scale=3.0, seed=0):
@@ -157,6 +157,51 @@ def test_chunked_equals_dense_with_masks_and_border(chunk, border):
         torch.testing.assert_close(chunked["mconf"], dense["mconf"], rtol=1e-4, atol=1e-6)
         # nothing selected outside the allowed cells
         assert sel0[chunked["b_ids"], chunked["i_ids"]].all() and sel1[chunked["b_ids"], chunked["j_ids"]].all()
+
+
+def _grid(h, w):
+    ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    return torch.stack([xs, ys], -1).reshape(-1, 2).double() * 8 + 3.5
+
+
+def test_epipolar_outside_known_answer():
+    """F of a pure x-translation: epipolar lines are the rows y = const, so a point is inside the
+    band exactly when its y is within delta of the other point's (brute force over the grid)."""
+    F = torch.tensor([[0.0, 0, 0], [0, 0, -1], [0, 1, 0]], dtype=torch.float64)  # [t]x, t = (1, 0, 0)
+    pa, pb = _grid(4, 5), _grid(3, 6)
+    out = epipolar_outside(F, pa, pb, 8.5)
+    ref = (pa[:, None, 1] - pb[None, :, 1]).abs() > 8.5
+    assert torch.equal(out, ref) and (~out).any() and out.any()
+    # scaling F changes nothing (lines are normalised)
+    assert torch.equal(epipolar_outside(7.3 * F, pa, pb, 8.5), ref)
+
+
+@pytest.mark.parametrize("chunk", [1, 7, 53, 4096])
+def test_chunked_band_equals_the_dense_dual_softmax_of_the_banded_scores(chunk):
+    """With an epipolar band, the chunked matcher gives what the dense matcher gives on S with every
+    entry outside the band set to −∞ before the dual softmax (both softmaxes over the band only),
+    with padding, a border and a different F per pair; the band changes the result."""
+    b, (h0, w0), (h1, w1) = 2, (10, 13), (9, 12)
+    fa, fb, _ = _planted(b, h0 * w0, h1 * w1, 32, 60, seed=chunk)
+    m0 = _rect_mask(b, h0, w0, [(10, 11), (8, 13)])
+    m1 = _rect_mask(b, h1, w1, [(9, 12), (9, 9)])
+    sel0, sel1 = border_mask(m0, 1), border_mask(m1, 1)
+    ma, mb = m0.flatten(1), m1.flatten(1)
+    g = torch.Generator().manual_seed(chunk)
+    F = torch.randn(b, 3, 3, generator=g, dtype=torch.float64)
+    pa, pb = _grid(h0, w0), _grid(h1, w1)
+    out = torch.stack([epipolar_outside(F[k], pa, pb, 20.0) for k in range(b)])
+    assert 0.05 < (~out).float().mean() < 0.6
+    for thr in (0.0, 0.2):
+        sim = score_matrix(fa, fb, 0.1).masked_fill(out, float("-inf"))
+        g_dense = torch.nan_to_num(dual_softmax(sim, ma, mb), nan=0.0)
+        dense = mutual_nn_matches(g_dense, thr, sel0, sel1)
+        chunked = chunked_coarse_matches(fa, fb, ma, mb, sel0, sel1, 0.1, thr, chunk, band=(F, pa, pb, 20.0))
+        assert _as_set(chunked) == _as_set(dense) and len(_as_set(dense)) >= 10
+        torch.testing.assert_close(chunked["mconf"], dense["mconf"], rtol=1e-4, atol=1e-6)
+        assert not out[chunked["b_ids"], chunked["i_ids"], chunked["j_ids"]].any()
+        unbanded = chunked_coarse_matches(fa, fb, ma, mb, sel0, sel1, 0.1, thr, chunk)
+        assert _as_set(unbanded) != _as_set(chunked)
 
 
 def test_chunked_equals_dense_medium_size():

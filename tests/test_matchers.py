@@ -489,3 +489,74 @@ def test_fmrt_precision_reaches_the_conf_and_only_bf16_changes_the_fingerprint(t
     fps = {p: load_matcher({"model": {"name": "fmrt", "weights": str(tiny_weights), "precision": p}}).fingerprint()
            for p in ("fp32", "bf16")}
     assert "precision" not in fps["fp32"]["conf"] and fps["bf16"]["conf"]["precision"] == "bf16"
+
+
+def test_guided_matching_pairs_only_cells_in_the_first_passs_epipolar_band(test_data):
+    """`guided_matching: epipolar` (shipped weights) on two real frames at their own size (network
+    pixels = image pixels): every second-pass match lies within the band (12 px) plus the fine
+    window's reach of the epipolar line that the first pass's F gives (pycolmap, seeded: the same
+    F as inside), where one pass has matches beyond it; it finds more matches consistent with that
+    F; with ``min_inliers`` out of reach the first pass is returned as it is."""
+    if not DEFAULT_WEIGHTS.is_file():
+        pytest.skip(f"shipped FMRT weights {DEFAULT_WEIGHTS} not in this checkout yet")
+    from fmrt_sfm.geometry import fundamental_matrix
+
+    img0, img1 = (cv2.imread(str(test_data / "lund_320" / f), cv2.IMREAD_GRAYSCALE) for f in ("01.jpg", "03.jpg"))
+    conf = {"preprocessing": {"resize_max": 320}}
+    plain = FMRTMatcher(conf)({"image0": img0, "image1": img1})
+    guided = FMRTMatcher({**conf, "guided_matching": "epipolar"})({"image0": img0, "image1": img1})
+    F, _ = fundamental_matrix(plain["keypoints0"], plain["keypoints1"], 1.0)
+
+    def dist(out):
+        lines = np.c_[out["keypoints0"], np.ones(len(out["scores"]))] @ F.T
+        pts = np.c_[out["keypoints1"], np.ones(len(out["scores"]))]
+        return np.abs((pts * lines).sum(1)) / np.linalg.norm(lines[:, :2], axis=1)
+
+    reach = 12 + 2 * 2 * np.sqrt(2) + 1  # band + the 5×5 fine window's half-diagonal at 1/2 + margin
+    d_plain, d_guided = dist(plain), dist(guided)
+    check_schema(guided, n_min=50)
+    assert (d_plain > reach).any() and (d_guided <= reach).all()
+    assert (d_guided < 1.5).sum() > (d_plain < 1.5).sum()
+    kept = FMRTMatcher({**conf, "guided_matching": {"min_inliers": 10 ** 6}})({"image0": img0, "image1": img1})
+    for k in ("keypoints0", "keypoints1", "scores"):
+        np.testing.assert_array_equal(kept[k], plain[k])
+
+
+@pytest.mark.parametrize("bad", ["yes", {"band": 0}, {"min_inliers": 5}, {"width": 3}, True])
+def test_guided_matching_conf_errors_name_the_key(tiny_weights, bad):
+    with pytest.raises(ValueError, match="guided_matching"):
+        FMRTMatcher({"weights": str(tiny_weights), "guided_matching": bad})
+
+
+def test_fingerprint_names_the_guided_pass_only_when_it_is_on(tiny_weights):
+    """Outputs of releases before the key (one pass) resume; guided outputs are told apart."""
+    base = {"name": "fmrt", "weights": str(tiny_weights)}
+    off = load_matcher({"model": {**base, "guided_matching": None}}).fingerprint()
+    on = load_matcher({"model": {**base, "guided_matching": "epipolar"}}).fingerprint()
+    assert "guided_matching" not in off["conf"] and on["conf"]["guided_matching"] == "epipolar"
+
+
+def test_second_pass_reuses_the_first_passs_refinement_and_changes_nothing(test_data):
+    """The guided pass runs the FMB only on cells the first pass did not match: its output equals a
+    full FMB run over all its matches (a window's refinement depends only on its two cells)."""
+    if not DEFAULT_WEIGHTS.is_file():
+        pytest.skip(f"shipped FMRT weights {DEFAULT_WEIGHTS} not in this checkout yet")
+    from fmrt_sfm.geometry import fundamental_matrix
+
+    m = FMRTMatcher({"preprocessing": {"resize_max": 320}})
+    img0, img1 = (cv2.imread(str(test_data / "lund_320" / f), cv2.IMREAD_GRAYSCALE) for f in ("01.jpg", "03.jpg"))
+    f0, f1 = m.extract(m.prepare(img0)), m.extract(m.prepare(img1))
+    with torch.inference_mode():
+        first = m.model.match_extracted(f0, f1, return_coarse_features=True)
+        coarse = first.pop("coarse_features")
+        F, _ = fundamental_matrix(first["keypoints0"].double().numpy(), first["keypoints1"].double().numpy(), 1.0)
+        guide = {"F": torch.from_numpy(F)[None], "band": 12.0}
+        full = m.model.match_extracted(f0, f1, epipolar_guide=guide, coarse_features=coarse)
+        reused = m.model.match_extracted(f0, f1, epipolar_guide=guide, coarse_features=coarse, reuse_fine=first)
+    cells = lambda o: set(zip(o["i_ids"].tolist(), o["j_ids"].tolist()))  # noqa: E731
+    common = cells(first) & cells(full)
+    assert len(common) > 50 and len(cells(full) - common) > 10  # both branches ran
+    for k in ("i_ids", "j_ids", "batch_indexes"):
+        assert torch.equal(full[k], reused[k])
+    for k in ("keypoints1", "expec_f", "std", "confidence"):
+        torch.testing.assert_close(reused[k], full[k], atol=1e-4, rtol=1e-4)

@@ -36,7 +36,7 @@ def add_parser(sub):
     p.add_argument("--query-images", type=Path, metavar="DIR",
                    help="folder the names of a query list are relative to (default: --images, or ROOT for InLoc)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--matcher", default="fmrt", help="fmrt (default) | fmrt-fast | fmrt-rot | sift | disk+lightglue | a plugin")
+    p.add_argument("--matcher", default="fmrt", help="fmrt (default) | fmrt-fast | fmrt-rot | fmrt-guided | sift | disk+lightglue | a plugin")
     p.add_argument("--weights", type=Path, help="FMRT weight file (default: the shipped fmrt_cpu.pt)")
     p.add_argument("--resize", type=int, metavar="PX", help="longer image side given to the matcher")
     add_precision_arg(p)

@@ -48,8 +48,9 @@ def add_parser(sub):
     p.add_argument("--pairs", required=True, metavar="SPEC",
                    help="exhaustive | sequential:K[:P] | retrieval:K | file:PATH | covisibility:MODEL[:K]")
     p.add_argument("--matcher", default="fmrt", metavar="NAME",
-                   help="fmrt (default), fmrt-fast (640 px), fmrt-rot (any in-plane turn), sift, sift-opencv, disk+lightglue, or a plugin's "
-                        "name (entry-point group fmrt_sfm.matchers)")
+                   help="fmrt (default), fmrt-fast (640 px), fmrt-rot (any in-plane turn), fmrt-guided (an "
+                        "epipolar-guided second pass), sift, sift-opencv, disk+lightglue, or a plugin's name "
+                        "(entry-point group fmrt_sfm.matchers)")
     p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument("--weights", type=Path, help="FMRT weight file (default: the shipped fmrt_cpu.pt)")
     p.add_argument("--resize", type=int, metavar="PX",

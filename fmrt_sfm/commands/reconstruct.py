@@ -15,7 +15,7 @@ def add_parser(sub):
                     "OUT/summary.json. Re-running on the same --out reuses finished stages.")
     p.add_argument("--images", type=Path, required=True, help="folder of photos (searched recursively)")
     p.add_argument("--out", type=Path, help="output folder (default: <images>/../fmrt-sfm-<matcher>)")
-    p.add_argument("--matcher", default="fmrt", help="fmrt (default) | fmrt-fast | fmrt-rot | sift | disk+lightglue | a plugin")
+    p.add_argument("--matcher", default="fmrt", help="fmrt (default) | fmrt-fast | fmrt-rot | fmrt-guided | sift | disk+lightglue | a plugin")
     p.add_argument("--pairs", default="auto",
                    help="auto (exhaustive up to 40 images, else retrieval:20) | exhaustive | sequential:K[:P] | "
                         "retrieval:K | file:PATH | covisibility:MODEL[:K]")

@@ -22,7 +22,7 @@ import torch
 
 from ..image import Preprocessed, preprocess, read_image
 from ..model.fmrt import FMRT, finalize_matches, to_original
-from ..model.search import (SEARCH_SCALES, candidate_views, choose_turns, choose_view, match_views,  # noqa: F401
+from ..model.search import (SEARCH_SCALES, candidate_views, choose_turns, choose_view, guide_options, match_views,  # noqa: F401
                             pick_turn, rescaled, rotation_descriptors, scale_descriptors, search_descriptors,
                             search_views, turn_scores, unturn_points, view_scores)
 from .base import BaseMatcher, empty_pair, file_sha256, state_dict_sha256
@@ -86,7 +86,14 @@ class FMRTMatcher(BaseMatcher):
       fine stage (:func:`~fmrt_sfm.model.subpixel.refine_photometric`: an 11×11 patch pre-warped
       by the match field's local affine map, normalised cross-correlation, Gauss–Newton; image 0's
       cell centres never move), ``None`` keeps the fine stage's expectation (eq. 12) as it is. On
-      in the ``fmrt`` confs, off in the class default (docs/design.md "Sub-pixel refinement")."""
+      in the ``fmrt`` confs, off in the class default (docs/design.md "Sub-pixel refinement").
+    * ``guided_matching``: ``"epipolar"`` matches each pair twice: the fundamental matrix of the
+      first pass's matches (pycolmap LO-RANSAC) restricts the second coarse matching to cells
+      within 12 network pixels of each other's epipolar lines, so both softmaxes choose among
+      geometrically possible candidates (:func:`~fmrt_sfm.model.search.epipolar_guided_pass`;
+      the RTB runs once). A dict overrides ``band``, ``max_error`` (RANSAC, network pixels) and
+      ``min_inliers`` (fewer: the first pass is kept). None: one pass (class default)
+      (docs/design.md "Epipolar-guided second pass")."""
 
     default_conf = {
         "name": "fmrt",
@@ -98,6 +105,7 @@ class FMRTMatcher(BaseMatcher):
         "scale_search": False,
         "precision": "fp32",
         "subpixel": None,
+        "guided_matching": None,
     }
     detector_free = True
 
@@ -132,6 +140,7 @@ class FMRTMatcher(BaseMatcher):
         from ..model.subpixel import check_step
 
         check_step(conf["subpixel"])
+        self._guide = guide_options(conf["guided_matching"])
         if conf["precision"] not in PRECISIONS:
             raise ValueError(f"fmrt conf precision must be 'fp32' or 'bf16', got {conf['precision']!r}")
         if conf["precision"] == "bf16":  # a model passed in is copied, never converted in place
@@ -167,6 +176,8 @@ class FMRTMatcher(BaseMatcher):
         fp["conf"].pop("weights", None)  # the file's hash identifies the weights, not its path
         if fp["conf"].get("subpixel", "") is None:  # off (the class default): outputs of releases before the key resume
             fp["conf"].pop("subpixel")
+        if fp["conf"].get("guided_matching", "") is None:  # off (the class default): earlier outputs resume
+            fp["conf"].pop("guided_matching")
         if fp["conf"].get("precision") == "fp32":  # the default: outputs of releases before the key resume
             fp["conf"].pop("precision")
         fp["weights_sha256"] = self._weights_sha
@@ -241,7 +252,8 @@ class FMRTMatcher(BaseMatcher):
         # by an older release lack it)
         with self._autocast():
             out, f0 = match_views(self.model, feats0, feats1, (feats0.get("image"), feats0.get("mask")),
-                                  (feats1.get("image"), feats1.get("mask")), views, self.conf["max_num_matches"])
+                                  (feats1.get("image"), feats1.get("mask")), views, self.conf["max_num_matches"],
+                                  guide=self._guide)
         return self.pair_output(out, f0, feats0, feats1)
 
     def pair_output(self, out: Optional[Dict[str, torch.Tensor]], f0, feats0: Dict[str, Any],

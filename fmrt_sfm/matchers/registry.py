@@ -67,6 +67,15 @@ _CONFS: Dict[str, Dict[str, Any]] = {
         "max_error": DEFAULT_MAX_ERROR,
         "keypoint_adjustment": "photometric",  # fmrt_sfm.keypoint_adjustment
     },
+    "fmrt-guided": {  # fmrt with the epipolar-guided second pass (docs/design.md): two-view pose
+        "output": "matches-fmrt-guided",
+        "model": {"name": "fmrt", "weights": None, "scale_search": True, "subpixel": "photometric",
+                  "guided_matching": "epipolar"},
+        "preprocessing": {"resize_max": 840},
+        "cell_size": DEFAULT_CELL_SIZE,
+        "max_error": DEFAULT_MAX_ERROR,
+        "keypoint_adjustment": "photometric",  # fmrt_sfm.keypoint_adjustment
+    },
     "fmrt-fast": {  # 640 px, no scale search
         "output": "matches-fmrt-r640",
         "model": {"name": "fmrt", "weights": None, "subpixel": "photometric"},

@@ -7,6 +7,11 @@ matches are the mutual nearest neighbours of G with G > ρ. Padding cells and ce
 At inference the N_A×N_B matrix is never materialised: two passes over row chunks compute the
 column log-sum-exp, then G chunk by chunk with running row/column maxima, so memory stays
 O(chunk·N) (a 1600 px image pair has N ≈ 30 000 cells: a full fp32 matrix would need 3.6 GB).
+
+An optional epipolar ``band`` (not in the paper; the matcher's ``guided_matching``, docs/design.md
+"Epipolar-guided second pass") restricts S to the cell pairs whose image-1 centre lies within
+``delta`` pixels of the epipolar line of the image-0 centre: both softmaxes then normalise over
+those candidates only, as if every other entry were −∞.
 """
 from __future__ import annotations
 
@@ -63,6 +68,17 @@ def border_mask(mask_hw: torch.Tensor, b: int) -> torch.Tensor:
     return (m & inside).flatten(1)
 
 
+def epipolar_outside(F: torch.Tensor, pts_a: torch.Tensor, pts_b: torch.Tensor, delta: float) -> torch.Tensor:
+    """True where the image-1 point ``pts_b[j]`` lies farther than ``delta`` from the epipolar
+    line F·x_a of ``pts_a[i]`` (F: 3×3, image 0 → image 1, both in the same pixels as the points;
+    pts_a: L×2, pts_b: S×2) → L×S bool."""
+    F = F.to(torch.float64)
+    lines = torch.cat([pts_a.double(), pts_a.new_ones(len(pts_a), 1).double()], 1) @ F.T  # L×3
+    lines = (lines / lines[:, :2].norm(dim=1, keepdim=True).clamp_min(1e-12)).float()  # unit normals
+    xb = torch.cat([pts_b.float(), pts_b.new_ones(len(pts_b), 1).float()], 1)
+    return (lines @ xb.T).abs() > delta
+
+
 def mutual_nn_matches(g: torch.Tensor, threshold: float, sel_a: torch.Tensor, sel_b: torch.Tensor
                       ) -> Dict[str, torch.Tensor]:
     """Matches from a dense confidence matrix (B×L×S): MNN, G > ρ, both cells selectable (eq. 11)."""
@@ -84,10 +100,13 @@ def _mutual(row_max, row_arg, col_arg, threshold):
 @torch.no_grad()
 def chunked_coarse_matches(fa: torch.Tensor, fb: torch.Tensor, mask_a: torch.Tensor, mask_b: torch.Tensor,
                            sel_a: torch.Tensor, sel_b: torch.Tensor, temperature: float, threshold: float,
-                           chunk: int = 1024) -> Dict[str, torch.Tensor]:
+                           chunk: int = 1024, band: Optional[tuple] = None) -> Dict[str, torch.Tensor]:
     """Same result as ``mutual_nn_matches(dual_softmax(score_matrix(...)))`` in O(chunk·S) memory.
 
-    fa: B×L×C, fb: B×S×C; mask_*: validity (padding) B×L / B×S; sel_*: cells allowed to match.
+    fa: B×L×C, fb: B×S×C; mask_*: validity (padding) B×L / B×S; sel_*: cells allowed to match;
+    ``band``: (F: B×3×3, cell centres of image 0: L×2, of image 1: S×2, delta), the epipolar band
+    outside which S counts as −∞ (:func:`epipolar_outside`; the dense equivalent masks S with it
+    before the dual softmax).
 
     Pass 1 computes the row and column log-sum-exp of S. Pass 2 needs only the arg-maxima of
     log G = 2S − lse_row − lse_col (monotone in G), so the per-row/column terms and the
@@ -97,14 +116,26 @@ def chunked_coarse_matches(fa: torch.Tensor, fb: torch.Tensor, mask_a: torch.Ten
     # float32 even inside a bfloat16 autocast region (the matcher's ``precision: bf16``): the
     # penalties (±BIG) and log-sum-exps are folded into the products, which bf16 would round
     with torch.autocast(device_type=fa.device.type, enabled=False):
-        return _chunked_coarse_matches(fa, fb, mask_a, mask_b, sel_a, sel_b, temperature, threshold, chunk)
+        return _chunked_coarse_matches(fa, fb, mask_a, mask_b, sel_a, sel_b, temperature, threshold, chunk, band)
 
 
 def _chunked_coarse_matches(fa, fb, mask_a, mask_b, sel_a, sel_b, temperature: float, threshold: float,
-                            chunk: int) -> Dict[str, torch.Tensor]:
+                            chunk: int, band: Optional[tuple] = None) -> Dict[str, torch.Tensor]:
     bsz, l, c = fa.shape
     s = fb.shape[1]
     dev = fa.device
+
+    def outside(b, rows, cols=None):
+        """None without a band, else the rows × cols (all columns) entries of pair b outside it."""
+        if band is None:
+            return None
+        pb = band[2] if cols is None else band[2][cols]
+        return epipolar_outside(band[0][b], band[1][rows], pb, band[3]).to(dev)
+
+    def banded(x, b, rows, cols=None):  # x: rows×cols slice of pair b, set to BIG outside the band
+        out = outside(b, rows, cols)
+        return x if out is None else x.masked_fill(out, BIG)
+
     fa = fa.float() * (1.0 / (c * temperature))
     fb = fb.float()
     ones_a = torch.ones(bsz, l, 1, device=dev)
@@ -116,11 +147,20 @@ def _chunked_coarse_matches(fa, fb, mask_a, mask_b, sel_a, sel_b, temperature: f
     row_lse = torch.empty(bsz, l, device=dev)
     col_lse = torch.full((bsz, s), float("-inf"), device=dev)
     top = torch.full((bsz, 1), float("-inf"), device=dev)
+    # columns with at least one entry inside the band (all columns without one): the others can
+    # never match, so their log-sum-exp is not refined below
+    in_band = torch.zeros(bsz, s, dtype=torch.bool, device=dev) if band is not None else torch.ones(
+        bsz, s, dtype=torch.bool, device=dev)
     # pass 1: S with padded rows/columns pushed to -BIG; one exp() per entry serves both sums:
     # E = exp(S − row max) gives the chunk's row lse, and Σ_i E_ij·exp(row max_i − chunk max)
     # (a matrix-vector product) its column sums, accumulated over chunks in log space
     for a0 in range(0, l, chunk):
         sim = torch.bmm(a1[:, a0:a0 + chunk], b1)
+        if band is not None:
+            rows = slice(a0, min(a0 + chunk, l))
+            outs = [outside(b, rows) for b in range(bsz)]
+            sim = torch.stack([sim[b].masked_fill(o, BIG) for b, o in enumerate(outs)])
+            in_band |= torch.stack([~o.all(0) for o in outs])
         r_max = sim.amax(2, keepdim=True)
         e = sim.sub_(r_max).exp_()
         row_lse[:, a0:a0 + chunk] = r_max[..., 0] + e.sum(2).log()
@@ -134,11 +174,12 @@ def _chunked_coarse_matches(fa, fb, mask_a, mask_b, sel_a, sel_b, temperature: f
     # two-sided log-sum-exp, chunk by chunk
     margin = 87.3 - math.log(max(l, 1)) - math.log(1e4)
     for b in range(bsz):
-        cols = (mask_b[b] & ~(col_lse[b] >= top[b] - margin)).nonzero()[:, 0]
+        cols = (mask_b[b] & in_band[b] & ~(col_lse[b] >= top[b] - margin)).nonzero()[:, 0]
         if len(cols):
             acc = torch.full((len(cols),), float("-inf"), device=dev)
             for a0 in range(0, l, chunk):
-                acc = torch.logaddexp(acc, (a1[b, a0:a0 + chunk] @ b1[b][:, cols]).logsumexp(0))
+                part = banded(a1[b, a0:a0 + chunk] @ b1[b][:, cols], b, slice(a0, min(a0 + chunk, l)), cols)
+                acc = torch.logaddexp(acc, part.logsumexp(0))
             col_lse[b, cols] = acc
     # pass 2: log G with non-selectable rows/columns (padding, border) at -BIG, running arg-maxima
     t_a = torch.where(sel_a & mask_a, -row_lse, BIG)[..., None]
@@ -152,6 +193,9 @@ def _chunked_coarse_matches(fa, fb, mask_a, mask_b, sel_a, sel_b, temperature: f
     row_arg = torch.zeros(bsz, l, dtype=torch.long, device=dev)
     for a0 in range(0, l, chunk):
         log_g = torch.bmm(a2[:, a0:a0 + chunk], b2)
+        if band is not None:
+            rows = slice(a0, min(a0 + chunk, l))
+            log_g = torch.stack([banded(log_g[b], b, rows) for b in range(bsz)])
         rm = log_g.amax(2)
         row_max[:, a0:a0 + chunk] = rm
         bi, ri = (rm > log_cut).nonzero(as_tuple=True)
@@ -164,5 +208,5 @@ def _chunked_coarse_matches(fa, fb, mask_a, mask_b, sel_a, sel_b, temperature: f
         cols = torch.unique(row_arg[b][row_max[b] > log_cut])
         for c0 in range(0, len(cols), per):
             js = cols[c0:c0 + per]
-            col_arg[b, js] = (a2[b] @ b2[b][:, js]).argmax(0)
+            col_arg[b, js] = banded(a2[b] @ b2[b][:, js], b, slice(0, l), js).argmax(0)
     return _mutual(row_max.exp(), row_arg, col_arg, threshold)

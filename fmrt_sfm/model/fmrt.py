@@ -10,7 +10,7 @@ compute it once per image and reuse it across all pairs; ``match_extracted`` run
 """
 from __future__ import annotations
 
-from typing import Dict, Optional, Tuple
+from typing import Any, Dict, Optional, Tuple
 
 import torch
 from torch import nn
@@ -79,12 +79,25 @@ class FMRT(nn.Module):
     # -- pair stage -----------------------------------------------------------------------
     def match_extracted(self, x0: Dict[str, torch.Tensor], x1: Dict[str, torch.Tensor],
                         supervision: Optional[Dict[str, torch.Tensor]] = None, *, return_heatmaps: bool = False,
-                        forced_matches: Optional[Dict[str, torch.Tensor]] = None) -> Dict[str, torch.Tensor]:
+                        forced_matches: Optional[Dict[str, torch.Tensor]] = None,
+                        epipolar_guide: Optional[Dict[str, Any]] = None,
+                        coarse_features: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
+                        return_coarse_features: bool = False,
+                        reuse_fine: Optional[Dict[str, torch.Tensor]] = None) -> Dict[str, Any]:
         """RTB + CMB + FMB on two outputs of :meth:`extract`. Keypoints are in network pixels.
 
         ``return_heatmaps``: also return FMB's window distributions (``heatmap``, M×w²).
         ``forced_matches`` (``b_ids``, ``i_ids``, ``j_ids``, ``mconf``): replace the coarse matches
         after coarse matching ran (benchmarks time the fine stage on a fixed number of matches).
+        ``epipolar_guide`` (inference only; ``F``: B×3×3 fundamental matrices image 0 → image 1 in
+        network pixels, ``band``: pixels): coarse matching only between cells whose centres are
+        within ``band`` of each other's epipolar line (cmb.py; docs/design.md "Epipolar-guided
+        second pass"). ``return_coarse_features``: also return the RTB's outputs
+        (``coarse_features``: (B×N0×C̄, B×N1×C̄)), which a later call on the same pair can pass as
+        ``coarse_features`` instead of running the RTB again. ``reuse_fine``: the output of such an
+        earlier call (same pair, same ``coarse_features``): matches of the same cells take its
+        refined points instead of running the FMB again (a window's refinement depends only on
+        its two cells and the features, so the result is the same).
         """
         cfg = self.config
         h0, w0 = x0["feat_c"].shape[-2:]
@@ -95,11 +108,18 @@ class FMRT(nn.Module):
         fb = x1["seq_c"] if "seq_c" in x1 else self._first_self(x1["feat_c"], x1["mask_c"])
         ma, mb = x0["mask_c"].flatten(1), x1["mask_c"].flatten(1)
         # 2. RTB: RecFormer × L1 (eq. 9's four steps per repetition)
-        fa, fb = self.coarse_transformer(fa, fb, (h0, w0), (h1, w1), ma, mb, first_self_done=True)
+        if coarse_features is not None:
+            fa, fb = coarse_features
+        else:
+            fa, fb = self.coarse_transformer(fa, fb, (h0, w0), (h1, w1), ma, mb, first_self_done=True)
         # 3. CMB
         sel_a = border_mask(x0["mask_c"], cfg.border_rm)
         sel_b = border_mask(x1["mask_c"], cfg.border_rm)
-        out: Dict[str, torch.Tensor] = {}
+        out: Dict[str, Any] = {"coarse_features": (fa, fb)} if return_coarse_features else {}
+        grid0 = coarse_grid(h0, w0, fa.device)
+        grid1 = coarse_grid(h1, w1, fa.device)
+        if epipolar_guide is not None and supervision is not None:
+            raise ValueError("epipolar_guide is an inference option; training supervises every cell")
         if supervision is not None:
             log_g = log_dual_softmax(score_matrix(fa, fb, cfg.temperature), ma, mb)  # eq. 10
             g = log_g.exp()
@@ -110,17 +130,25 @@ class FMRT(nn.Module):
             out["num_pred_coarse"] = torch.tensor(m["b_ids"].numel())
             m = self._training_fine_samples(m, supervision, ma, mb)
         else:
+            band = None
+            if epipolar_guide is not None:
+                band = (epipolar_guide["F"], grid0, grid1, float(epipolar_guide["band"]))
             m = chunked_coarse_matches(fa, fb, ma, mb, sel_a, sel_b, cfg.temperature, cfg.match_threshold,
-                                       cfg.chunk_size)
+                                       cfg.chunk_size, band=band)
             if forced_matches is not None:
                 m = dict(forced_matches)
         b_ids, i_ids, j_ids = m["b_ids"], m["i_ids"], m["j_ids"]
-        grid0 = coarse_grid(h0, w0, fa.device)
-        grid1 = coarse_grid(h1, w1, fa.device)
         kpts0 = grid0[i_ids]
         kpts1_c = grid1[j_ids]
         # 4. FMB: only image-1 points move
-        if self.fmb is not None:
+        if self.fmb is not None and reuse_fine is not None and "std" in reuse_fine:
+            if return_heatmaps or supervision is not None:
+                raise ValueError("reuse_fine is an inference option without heatmaps")
+            f = self._fine_reusing(x0, x1, fa, fb, b_ids, i_ids, j_ids, (w0, w1), reuse_fine,
+                                   (grid0.shape[0], grid1.shape[0]))
+            kpts1 = kpts1_c + f["offset"]
+            out.update(expec_f=f["expec_f"], std=f["std"])
+        elif self.fmb is not None:
             f = self.fmb((x0["feat_f"], x1["feat_f"]), (fa, fb), {"b_ids": b_ids, "i_ids": i_ids, "j_ids": j_ids},
                          (w0, w1), return_heatmap=return_heatmaps)
             kpts1 = kpts1_c + f["offset"]
@@ -132,6 +160,31 @@ class FMRT(nn.Module):
         out.update(keypoints0=kpts0, keypoints1=kpts1, keypoints1_coarse=kpts1_c, confidence=m["mconf"],
                    batch_indexes=b_ids, i_ids=i_ids, j_ids=j_ids)
         return out
+
+    def _fine_reusing(self, x0, x1, fa, fb, b_ids, i_ids, j_ids, widths, prev, sizes):
+        """The FMB's outputs for matches (b, i, j): taken from ``prev`` (an earlier output) where it
+        holds the same cells, computed for the others only."""
+        n0, n1 = sizes
+        key = lambda b, i, j: (b * n0 + i) * n1 + j  # noqa: E731
+        pk = key(prev["batch_indexes"], prev["i_ids"], prev["j_ids"])
+        order = torch.argsort(pk)
+        pk_sorted = pk[order]
+        k = key(b_ids, i_ids, j_ids)
+        pos = torch.searchsorted(pk_sorted, k).clamp(max=max(len(pk_sorted) - 1, 0))
+        known = (pk_sorted[pos] == k) if len(pk_sorted) else torch.zeros_like(k, dtype=torch.bool)
+        src = order[pos]
+        offset = torch.empty(len(k), 2, dtype=prev["keypoints1"].dtype, device=k.device)
+        expec = torch.empty(len(k), 2, dtype=prev["expec_f"].dtype, device=k.device)
+        std = torch.empty(len(k), dtype=prev["std"].dtype, device=k.device)
+        offset[known] = (prev["keypoints1"] - prev["keypoints1_coarse"])[src[known]]
+        expec[known], std[known] = prev["expec_f"][src[known]], prev["std"][src[known]]
+        new = ~known
+        if new.any():
+            f = self.fmb((x0["feat_f"], x1["feat_f"]), (fa, fb),
+                         {"b_ids": b_ids[new], "i_ids": i_ids[new], "j_ids": j_ids[new]}, widths)
+            offset[new] = f["offset"].to(offset.dtype)
+            expec[new], std[new] = f["expec_f"].to(expec.dtype), f["std"].to(std.dtype)
+        return {"offset": offset, "expec_f": expec, "std": std}
 
     def _training_fine_samples(self, m, spv, ma, mb):
         """LoFTR's recipe: a random subset of predicted coarse matches, padded with GT matches."""

@@ -75,8 +75,8 @@ class TrainConfig:
     export_name: str = "fmrt_cpu.pt"  # fp16 weights written into OUT at each checkpoint
     # validation on held-out real scenes (fmrt_sfm.training.validation), every val_every steps:
     # {"labels": DIR, "images": ROOT, "pairs": 48, "resize": 640, "split": "val", "scale_search":
-    # false (true: as the shipped ``fmrt`` conf), "ransac_runs": 1 (16: the smoother protocol,
-    # docs/training.md)}; the best checkpoint by
+    # false (true: as the shipped ``fmrt`` conf), "subpixel": null ("photometric"), "guided_matching":
+    # null ("epipolar"), "ransac_runs": 1 (16: the smoother protocol, docs/training.md)}; the best checkpoint by
     # ``select_on`` is also exported as OUT/best_<export_name>
     val_real: Dict[str, Any] = field(default_factory=dict)
     select_on: str = "real_auc@10"
@@ -112,7 +112,8 @@ class TrainConfig:
         return cls(**d)
 
 
-VAL_REAL_KEYS = {"labels", "images", "pairs", "resize", "split", "scale_search", "subpixel", "ransac_runs"}
+VAL_REAL_KEYS = {"labels", "images", "pairs", "resize", "split", "scale_search", "subpixel", "guided_matching",
+                 "ransac_runs"}
 
 
 def lr_at(step: int, cfg: TrainConfig, base_lr: float) -> float:
@@ -356,7 +357,8 @@ def train(cfg: TrainConfig) -> Path:
                     with torch.inference_mode():
                         last_val.update(validate_real(fmrt_match_fn(scored, int(cfg.val_real.get("resize", 640)),
                                                                     bool(cfg.val_real.get("scale_search", False)),
-                                                                    cfg.val_real.get("subpixel")),
+                                                                    cfg.val_real.get("subpixel"),
+                                                                    cfg.val_real.get("guided_matching")),
                                                       val_real, ransac_runs=runs_now)[0])
                     scored.train()
                 log_f.write(json.dumps({"step": step, **last_val}) + "\n")

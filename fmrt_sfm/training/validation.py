@@ -167,14 +167,16 @@ def validate_real(match: MatchFn, pairs: Sequence[RealPair], grayscale: bool = F
     return summary, records
 
 
-def fmrt_match_fn(model, resize: int = 640, scale_search: bool = False, subpixel: Optional[str] = None) -> MatchFn:
+def fmrt_match_fn(model, resize: int = 640, scale_search: bool = False, subpixel: Optional[str] = None,
+                  guided_matching=None) -> MatchFn:
     """``match`` for an FMRT model through the shipped matcher plugin (its preprocessing);
-    ``scale_search`` and ``subpixel`` (the shipped ``fmrt`` conf: True and "photometric"; the
-    defaults here are the network alone) choose a checkpoint on what ships."""
+    ``scale_search``, ``subpixel`` and ``guided_matching`` (the shipped ``fmrt`` conf: True,
+    "photometric" and "epipolar"; the defaults here are the network alone) choose a checkpoint on
+    what ships."""
     from ..matchers.fmrt import FMRTMatcher
 
     m = FMRTMatcher.from_model(model, {"preprocessing": {"resize_max": resize}, "scale_search": scale_search,
-                                       "subpixel": subpixel})
+                                       "subpixel": subpixel, "guided_matching": guided_matching})
 
     def match(im0, im1):
         r = m.match(m.extract(m.prepare(im0)), m.extract(m.prepare(im1)))
