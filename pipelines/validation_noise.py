@@ -61,13 +61,16 @@ def main(argv=None) -> int:
         if not w.is_file():
             print(f"error: {w}: no such weight file", file=sys.stderr)
             return 2
+    from fmrt_sfm.model.search import guide_options
+
     guided = a.guided
-    if guided is not None and guided != "epipolar":
-        try:
+    try:
+        if guided is not None and guided != "epipolar":
             guided = json.loads(guided)
-        except ValueError:
-            print(f"error: --guided {a.guided!r}: not 'epipolar' or a JSON dict", file=sys.stderr)
-            return 2
+        guide_options(guided)
+    except ValueError as e:  # json.JSONDecodeError is a ValueError
+        print(f"error: --guided {a.guided!r}: {e}", file=sys.stderr)
+        return 2
     tune_cpu_allocator()
     torch.set_num_threads(a.threads)
     pairs = validation_pairs(a.labels, a.images, num_pairs=a.skip + a.pairs, split=a.split)[a.skip:]

@@ -176,6 +176,53 @@ def test_epipolar_outside_known_answer():
     assert torch.equal(epipolar_outside(7.3 * F, pa, pb, 8.5), ref)
 
 
+def test_epipolar_outside_follows_the_line_convention_of_two_real_cameras():
+    """F of two cameras (rotation and translation, different intrinsics): true correspondences lie
+    on the lines F·x0 (inside a 0.01 px band); the transpose, the other convention, puts them off."""
+    g = torch.Generator().manual_seed(3)
+    X = torch.rand(50, 3, generator=g, dtype=torch.float64) * 2 - 1 + torch.tensor([0, 0, 6.0], dtype=torch.float64)
+    K0 = torch.tensor([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]], dtype=torch.float64)
+    K1 = torch.tensor([[620.0, 0, 300], [0, 610, 250], [0, 0, 1]], dtype=torch.float64)
+    a = 0.2
+    R = torch.tensor([[1, 0, 0], [0, torch.cos(torch.tensor(a)), -torch.sin(torch.tensor(a))],
+                      [0, torch.sin(torch.tensor(a)), torch.cos(torch.tensor(a))]], dtype=torch.float64)
+    t = torch.tensor([0.8, -0.3, 0.2], dtype=torch.float64)
+    proj = lambda K, Y: (Y @ K.T)[:, :2] / (Y @ K.T)[:, 2:]  # noqa: E731
+    x0, x1 = proj(K0, X), proj(K1, X @ R.T + t)
+    tx = torch.tensor([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]], dtype=torch.float64)
+    F = torch.linalg.inv(K1).T @ tx @ R @ torch.linalg.inv(K0)
+    assert not epipolar_outside(F, x0, x1, 0.01).diagonal().any()
+    assert epipolar_outside(F.T, x0, x1, 0.01).diagonal().float().mean() > 0.9
+
+
+def test_band_never_matches_padding(monkeypatch):
+    """A valid row whose only in-band columns are padding, and a padded row against a valid column:
+    neither may match (their log-sum-exps are near -BIG, which must not cancel the penalty)."""
+    import fmrt_sfm.model.cmb as cmb
+
+    l, s, c = 6, 8, 16
+    allowed = torch.ones(l, s, dtype=torch.bool)
+    allowed[0] = False
+    allowed[0, 5:] = True  # row 0: only padded columns are in its band
+    allowed[:, 0] = False
+    allowed[5, 0] = True  # column 0: only the padded row 5 is in its band
+    monkeypatch.setattr(cmb, "epipolar_outside",
+                        lambda F, pa, pb, d: ~allowed[pa[:, 0].long()][:, pb[:, 0].long()])
+    fa, fb, _ = _planted(1, l, s, c, 4, seed=1)
+    fb[0, 5] = fa[0, 0]  # a perfect partner for row 0, on a padded column
+    fb[0, 0] = fa[0, 5]
+    ma = torch.ones(1, l, dtype=torch.bool)
+    ma[0, 5] = False
+    mb = torch.ones(1, s, dtype=torch.bool)
+    mb[0, 5:] = False
+    pa = torch.stack([torch.arange(l), torch.zeros(l)], 1).double()
+    pb = torch.stack([torch.arange(s), torch.zeros(s)], 1).double()
+    got = chunked_coarse_matches(fa, fb, ma, mb, ma, mb, 0.1, 0.0, 4, band=(torch.eye(3)[None], pa, pb, 1.0))
+    assert ma[0, got["i_ids"]].all() and mb[0, got["j_ids"]].all()
+    assert 0 not in got["i_ids"].tolist() and 0 not in got["j_ids"].tolist()
+    assert len(got["i_ids"]) >= 2  # the other rows still match
+
+
 @pytest.mark.parametrize("chunk", [1, 7, 53, 4096])
 def test_chunked_band_equals_the_dense_dual_softmax_of_the_banded_scores(chunk):
     """With an epipolar band, the chunked matcher gives what the dense matcher gives on S with every

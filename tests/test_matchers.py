@@ -522,7 +522,8 @@ def test_guided_matching_pairs_only_cells_in_the_first_passs_epipolar_band(test_
         np.testing.assert_array_equal(kept[k], plain[k])
 
 
-@pytest.mark.parametrize("bad", ["yes", {"band": 0}, {"min_inliers": 5}, {"width": 3}, True])
+@pytest.mark.parametrize("bad", ["yes", {"band": 0}, {"min_inliers": 5}, {"width": 3}, True, {"band": "12"},
+                                 {"min_inliers": 8.5}, {"band": True}])
 def test_guided_matching_conf_errors_name_the_key(tiny_weights, bad):
     with pytest.raises(ValueError, match="guided_matching"):
         FMRTMatcher({"weights": str(tiny_weights), "guided_matching": bad})
@@ -552,10 +553,17 @@ def test_second_pass_reuses_the_first_passs_refinement_and_changes_nothing(test_
         F, _ = fundamental_matrix(first["keypoints0"].double().numpy(), first["keypoints1"].double().numpy(), 1.0)
         guide = {"F": torch.from_numpy(F)[None], "band": 12.0}
         full = m.model.match_extracted(f0, f1, epipolar_guide=guide, coarse_features=coarse)
-        reused = m.model.match_extracted(f0, f1, epipolar_guide=guide, coarse_features=coarse, reuse_fine=first)
+        windows = []
+        fmb = m.model.fmb.forward
+        m.model.fmb.forward = lambda *a, **k: windows.append(len(a[2]["i_ids"])) or fmb(*a, **k)
+        try:
+            reused = m.model.match_extracted(f0, f1, epipolar_guide=guide, coarse_features=coarse, reuse_fine=first)
+        finally:
+            m.model.fmb.forward = fmb
     cells = lambda o: set(zip(o["i_ids"].tolist(), o["j_ids"].tolist()))  # noqa: E731
     common = cells(first) & cells(full)
-    assert len(common) > 50 and len(cells(full) - common) > 10  # both branches ran
+    assert len(common) > 50 and len(cells(full) - common) > 10
+    assert windows == [len(cells(full) - common)]  # the FMB refined the new matches only
     for k in ("i_ids", "j_ids", "batch_indexes"):
         assert torch.equal(full[k], reused[k])
     for k in ("keypoints1", "expec_f", "std", "confidence"):

@@ -182,8 +182,10 @@ def _chunked_coarse_matches(fa, fb, mask_a, mask_b, sel_a, sel_b, temperature: f
                 acc = torch.logaddexp(acc, part.logsumexp(0))
             col_lse[b, cols] = acc
     # pass 2: log G with non-selectable rows/columns (padding, border) at -BIG, running arg-maxima
-    t_a = torch.where(sel_a & mask_a, -row_lse, BIG)[..., None]
-    t_b = torch.where(sel_b & mask_b, -col_lse, BIG)[..., None]
+    # a row or column whose every entry was pushed to -BIG (padding, or nothing in the band) gets
+    # an lse near -BIG (or -inf), whose negation would cancel the penalty in the folded product
+    t_a = torch.where(sel_a & mask_a & (row_lse > BIG / 2), -row_lse, BIG)[..., None]
+    t_b = torch.where(sel_b & mask_b & (col_lse > BIG / 2), -col_lse, BIG)[..., None]
     a2 = torch.cat([2 * fa, t_a, ones_a], -1)
     b2 = torch.cat([fb, ones_b, t_b], -1).transpose(1, 2)
     # only rows whose best G can pass ρ need their arg-maximum (a few hundred of thousands), and only

@@ -165,14 +165,16 @@ class FMRT(nn.Module):
         """The FMB's outputs for matches (b, i, j): taken from ``prev`` (an earlier output) where it
         holds the same cells, computed for the others only."""
         n0, n1 = sizes
-        key = lambda b, i, j: (b * n0 + i) * n1 + j  # noqa: E731
+        key = lambda b, i, j: (b.long() * n0 + i.long()) * n1 + j.long()  # noqa: E731
         pk = key(prev["batch_indexes"], prev["i_ids"], prev["j_ids"])
         order = torch.argsort(pk)
         pk_sorted = pk[order]
         k = key(b_ids, i_ids, j_ids)
-        pos = torch.searchsorted(pk_sorted, k).clamp(max=max(len(pk_sorted) - 1, 0))
-        known = (pk_sorted[pos] == k) if len(pk_sorted) else torch.zeros_like(k, dtype=torch.bool)
-        src = order[pos]
+        if len(pk_sorted):
+            pos = torch.searchsorted(pk_sorted, k).clamp(max=len(pk_sorted) - 1)
+            known, src = pk_sorted[pos] == k, order[pos]
+        else:  # nothing to reuse
+            known, src = torch.zeros_like(k, dtype=torch.bool), torch.zeros_like(k)
         offset = torch.empty(len(k), 2, dtype=prev["keypoints1"].dtype, device=k.device)
         expec = torch.empty(len(k), 2, dtype=prev["expec_f"].dtype, device=k.device)
         std = torch.empty(len(k), dtype=prev["std"].dtype, device=k.device)

@@ -147,11 +147,13 @@ def guide_options(value) -> Optional[Dict[str, float]]:
         return dict(GUIDE_DEFAULTS)
     if isinstance(value, Mapping) and set(value) <= set(GUIDE_DEFAULTS):
         out = dict(GUIDE_DEFAULTS, **value)
-        if out["band"] > 0 and out["max_error"] > 0 and out["min_inliers"] >= 8:
+        num = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)  # noqa: E731
+        if (all(num(v) for v in out.values()) and out["band"] > 0 and out["max_error"] > 0
+                and float(out["min_inliers"]).is_integer() and out["min_inliers"] >= 8):
             return {"band": float(out["band"]), "max_error": float(out["max_error"]),
                     "min_inliers": int(out["min_inliers"])}
     raise ValueError(f"fmrt conf guided_matching must be None, 'epipolar' or a dict of {sorted(GUIDE_DEFAULTS)} "
-                     f"(band > 0, max_error > 0, min_inliers ≥ 8), got {value!r}")
+                     f"(numbers: band > 0, max_error > 0, an integer min_inliers ≥ 8), got {value!r}")
 
 
 def epipolar_guided_pass(model: FMRT, xa: Dict[str, torch.Tensor], xb: Dict[str, torch.Tensor],
