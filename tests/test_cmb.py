@@ -206,8 +206,10 @@ def test_band_never_matches_padding(monkeypatch):
     allowed[0, 5:] = True  # row 0: only padded columns are in its band
     allowed[:, 0] = False
     allowed[5, 0] = True  # column 0: only the padded row 5 is in its band
-    monkeypatch.setattr(cmb, "epipolar_outside",
-                        lambda F, pa, pb, d: ~allowed[pa[:, 0].long()][:, pb[:, 0].long()])
+    # the hand-built band through the matcher's line and point factors: (lines · points)_ij is
+    # 0 inside and 2 outside, against delta = 1
+    monkeypatch.setattr(cmb, "_unit_lines", lambda F, pa: 2.0 * (~allowed[pa[:, 0].long()]).float())
+    monkeypatch.setattr(cmb, "_homogeneous", lambda pb: torch.eye(s)[pb[:, 0].long()])
     fa, fb, _ = _planted(1, l, s, c, 4, seed=1)
     fb[0, 5] = fa[0, 0]  # a perfect partner for row 0, on a padded column
     fb[0, 0] = fa[0, 5]

@@ -465,12 +465,14 @@ def test_bf16_recformer_layers_keep_a_float32_stream_and_a_passed_model_stays_fl
     assert (got - ref).norm() < 0.03 * delta and (auto.float() - ref).norm() < 0.03 * delta
 
 
-def test_fingerprint_names_the_step_only_when_it_is_on(tiny_weights):
-    """Outputs of releases before the key (the step off) resume; outputs with the step are told apart."""
+@pytest.mark.parametrize("key,value", [("subpixel", "photometric"), ("guided_matching", "epipolar")])
+def test_fingerprint_names_the_step_only_when_it_is_on(tiny_weights, key, value):
+    """Outputs of releases before the key (the step off) resume; outputs with the step (the
+    sub-pixel step, the guided pass) are told apart."""
     base = {"name": "fmrt", "weights": str(tiny_weights)}
-    off = load_matcher({"model": {**base, "subpixel": None}}).fingerprint()
-    on = load_matcher({"model": {**base, "subpixel": "photometric"}}).fingerprint()
-    assert "subpixel" not in off["conf"] and on["conf"]["subpixel"] == "photometric"
+    off = load_matcher({"model": {**base, key: None}}).fingerprint()
+    on = load_matcher({"model": {**base, key: value}}).fingerprint()
+    assert key not in off["conf"] and on["conf"][key] == value
 
 
 def test_fmrt_precision_reaches_the_conf_and_only_bf16_changes_the_fingerprint(tiny_weights):
@@ -527,14 +529,6 @@ def test_guided_matching_pairs_only_cells_in_the_first_passs_epipolar_band(test_
 def test_guided_matching_conf_errors_name_the_key(tiny_weights, bad):
     with pytest.raises(ValueError, match="guided_matching"):
         FMRTMatcher({"weights": str(tiny_weights), "guided_matching": bad})
-
-
-def test_fingerprint_names_the_guided_pass_only_when_it_is_on(tiny_weights):
-    """Outputs of releases before the key (one pass) resume; guided outputs are told apart."""
-    base = {"name": "fmrt", "weights": str(tiny_weights)}
-    off = load_matcher({"model": {**base, "guided_matching": None}}).fingerprint()
-    on = load_matcher({"model": {**base, "guided_matching": "epipolar"}}).fingerprint()
-    assert "guided_matching" not in off["conf"] and on["conf"]["guided_matching"] == "epipolar"
 
 
 def test_second_pass_reuses_the_first_passs_refinement_and_changes_nothing(test_data):

@@ -72,11 +72,17 @@ def epipolar_outside(F: torch.Tensor, pts_a: torch.Tensor, pts_b: torch.Tensor, 
     """True where the image-1 point ``pts_b[j]`` lies farther than ``delta`` from the epipolar
     line F·x_a of ``pts_a[i]`` (F: 3×3, image 0 → image 1, both in the same pixels as the points;
     pts_a: L×2, pts_b: S×2) → L×S bool."""
-    F = F.to(torch.float64)
-    lines = torch.cat([pts_a.double(), pts_a.new_ones(len(pts_a), 1).double()], 1) @ F.T  # L×3
-    lines = (lines / lines[:, :2].norm(dim=1, keepdim=True).clamp_min(1e-12)).float()  # unit normals
-    xb = torch.cat([pts_b.float(), pts_b.new_ones(len(pts_b), 1).float()], 1)
-    return (lines @ xb.T).abs() > delta
+    return (_unit_lines(F, pts_a) @ _homogeneous(pts_b).T).abs() > delta
+
+
+def _unit_lines(F: torch.Tensor, pts_a: torch.Tensor) -> torch.Tensor:
+    """Epipolar lines F·x_a of pts_a (L×2) in image 1, scaled to unit normals, float32 L×3."""
+    lines = torch.cat([pts_a.double(), pts_a.new_ones(len(pts_a), 1).double()], 1) @ F.to(torch.float64).T
+    return (lines / lines[:, :2].norm(dim=1, keepdim=True).clamp_min(1e-12)).float()
+
+
+def _homogeneous(pts: torch.Tensor) -> torch.Tensor:
+    return torch.cat([pts.float(), pts.new_ones(len(pts), 1).float()], 1)
 
 
 def mutual_nn_matches(g: torch.Tensor, threshold: float, sel_a: torch.Tensor, sel_b: torch.Tensor
@@ -125,12 +131,16 @@ def _chunked_coarse_matches(fa, fb, mask_a, mask_b, sel_a, sel_b, temperature: f
     s = fb.shape[1]
     dev = fa.device
 
+    if band is not None:  # each pair's unit lines and image-1 points, once for all the chunks below
+        lines = [_unit_lines(band[0][b], band[1]).to(dev) for b in range(bsz)]
+        xb = _homogeneous(band[2]).to(dev)
+
     def outside(b, rows, cols=None):
-        """None without a band, else the rows × cols (all columns) entries of pair b outside it."""
+        """None without a band, else the rows × cols (all columns) entries of pair b outside it
+        (:func:`epipolar_outside`)."""
         if band is None:
             return None
-        pb = band[2] if cols is None else band[2][cols]
-        return epipolar_outside(band[0][b], band[1][rows], pb, band[3]).to(dev)
+        return (lines[b][rows] @ (xb if cols is None else xb[cols]).T).abs() > band[3]
 
     def banded(x, b, rows, cols=None):  # x: rows×cols slice of pair b, set to BIG outside the band
         out = outside(b, rows, cols)
