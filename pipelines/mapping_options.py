@@ -4,7 +4,7 @@
         [--matcher fmrt] [--out outputs/mapping_options] [--scenes a,b]
 
 Each validation scene is matched once (exhaustive pairs, the match folder reused by every
-variant through `reconstruct --matches`), then reconstructed with each option set; the cameras
+variant through `reconstruct --matches`), then reconstructed into OUT/SCENE/MATCHER/VARIANT with each option set; the cameras
 are scored by the pairwise relative-pose error against the reference — the scene's ground-truth
 cameras where it has them, else the label set's SfM cameras — as AUC@5/10/20 over all pairs of
 reference images (an unregistered image makes its pairs failures). Never run on the test sets.
@@ -69,7 +69,9 @@ def main(argv=None) -> int:
             opts = ReconstructOptions(matcher=a.matcher, pairs="exhaustive", resize=a.resize, matches=str(match_dir),
                                       **VARIANTS[v])
             try:
-                summ = reconstruct(a.images / s / "images", a.out / s / v, opts, progress=False)
+                # one folder per matcher and variant: a second matcher's run into the same --out is
+                # its own reconstruction, not a refused overwrite of the first one's
+                summ = reconstruct(a.images / s / "images", a.out / s / a.matcher / v, opts, progress=False)
                 r = {**score(Path(summ["model"]), ref), "attempts": [x["registered"] for x in summ["mapping_attempts"]],
                      "verified_pairs": summ["verified_pairs"]}
             except StageFailed as e:

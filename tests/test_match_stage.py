@@ -146,6 +146,24 @@ def test_rerun_is_a_no_op_and_different_inputs_need_overwrite(images, tiny_weigh
     assert (foreign / "features.h5").read_bytes() == b"someone else's"
 
 
+def test_a_new_matcher_revision_does_not_resume_into_the_old_ones_pairs(images, tiny_weights, tmp_path,
+                                                                         monkeypatch):
+    """Code whose outputs changed for the same conf (a bumped ``revision``) must not finish a run
+    that the previous code started: half the pairs would come from each."""
+    out = tmp_path / "out"
+    pairs = [("01.jpg", "02.jpg"), ("02.jpg", "03.jpg")]
+    f, m = match_images_dir(images, pairs, conf(tiny_weights), out, progress=False)
+    before = (f.read_bytes(), m.read_bytes())
+    state = json.loads((out / "match_state.json").read_text())
+    assert "revision" not in state["fingerprint"]["matcher"]  # revision 0: earlier runs' fingerprints hold
+    monkeypatch.setattr(FMRTMatcher, "revision", 1)
+    with pytest.raises(OutputExistsError, match="differs in matcher.*--overwrite"):
+        match_images_dir(images, pairs, conf(tiny_weights), out, progress=False)
+    assert (f.read_bytes(), m.read_bytes()) == before
+    match_images_dir(images, pairs, conf(tiny_weights), out, overwrite=True, progress=False)
+    assert json.loads((out / "match_state.json").read_text())["fingerprint"]["matcher"]["revision"] == 1
+
+
 def test_unquantized_queries_keep_exact_keypoints(images, tiny_weights, tmp_path):
     r = run_match_stage(images, "exhaustive", conf(tiny_weights), tmp_path / "out", unquantized=["sub/04.jpg"],
                         cell_size=8, max_error=4, keep_raw=True, progress=False)

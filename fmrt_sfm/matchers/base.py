@@ -112,6 +112,11 @@ class BaseMatcher(nn.Module):
     default_conf: Dict[str, Any] = {"name": None}
     required_inputs: List[str] = ["image0", "image1"]
     detector_free: bool = True
+    #: Bump when this matcher's outputs change for the same conf and weights (an algorithm change
+    #: or fix): a match stage started by the previous code then refuses to resume into a mix of
+    #: both releases' pairs (fmrt_sfm.match). 0 is left out of the fingerprint, so runs started
+    #: before the key existed still resume.
+    revision: int = 0
 
     def __init__(self, conf: Optional[Mapping[str, Any]] = None):
         super().__init__()
@@ -159,8 +164,12 @@ class BaseMatcher(nn.Module):
 
     # -- identity of the results -----------------------------------------------------------
     def fingerprint(self) -> Dict[str, Any]:
-        """What the results depend on (the conf, plus e.g. a weights hash); stored with outputs."""
-        return {"class": f"{type(self).__module__}.{type(self).__qualname__}", "conf": to_plain(self.conf)}
+        """What the results depend on (the conf, the code's ``revision``, plus e.g. a weights hash);
+        stored with outputs."""
+        fp = {"class": f"{type(self).__module__}.{type(self).__qualname__}", "conf": to_plain(self.conf)}
+        if self.revision:
+            fp["revision"] = int(self.revision)
+        return fp
 
     @property
     def device(self) -> torch.device:
