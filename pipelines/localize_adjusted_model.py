@@ -26,9 +26,9 @@ def main(argv=None) -> int:
     import pycolmap
 
     from fmrt_sfm.datasets.sfm_labels import gt_cameras
-    from fmrt_sfm.localize import LocalizeOptions, apply_similarity, localize_sfm_model, pose_errors
+    from fmrt_sfm.localize import LocalizeOptions, localize_sfm_model
     from fmrt_sfm.sfm.reconstruct import ReconstructOptions, reconstruct
-    from pipelines.localize_sceaux import align_to_reference
+    from pipelines.localize_sceaux import align_to_reference, query_errors
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scene", default="strecha_herz_jesus_p8")
@@ -62,14 +62,8 @@ def main(argv=None) -> int:
         r = localize_sfm_model(qd, a.out / f"model-{ka}", db, a.out / f"localize-{ka}",
                                LocalizeOptions(matcher="fmrt", camera=camera), overwrite=True, progress=False)
         M, extent, _ = align_to_reference(rec, ref, exclude=queries)
-        row = {"registered": s["images_registered"], "points3D": s["points3D"]}
-        for q in queries:
-            e = r.log["queries"][q]
-            d = {"matches": e.get("num_matches"), "2d3d": e.get("num_2d3d"), "inliers": e.get("inliers")}
-            if q in r.poses:
-                dp, dr = pose_errors(apply_similarity(r.poses[q], M), gt[q])
-                d.update(position_pct=round(100 * dp / extent, 3), rotation_deg=round(dr, 3))
-            row[q] = d
+        row = {"registered": s["images_registered"], "points3D": s["points3D"],
+               **query_errors(r, queries, M, extent, gt)}
         rows[ka] = row
         print(f"adjustment {ka:11s} {json.dumps(row)}", flush=True)
     if a.json:

@@ -63,6 +63,23 @@ def align_to_reference(rec, ref: Dict[str, Any], exclude=LEFT_OUT):
     return M, extent, db_rot
 
 
+def query_errors(result, queries, M: np.ndarray, extent: float, gt: Dict[str, np.ndarray]) -> Dict[str, Dict]:
+    """Per query of a localization ``result``: matches, 2D–3D correspondences, PnP inliers and,
+    where it got a pose, its error against ``gt`` (cam_from_world 4×4) after the model → reference
+    similarity ``M`` (position in % of ``extent``, rotation in degrees)."""
+    from fmrt_sfm.localize import apply_similarity, pose_errors
+
+    out = {}
+    for q in queries:
+        e = result.log["queries"][q]
+        d = {"matches": e.get("num_matches"), "2d3d": e.get("num_2d3d"), "inliers": e.get("inliers")}
+        if q in result.poses:
+            dp, dr = pose_errors(apply_similarity(result.poses[q], M), gt[q])
+            d.update(position_pct=round(100 * dp / extent, 3), rotation_deg=round(dr, 3))
+        out[q] = d
+    return out
+
+
 def run(matcher: str, out: Path, data: Path = DATA, resize: Optional[int] = None, weights: Optional[str] = None
         ) -> Dict[str, Any]:
     import pycolmap

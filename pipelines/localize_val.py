@@ -32,9 +32,9 @@ def main(argv=None) -> int:
 
     from fmrt_sfm.datasets.sfm_labels import gt_cameras
     from fmrt_sfm.io.atomic import write_json_atomic
-    from fmrt_sfm.localize import LocalizeOptions, apply_similarity, localize_sfm_model, pose_errors
+    from fmrt_sfm.localize import LocalizeOptions, localize_sfm_model
     from fmrt_sfm.sfm.reconstruct import ReconstructOptions, reconstruct
-    from pipelines.localize_sceaux import align_to_reference
+    from pipelines.localize_sceaux import align_to_reference, query_errors
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", default="strecha_herz_jesus_p8,strecha_herz_jesus_p25")
@@ -82,21 +82,19 @@ def main(argv=None) -> int:
             f.write_text("".join(f"{q} {intrinsics[q]}\n" for q in queries))
             cams = {"intrinsics": str(f)}
         ref = {n: {"cam_from_world": T} for n, T in gt.items()}
-        M, extent, db_rot = align_to_reference(rec, ref, exclude=queries)
+        aligned = align_to_reference(rec, ref, exclude=queries)
+        if aligned is None:
+            print(f"error: {out / 'model'}: fewer than 3 database views registered, nothing to align", file=sys.stderr)
+            return 1
+        M, extent, db_rot = aligned
         for m in per_matcher:
             r = localize_sfm_model(qd, out / "model", db, out / f"localize-{m}", LocalizeOptions(matcher=m, **cams),
                                    overwrite=True, progress=False)
             # the floor: how far the aligned model's own database cameras are from the reference
             row = {"registered": summ["images_registered"], "database": len(names) - len(queries),
                    "database_rotation_deg_median": round(float(np.median(db_rot)), 3) if len(db_rot) else None}
-            for q in queries:
-                e = r.log["queries"][q]
-                d = {"matches": e.get("num_matches"), "2d3d": e.get("num_2d3d"), "inliers": e.get("inliers")}
-                if q in r.poses:
-                    dp, dr = pose_errors(apply_similarity(r.poses[q], M), gt[q])
-                    d.update(position_pct=round(100 * dp / extent, 3), rotation_deg=round(dr, 3))
-                row[q] = d
-                per_matcher[m].append((d.get("position_pct", np.inf), d.get("rotation_deg", np.inf)))
+            row.update(query_errors(r, queries, M, extent, gt))
+            per_matcher[m] += [(row[q].get("position_pct", np.inf), row[q].get("rotation_deg", np.inf)) for q in queries]
             rows[f"{s}/{m}"] = row
             print(f"{s:24s} {m:12s} {json.dumps(row)}", flush=True)
     print("\nshare of queries within (position % of the camera spread, rotation °):")
