@@ -5,9 +5,10 @@
 
 Each validation scene is matched once (exhaustive pairs, the match folder reused by every
 variant through `reconstruct --matches`), then reconstructed with each option set (into
-OUT/SCENE/MATCHER/VARIANT); the cameras are scored by the pairwise relative-pose error against the reference — the scene's ground-truth
-cameras where it has them, else the label set's SfM cameras — as AUC@5/10/20 over all pairs of
-reference images (an unregistered image makes its pairs failures). Never run on the test sets.
+OUT/SCENE/MATCHER/VARIANT); the cameras are scored by the pairwise relative-pose error against
+the reference — the scene's ground-truth cameras where it has them, else the label set's SfM
+cameras — as AUC@5/10/20 over all pairs of reference images (an unregistered image makes its
+pairs failures). Never run on the test sets.
 """
 from __future__ import annotations
 
