@@ -27,6 +27,7 @@ def main(argv=None) -> int:
 
     from fmrt_sfm.datasets.sfm_labels import gt_cameras
     from fmrt_sfm.localize import LocalizeOptions, localize_sfm_model
+    from fmrt_sfm.localize.pnp import camera_to_string
     from fmrt_sfm.sfm.reconstruct import ReconstructOptions, reconstruct
     from pipelines.localize_sceaux import align_to_reference, query_errors
 
@@ -58,7 +59,7 @@ def main(argv=None) -> int:
             progress=False)
         rec = pycolmap.Reconstruction(str(a.out / f"model-{ka}" / "model"))
         cam = next(iter(rec.cameras.values()))
-        camera = f"{cam.model.name} {cam.width} {cam.height} " + " ".join(repr(float(p)) for p in cam.params)
+        camera = camera_to_string(cam)
         r = localize_sfm_model(qd, a.out / f"model-{ka}", db, a.out / f"localize-{ka}",
                                LocalizeOptions(matcher="fmrt", camera=camera), overwrite=True, progress=False)
         M, extent, _ = align_to_reference(rec, ref, exclude=queries)

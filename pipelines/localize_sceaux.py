@@ -87,6 +87,7 @@ def run(matcher: str, out: Path, data: Path = DATA, resize: Optional[int] = None
     from fmrt_sfm.datasets.multiview import MultiViewDataset
     from fmrt_sfm.errors import UserError
     from fmrt_sfm.localize import LocalizeOptions, apply_similarity, localize_sfm_model, pose_errors
+    from fmrt_sfm.localize.pnp import camera_to_string
     from fmrt_sfm.sfm.reconstruct import ReconstructOptions, reconstruct
 
     tag = matcher.replace("+", "-")
@@ -101,7 +102,7 @@ def run(matcher: str, out: Path, data: Path = DATA, resize: Optional[int] = None
     result["model"] = {"registered": s["images_registered"], "of": s["images_given"], "points3D": s["points3D"]}
     rec = pycolmap.Reconstruction(str(out / f"model-{tag}" / "model"))
     cam = next(iter(rec.cameras.values()))
-    camera = f"{cam.model.name} {cam.width} {cam.height} " + " ".join(repr(float(p)) for p in cam.params)
+    camera = camera_to_string(cam)
     res = localize_sfm_model(qd, out / f"model-{tag}", db, out / f"localize-{tag}",
                              LocalizeOptions(matcher=matcher, camera=camera, resize=resize, weights=weights),
                              overwrite=True)

@@ -33,6 +33,7 @@ def main(argv=None) -> int:
     from fmrt_sfm.datasets.sfm_labels import gt_cameras
     from fmrt_sfm.io.atomic import write_json_atomic
     from fmrt_sfm.localize import LocalizeOptions, localize_sfm_model
+    from fmrt_sfm.localize.pnp import camera_to_string
     from fmrt_sfm.sfm.reconstruct import ReconstructOptions, reconstruct
     from pipelines.localize_sceaux import align_to_reference, query_errors
 
@@ -59,8 +60,7 @@ def main(argv=None) -> int:
 
             lab = {im.name: im for im in SceneLabels(a.labels / f"{s}.h5").images}
             gt = {n: im.cam_from_world for n, im in lab.items()}
-            intrinsics = {n: f"{im.camera.model.name} {im.camera.width} {im.camera.height} "
-                          + " ".join(repr(float(v)) for v in im.camera.params) for n, im in lab.items()}
+            intrinsics = {n: camera_to_string(im.camera) for n, im in lab.items()}
         names = sorted(p.name for p in (scene / "images").iterdir() if p.name in gt)
         queries = names[1::3]
         out = a.out / s
@@ -75,7 +75,7 @@ def main(argv=None) -> int:
             progress=False)
         rec = pycolmap.Reconstruction(str(out / "model" / "model"))
         cam = next(iter(rec.cameras.values()))
-        camera = f"{cam.model.name} {cam.width} {cam.height} " + " ".join(repr(float(p)) for p in cam.params)
+        camera = camera_to_string(cam)
         cams = {"camera": camera}
         if intrinsics:
             f = out / "query_intrinsics.txt"

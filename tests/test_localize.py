@@ -349,3 +349,15 @@ def test_query_cameras_come_from_the_list_then_the_intrinsics_file_then_the_comm
     (tmp_path / "bad.txt").write_text("a.jpg SIMPLE_PINHOLE 320 240 300\n")
     with pytest.raises(UserError, match=r"bad.txt:1: 'SIMPLE_PINHOLE 320 240 300': wrong number of parameters"):
         read_queries(tmp_path / "bad.txt", tmp_path)
+
+
+def test_camera_string_round_trips_exactly():
+    """A model's camera written as a --camera / intrinsics-file line reads back bit-identical."""
+    from fmrt_sfm.localize.pnp import camera_from_string, camera_to_string
+
+    cam = pycolmap.Camera(model="SIMPLE_RADIAL", width=1024, height=683, params=[812.3456789012345, 511.75, 341.5, -0.0123])
+    s = camera_to_string(cam)
+    assert s.startswith("SIMPLE_RADIAL 1024 683 ")
+    back = camera_from_string(s)
+    assert (back.model.name, back.width, back.height) == ("SIMPLE_RADIAL", 1024, 683)
+    assert list(back.params) == list(cam.params)

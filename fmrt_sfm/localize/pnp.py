@@ -48,6 +48,12 @@ def camera_from_string(spec: str, where: str = "--camera") -> pycolmap.Camera:
     return cam
 
 
+def camera_to_string(cam: pycolmap.Camera) -> str:
+    """The ``--camera`` / intrinsics-file spelling of ``cam`` (:func:`camera_from_string`'s
+    inverse; ``repr`` keeps every float exact)."""
+    return f"{cam.model.name} {int(cam.width)} {int(cam.height)} " + " ".join(repr(float(p)) for p in cam.params)
+
+
 def camera_from_dict(d: Dict) -> pycolmap.Camera:
     return pycolmap.Camera(model=d["model"], width=int(d["width"]), height=int(d["height"]),
                            params=[float(p) for p in d["params"]])
