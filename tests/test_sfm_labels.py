@@ -168,6 +168,20 @@ def test_real_pairs_carry_label_warps_that_agree_with_the_true_geometry(labels, 
     assert torch.equal(a["image1"], b["image1"]) and torch.allclose(a["w_pt1"], b["w_pt1"], equal_nan=True)
 
 
+def test_real_pairs_name_the_scenes_that_train_nothing(labels, mv_root, caplog):
+    """A scene of the split with no usable pair is said by name (it still counts in the declared
+    split); with none left the source refuses, with one line naming the label folder."""
+    import logging
+
+    from fmrt_sfm.training.real_pairs import SfMLabelPairs
+
+    out, _ = labels
+    with caplog.at_level(logging.INFO, logger="fmrt_sfm"), pytest.raises(UserError, match=str(out)):
+        SfMLabelPairs(out, mv_root[0], split="all", min_shared=10 ** 9)
+    said = [r.getMessage() for r in caplog.records if "train nothing" in r.getMessage()]
+    assert len(said) == 1 and "room" in said[0] and "1 of 1" in said[0]
+
+
 def test_label_warps_match_the_exact_depth_warp(labels, mv_root, tmp_path):
     """On the rendered room the label warp of a cell centre (label depth, SfM cameras) and the
     exact warp (true depth, true cameras) land within about a pixel of each other."""

@@ -27,6 +27,7 @@ for *every* row: a cell pair far from each other's epipolar lines cannot match, 
 """
 from __future__ import annotations
 
+import logging
 import math
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
@@ -167,6 +168,7 @@ class SfMLabelPairs(torch.utils.data.Dataset):
         self.scene_names = split_scenes(index, split, scenes)
         self.scenes: List[SceneLabels] = []
         self.pairs: List[np.ndarray] = []  # per scene: usable pair indices
+        self.unused: List[str] = []  # scenes of the split with no usable pair (they train nothing)
         for s in self.scene_names:
             lab = SceneLabels(self.labels_dir / f"{s}.h5")
             ok = np.nonzero((lab.overlap >= min_overlap) & (lab.overlap <= max_overlap) &
@@ -174,6 +176,13 @@ class SfMLabelPairs(torch.utils.data.Dataset):
             if len(ok):
                 self.scenes.append(lab)
                 self.pairs.append(ok)
+            else:
+                self.unused.append(s)
+        if self.unused:
+            logging.getLogger("fmrt_sfm").info(
+                "%s: %d of %d %s scenes have no pair with overlap in [%g, %g] and >= %d shared points, "
+                "so they train nothing: %s", self.labels_dir, len(self.unused), len(self.scene_names), split,
+                min_overlap, max_overlap, min_shared, ", ".join(self.unused))
         if not self.scenes:
             raise UserError(f"{self.labels_dir}: no {split} pairs with overlap in [{min_overlap}, {max_overlap}]")
         self.size = (int(size[0]), int(size[1]))
