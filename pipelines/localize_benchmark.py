@@ -109,6 +109,9 @@ def main(argv=None):
     p.add_argument("--fmrt-resize", type=int, default=640)
     p.add_argument("--weights", help="FMRT weight file (default: the shipped one)")
     a = p.parse_args(argv)
+    from fmrt_sfm.localize import LocalizeOptions
+    from fmrt_sfm.localize.run import matcher_conf
+
     matchers = a.matchers or available_matchers(a.weights)
     a.out.mkdir(parents=True, exist_ok=True)
     results: Dict[str, Dict[str, Any]] = {}
@@ -120,6 +123,8 @@ def main(argv=None):
              "sceaux": localize_sceaux.run(m, a.out / "sceaux", resize=resize, weights=weights),
              "7scenes": localize_7scenes.run(m, a.out / "7scenes", resize=resize, weights=weights)}
         r["seconds"] = round(time.time() - t, 1)
+        # the matcher conf the three parts ran with (what localize passes: no keypoint adjustment)
+        r["conf"] = matcher_conf(LocalizeOptions(matcher=m, resize=resize, weights=weights))
         results[m] = r
         print(f"\n=== {m} ({r['seconds']} s) ===")
         print(f"InLoc rendered (unmatchable reported failed: {r['inloc']['unmatchable_reported_failed']}/"
