@@ -8,6 +8,13 @@ to train on the paper's data). bf16 autocast, several data workers.
     python -m pipelines.train_paper_gpu --out runs/paper_gpu [--minutes 10] [--megadepth ROOT]
     python -m pipelines.train_paper_gpu --out /tmp/smoke --smoke      # CPU check: tiny model, 2 steps
 
+Real multi-view pairs (the `sfm_labels` source, docs/training.md) join the mix with ``--real
+LABELS=IMAGES`` (repeatable; e.g. ``--real data/labels/train_multiview=../shared/data/train_multiview
+--real data/labels/photo_pool=data/photo_pool_multiview``), and ``--val-real LABELS=IMAGES`` chooses
+the exported best checkpoint on the declared validation scenes, as the CPU runs do (48 pairs,
+840 px, 16 RANSAC runs). On a lent device the images must travel with the tree: copy them into an
+ignored folder of the repository and name it in the run's ``carry`` (64 MiB in all).
+
 Re-running with the same --out resumes. The fp16 weights land in OUT/fmrt_paper.pt.
 """
 from __future__ import annotations
@@ -28,6 +35,12 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--size", type=int, nargs=2, default=[640, 480], metavar=("W", "H"))
     ap.add_argument("--workers", type=int, default=min(12, os.cpu_count() or 1))
+    ap.add_argument("--real", action="append", default=[], metavar="LABELS=IMAGES",
+                    help="a label set (fmrt-sfm datasets label) and its photo root: real pairs join the mix")
+    ap.add_argument("--real-weight", type=float, default=0.5,
+                    help="share of the batch drawn from the --real sets together (default 0.5)")
+    ap.add_argument("--val-real", metavar="LABELS=IMAGES",
+                    help="validate on the label set's declared validation scenes and export the best checkpoint")
     ap.add_argument("--smoke", action="store_true", help="tiny model, 2 steps, CPU: checks the script runs")
     a = ap.parse_args(argv)
 
@@ -39,9 +52,21 @@ def main(argv=None):
                "rendered": {"photos": str(a.photos), "weight": 0.5}}
     if a.megadepth:
         sources["megadepth"] = {"root": str(a.megadepth), "weight": 1.0}
+    for k, spec in enumerate(a.real):
+        labels, images = _labels_and_images(spec, "--real")
+        sources["sfm_labels" if k == 0 else f"sfm_labels:{k}"] = {
+            "labels": labels, "images": images, "split": "train", "weight": a.real_weight / len(a.real)}
+    if a.real:  # the synthetic sources share the rest of the batch
+        for name in ("homographic", "rendered"):
+            sources[name]["weight"] = (1.0 - a.real_weight) / 2
+    val_real = None
+    if a.val_real:
+        labels, images = _labels_and_images(a.val_real, "--val-real")
+        val_real = {"labels": labels, "images": images, "pairs": 48, "resize": 840, "ransac_runs": 16}
     cfg = TrainConfig(out=str(a.out), preset="paper", batch_size=a.batch, size=list(a.size), epoch_steps=200,
                       max_steps=6000, max_minutes=a.minutes, amp=True, workers=a.workers, log_every=10,
-                      val_every=200, val_pairs=32, ckpt_every=100, sources=sources, export_name="fmrt_paper.pt")
+                      val_every=200, val_pairs=32, ckpt_every=100, sources=sources, export_name="fmrt_paper.pt",
+                      val_real=val_real or {})
     if a.smoke:
         cfg.preset, cfg.batch_size, cfg.size, cfg.max_steps, cfg.workers = "tiny", 2, [128, 96], 2, 0
         cfg.epoch_steps, cfg.val_every, cfg.val_pairs, cfg.ckpt_every, cfg.log_every = 2, 2, 2, 2, 1
@@ -49,6 +74,16 @@ def main(argv=None):
         raise SystemExit("no CUDA device: this recipe is for a GPU (use --smoke to check it on CPU)")
     path = train(cfg)
     print(f"weights: {path}")
+
+
+def _labels_and_images(spec: str, flag: str):
+    labels, sep, images = spec.partition("=")
+    if not sep or not labels or not images:
+        raise SystemExit(f"{flag} {spec!r}: expected LABELS=IMAGES (a label folder and the photo root it was made from)")
+    for p in (labels, images):
+        if not Path(p).is_dir():
+            raise SystemExit(f"{flag} {spec!r}: {p} is not a folder")
+    return labels, images
 
 
 if __name__ == "__main__":

@@ -606,3 +606,20 @@ def test_a_second_label_set_is_a_second_source_and_the_card_lists_both(labels, m
     assert card["train"] == ["room"] and "error" in card["label_sets"][1]  # a set it could not read is named
     with pytest.raises(KeyError, match="KIND:TAG"):
         build_sources(TrainConfig.from_dict(dict(sources={"sfm_label:x": spec}, size=[160, 120])))
+
+
+def test_paper_gpu_recipe_trains_on_real_label_sets(labels, mv_root, tmp_path):
+    """The GPU script (pipelines/train_paper_gpu.py, --smoke on CPU) takes label sets as real
+    sources beside its synthetic ones, and names a malformed --real in one line."""
+    from pipelines import train_paper_gpu
+
+    out, _ = labels
+    run = tmp_path / "run"
+    train_paper_gpu.main(["--out", str(run), "--smoke", "--photos", str(PHOTOS),
+                          "--real", f"{out}={mv_root[0]}", "--real-weight", "0.6"])
+    cfg = json.loads((run / "train_config.json").read_text())
+    assert cfg["sources"]["sfm_labels"]["weight"] == pytest.approx(0.6)
+    assert cfg["sources"]["homographic"]["weight"] == pytest.approx(0.2)
+    assert (run / "fmrt_paper.pt").is_file()
+    with pytest.raises(SystemExit, match="expected LABELS=IMAGES"):
+        train_paper_gpu.main(["--out", str(run), "--smoke", "--real", str(out)])
