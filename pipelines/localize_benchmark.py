@@ -111,6 +111,8 @@ def main(argv=None):
     a = p.parse_args(argv)
     from fmrt_sfm.localize import LocalizeOptions
     from fmrt_sfm.localize.run import matcher_conf
+    from fmrt_sfm.sfm.reconstruct import ReconstructOptions
+    from fmrt_sfm.sfm.reconstruct import _matcher_conf as reconstruct_conf
 
     matchers = a.matchers or available_matchers(a.weights)
     a.out.mkdir(parents=True, exist_ok=True)
@@ -123,8 +125,10 @@ def main(argv=None):
              "sceaux": localize_sceaux.run(m, a.out / "sceaux", resize=resize, weights=weights),
              "7scenes": localize_7scenes.run(m, a.out / "7scenes", resize=resize, weights=weights)}
         r["seconds"] = round(time.time() - t, 1)
-        # the matcher conf the three parts ran with (what localize passes: no keypoint adjustment)
-        r["conf"] = matcher_conf(LocalizeOptions(matcher=m, resize=resize, weights=weights))
+        # the matcher confs: queries are matched as `localize` does (no keypoint adjustment); the
+        # Sceaux model and the 7-Scenes SfM model are built by `reconstruct` (its default adjustment)
+        r["conf"] = {"localize": matcher_conf(LocalizeOptions(matcher=m, resize=resize, weights=weights)),
+                     "reconstruct": reconstruct_conf(ReconstructOptions(matcher=m, resize=resize, weights=weights))}
         results[m] = r
         print(f"\n=== {m} ({r['seconds']} s) ===")
         print(f"InLoc rendered (unmatchable reported failed: {r['inloc']['unmatchable_reported_failed']}/"

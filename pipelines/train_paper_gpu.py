@@ -12,8 +12,10 @@ Real multi-view pairs (the `sfm_labels` source, docs/training.md) join the mix w
 LABELS=IMAGES`` (repeatable; e.g. ``--real data/labels/train_multiview=../shared/data/train_multiview
 --real data/labels/photo_pool=data/photo_pool_multiview``), and ``--val-real LABELS=IMAGES`` chooses
 the exported best checkpoint on the declared validation scenes, as the CPU runs do (48 pairs,
-840 px, 16 RANSAC runs). On a lent device the images must travel with the tree: copy them into an
-ignored folder of the repository and name it in the run's ``carry`` (64 MiB in all).
+840 px, 16 RANSAC runs; written as OUT/best_fmrt_paper.pt). On a lent device the images must
+travel with the tree: copy them into an ignored folder of the repository and name it in the run's
+``carry`` (64 MiB in all: train_multiview is 38 MB, the photo pool's scenes 9 MB and
+../shared/data/photos 35 MB, so downscale the photos or pass a subset with --photos).
 
 Re-running with the same --out resumes. The fp16 weights land in OUT/fmrt_paper.pt.
 """
@@ -38,7 +40,8 @@ def main(argv=None):
     ap.add_argument("--real", action="append", default=[], metavar="LABELS=IMAGES",
                     help="a label set (fmrt-sfm datasets label) and its photo root: real pairs join the mix")
     ap.add_argument("--real-weight", type=float, default=0.5,
-                    help="share of the batch drawn from the --real sets together (default 0.5)")
+                    help="share of the batch drawn from the --real sets together, in (0, 1) (default 0.5); "
+                         "the synthetic sources and --megadepth share the rest")
     ap.add_argument("--val-real", metavar="LABELS=IMAGES",
                     help="validate on the label set's declared validation scenes and export the best checkpoint")
     ap.add_argument("--smoke", action="store_true", help="tiny model, 2 steps, CPU: checks the script runs")
@@ -52,16 +55,25 @@ def main(argv=None):
                "rendered": {"photos": str(a.photos), "weight": 0.5}}
     if a.megadepth:
         sources["megadepth"] = {"root": str(a.megadepth), "weight": 1.0}
+    if a.real:
+        if not 0.0 < a.real_weight < 1.0:
+            raise SystemExit(f"--real-weight {a.real_weight}: expected a share in (0, 1)")
+        rest = 1.0 - a.real_weight  # the other sources keep their ratio inside the rest of the batch
+        total = sum(v["weight"] for v in sources.values())
+        for v in sources.values():
+            v["weight"] *= rest / total
     for k, spec in enumerate(a.real):
         labels, images = _labels_and_images(spec, "--real")
         sources["sfm_labels" if k == 0 else f"sfm_labels:{k}"] = {
             "labels": labels, "images": images, "split": "train", "weight": a.real_weight / len(a.real)}
-    if a.real:  # the synthetic sources share the rest of the batch
-        for name in ("homographic", "rendered"):
-            sources[name]["weight"] = (1.0 - a.real_weight) / 2
     val_real = None
     if a.val_real:
         labels, images = _labels_and_images(a.val_real, "--val-real")
+        from fmrt_sfm.datasets.sfm_labels import VALIDATION_SCENES, read_index, split_scenes
+
+        if not split_scenes(read_index(Path(labels)), "val"):
+            raise SystemExit(f"--val-real {a.val_real!r}: {labels} holds none of the declared validation scenes "
+                             f"({', '.join(VALIDATION_SCENES)}); name the label set of ../shared/data/train_multiview")
         val_real = {"labels": labels, "images": images, "pairs": 48, "resize": 840, "ransac_runs": 16}
     cfg = TrainConfig(out=str(a.out), preset="paper", batch_size=a.batch, size=list(a.size), epoch_steps=200,
                       max_steps=6000, max_minutes=a.minutes, amp=True, workers=a.workers, log_every=10,
@@ -74,6 +86,9 @@ def main(argv=None):
         raise SystemExit("no CUDA device: this recipe is for a GPU (use --smoke to check it on CPU)")
     path = train(cfg)
     print(f"weights: {path}")
+    best = Path(cfg.out) / f"best_{cfg.export_name}"
+    if val_real and best.is_file():
+        print(f"best on the validation scenes ({cfg.select_on}): {best}")
 
 
 def _labels_and_images(spec: str, flag: str):

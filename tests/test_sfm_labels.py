@@ -168,18 +168,31 @@ def test_real_pairs_carry_label_warps_that_agree_with_the_true_geometry(labels, 
     assert torch.equal(a["image1"], b["image1"]) and torch.allclose(a["w_pt1"], b["w_pt1"], equal_nan=True)
 
 
-def test_real_pairs_name_the_scenes_that_train_nothing(labels, mv_root, caplog):
-    """A scene of the split with no usable pair is said by name (it still counts in the declared
-    split); with none left the source refuses, with one line naming the label folder."""
+def test_real_pairs_name_the_scenes_that_train_nothing(labels, mv_root, tmp_path, caplog):
+    """A scene of the split with no usable pair is named in the log and left out of the draws (it
+    still counts in the declared split); with none left the source refuses, naming the folder."""
     import logging
+
+    import h5py
 
     from fmrt_sfm.training.real_pairs import SfMLabelPairs
 
     out, _ = labels
-    with caplog.at_level(logging.INFO, logger="fmrt_sfm"), pytest.raises(UserError, match=str(out)):
-        SfMLabelPairs(out, mv_root[0], split="all", min_shared=10 ** 9)
+    two = tmp_path / "two"
+    shutil.copytree(out, two)
+    shutil.copy(two / "room.h5", two / "empty.h5")
+    with h5py.File(two / "empty.h5", "r+") as f:
+        f["pairs"]["shared"][...] = 0  # no pair with enough shared points
+    index = json.loads((two / "index.json").read_text())
+    index["scenes"]["empty"] = dict(index["scenes"]["room"])
+    (two / "index.json").write_text(json.dumps(index))
+    with caplog.at_level(logging.INFO, logger="fmrt_sfm"):
+        ds = SfMLabelPairs(two, mv_root[0], split="all", min_shared=16)
+    assert ds.unused == ["empty"] and len(ds.scenes) == 1 and ds.scene_p.tolist() == [1.0]
     said = [r.getMessage() for r in caplog.records if "train nothing" in r.getMessage()]
-    assert len(said) == 1 and "room" in said[0] and "1 of 1" in said[0]
+    assert len(said) == 1 and said[0].endswith(": empty") and "1 of 2" in said[0]
+    with pytest.raises(UserError, match=str(two)):
+        SfMLabelPairs(two, mv_root[0], split="all", min_shared=10 ** 9)
 
 
 def test_label_warps_match_the_exact_depth_warp(labels, mv_root, tmp_path):
@@ -610,16 +623,23 @@ def test_a_second_label_set_is_a_second_source_and_the_card_lists_both(labels, m
 
 def test_paper_gpu_recipe_trains_on_real_label_sets(labels, mv_root, tmp_path):
     """The GPU script (pipelines/train_paper_gpu.py, --smoke on CPU) takes label sets as real
-    sources beside its synthetic ones, and names a malformed --real in one line."""
+    sources beside its synthetic ones, and refuses a malformed --real, a share outside (0, 1) and
+    a --val-real without validation scenes, each in one line."""
     from pipelines import train_paper_gpu
 
     out, _ = labels
     run = tmp_path / "run"
+    spec = f"{out}={mv_root[0]}"
     train_paper_gpu.main(["--out", str(run), "--smoke", "--photos", str(PHOTOS),
-                          "--real", f"{out}={mv_root[0]}", "--real-weight", "0.6"])
+                          "--real", spec, "--real", spec, "--real-weight", "0.6"])
     cfg = json.loads((run / "train_config.json").read_text())
-    assert cfg["sources"]["sfm_labels"]["weight"] == pytest.approx(0.6)
-    assert cfg["sources"]["homographic"]["weight"] == pytest.approx(0.2)
-    assert (run / "fmrt_paper.pt").is_file()
+    w = {k: v["weight"] for k, v in cfg["sources"].items()}
+    assert w == pytest.approx({"homographic": 0.2, "rendered": 0.2, "sfm_labels": 0.3, "sfm_labels:1": 0.3})
+    card = json.loads((run / "fmrt_paper.pt.json").read_text())
+    assert card["card"]["split"]["train"] == ["room", "room"]  # each label set's scenes, in the declared split
     with pytest.raises(SystemExit, match="expected LABELS=IMAGES"):
         train_paper_gpu.main(["--out", str(run), "--smoke", "--real", str(out)])
+    with pytest.raises(SystemExit, match="expected a share"):
+        train_paper_gpu.main(["--out", str(run), "--smoke", "--real", spec, "--real-weight", "1.5"])
+    with pytest.raises(SystemExit, match="none of the declared validation scenes"):
+        train_paper_gpu.main(["--out", str(run), "--smoke", "--val-real", spec])
