@@ -112,7 +112,7 @@ def main(argv=None):
     from fmrt_sfm.localize import LocalizeOptions
     from fmrt_sfm.localize.run import matcher_conf
     from fmrt_sfm.sfm.reconstruct import ReconstructOptions
-    from fmrt_sfm.sfm.reconstruct import _matcher_conf as reconstruct_conf
+    from fmrt_sfm.sfm.reconstruct import matcher_conf as reconstruct_conf
 
     matchers = a.matchers or available_matchers(a.weights)
     a.out.mkdir(parents=True, exist_ok=True)

@@ -30,7 +30,7 @@ def main(argv=None) -> int:
     import numpy as np
     import pycolmap
 
-    from fmrt_sfm.datasets.sfm_labels import gt_cameras
+    from fmrt_sfm.datasets.sfm_labels import VALIDATION_SCENES, SceneLabels, gt_cameras
     from fmrt_sfm.io.atomic import write_json_atomic
     from fmrt_sfm.localize import LocalizeOptions, localize_sfm_model
     from fmrt_sfm.localize.pnp import camera_to_string
@@ -45,7 +45,6 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=Path("outputs/localize_val"))
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
-    from fmrt_sfm.training.real_pairs import VALIDATION_SCENES
 
     rows, per_matcher = {}, {m: [] for m in a.matchers.split(",")}
     for s in a.scenes.split(","):
@@ -56,8 +55,6 @@ def main(argv=None) -> int:
         gt, _ = gt_cameras(scene)
         intrinsics = None
         if not gt:  # the teacher's SfM of the scene: poses, and the queries' cameras
-            from fmrt_sfm.datasets.sfm_labels import SceneLabels
-
             lab = {im.name: im for im in SceneLabels(a.labels / f"{s}.h5").images}
             gt = {n: im.cam_from_world for n, im in lab.items()}
             intrinsics = {n: camera_to_string(im.camera) for n, im in lab.items()}

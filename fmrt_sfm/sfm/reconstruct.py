@@ -82,7 +82,7 @@ def _file_sig(p: Path) -> List[Any]:
     return [p.name, st.st_size, int(st.st_mtime_ns)]
 
 
-def _matcher_conf(opts: ReconstructOptions) -> Dict[str, Any]:
+def matcher_conf(opts: ReconstructOptions) -> Dict[str, Any]:
     from ..matchers.registry import conf_for
 
     return conf_for(opts.matcher, opts.weights, opts.resize, precision=opts.precision,
@@ -196,7 +196,7 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
         raise UserError(f"{image_dir}: found {len(names)} image; a reconstruction needs at least 2")
     from ..matchers.registry import default_precision_dropped
 
-    conf = _matcher_conf(opts)
+    conf = matcher_conf(opts)
     options_fp = {k: v for k, v in default_precision_dropped(asdict(opts)).items()
                   if k not in ("plots", "verbose", "device", "mapping_threads")
                   and not (k == "keypoint_adjustment" and v is None)}  # runs from before it existed resume
