@@ -5,7 +5,7 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import List, Optional, Tuple, Union
+from typing import List, Optional, Sequence, Tuple, Union
 
 import cv2
 import numpy as np
@@ -101,16 +101,30 @@ def natural_key(s: str):
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s)]
 
 
-def walk_images(root: Union[str, Path], recursive: bool = True) -> Tuple[List[str], List[str]]:
-    """(image names relative to ``root`` in natural order, symlinks to folders that were skipped).
+def resolves_inside(path: Union[str, Path], roots: Sequence[Union[str, Path]]) -> bool:
+    """Whether ``path``, with every symbolic link resolved, lies in one of ``roots`` (resolved too)."""
+    real = Path(os.path.realpath(path))
+    for r in roots:
+        rr = Path(os.path.realpath(r))
+        if real == rr or rr in real.parents:
+            return True
+    return False
 
-    Hidden files and folders are skipped. Symlinked folders are followed once: a link into a
-    folder already being walked (a loop such as ``loop -> .``) or already listed through another
-    path is skipped, so every image is listed once and a tree with loops ends.
+
+def walk_images(root: Union[str, Path], recursive: bool = True, follow_links: bool = False
+                ) -> Tuple[List[str], List[Tuple[str, str]]]:
+    """(image names relative to ``root`` in natural order, [(name, why)] of the links skipped).
+
+    Hidden files and folders are skipped. A symbolic link (to a file or a folder) is followed only
+    where its target lies inside ``root`` (why ``"outside"`` otherwise), unless ``follow_links``.
+    Folders are walked once: a link into a folder already being walked (a loop such as
+    ``loop -> .``) or already listed through another path is skipped (why ``"loop"``), so every
+    image is listed once and a tree with loops ends.
     """
     root = Path(root)
+    real_root = Path(os.path.realpath(root))
     names: List[str] = []
-    skipped: List[str] = []
+    skipped: List[Tuple[str, str]] = []
     seen = set()
 
     def key(p: Path):
@@ -125,7 +139,7 @@ def walk_images(root: Union[str, Path], recursive: bool = True) -> Tuple[List[st
         except OSError:
             continue
         if k in seen:
-            skipped.append(rel)
+            skipped.append((rel.rstrip("/"), "loop"))
             continue
         seen.add(k)
         try:
@@ -138,7 +152,11 @@ def walk_images(root: Union[str, Path], recursive: bool = True) -> Tuple[List[st
                 continue
             r = f"{rel}{e.name}"
             try:
-                if e.is_dir():  # follows symlinks
+                if e.is_symlink() and not follow_links and not resolves_inside(e.path, [real_root]):
+                    if e.is_dir() or (e.is_file() and is_image_file(e.name)):
+                        skipped.append((r, "outside"))
+                    continue
+                if e.is_dir():  # follows symlinks (inside the root, or all with follow_links)
                     if recursive:
                         subdirs.append((Path(e.path), r + "/"))
                 elif e.is_file() and is_image_file(e.name):
@@ -146,7 +164,6 @@ def walk_images(root: Union[str, Path], recursive: bool = True) -> Tuple[List[st
             except OSError:  # a dangling or unreadable link
                 continue
         stack.extend(reversed(subdirs))
-    skipped = [s.rstrip("/") for s in skipped]
     return sorted(names, key=natural_key), skipped
 
 

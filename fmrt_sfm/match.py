@@ -196,9 +196,10 @@ def check_images_readable(image_dir: Path, names: Iterable[str], progress: bool 
 
 
 # -- the stage -----------------------------------------------------------------------------------
-def _resolve_pairs(pairs: Union[str, Sequence[Pair]], image_dir: Path, progress: bool) -> Tuple[List[Pair], str]:
+def _resolve_pairs(pairs: Union[str, Sequence[Pair]], image_dir: Path, progress: bool, follow_links: bool = False
+                   ) -> Tuple[List[Pair], str]:
     if isinstance(pairs, str):
-        names = list_images(image_dir) if kind_of(pairs) not in ("file", "covisibility") else None
+        names = list_images(image_dir, follow_links) if kind_of(pairs) not in ("file", "covisibility") else None
         prog = (lambda it, **kw: tqdm(it, **kw)) if progress else None
         return pairs_from_spec(pairs, image_dir, names, progress=prog), f"--pairs {pairs}"
     out = []
@@ -214,16 +215,19 @@ def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf
                     cell_size: Optional[float] = None, max_error: Optional[float] = None,
                     unquantized: Collection[str] = (), overwrite: bool = False,
                     device: Union[str, torch.device, None] = None, cache_mb: float = DEFAULT_CACHE_MB,
-                    keep_raw: bool = False, progress: bool = True, client=None) -> MatchResult:
+                    keep_raw: bool = False, progress: bool = True, client=None, follow_links: bool = False,
+                    link_roots: Sequence[PathLike] = ()) -> MatchResult:
     """Match image pairs into hloc-layout files. See :func:`match_images_dir` for the arguments;
-    returns a :class:`MatchResult` with paths and timing/caching statistics."""
+    returns a :class:`MatchResult` with paths and timing/caching statistics. Images reached
+    through a symbolic link that leads outside ``image_dir`` (and ``link_roots``) are refused
+    unless ``follow_links``."""
     image_dir, out = Path(image_dir), Path(out_dir)
     if not image_dir.is_dir():
         raise UserError(f"{image_dir}: image folder not found; pass the folder that holds the images")
-    pairs, source = _resolve_pairs(pairs, image_dir, progress)
+    pairs, source = _resolve_pairs(pairs, image_dir, progress, follow_links)
     if not pairs:
         raise UserError(f"{source}: no pairs to match (need at least two images)")
-    check_pairs(pairs, image_dir, source=source)
+    check_pairs(pairs, image_dir, source=source, follow_links=follow_links, link_roots=link_roots)
     names = sorted({n for p in pairs for n in p})
     unquantized = sorted(set(unquantized))
     stray = [n for n in unquantized if n not in names]
@@ -539,7 +543,8 @@ def match_images_dir(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], con
                      cell_size: Optional[float] = None, max_error: Optional[float] = None,
                      unquantized: Collection[str] = (), overwrite: bool = False,
                      device: Union[str, torch.device, None] = None, cache_mb: float = DEFAULT_CACHE_MB,
-                     keep_raw: bool = False, progress: bool = True, client=None) -> Tuple[Path, Path]:
+                     keep_raw: bool = False, progress: bool = True, client=None,
+                     follow_links: bool = False) -> Tuple[Path, Path]:
     """Match image pairs and write hloc-layout ``OUT/features.h5`` and ``OUT/matches.h5``.
 
     Args:
@@ -562,11 +567,13 @@ def match_images_dir(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], con
         client: a ``dask.distributed.Client``: the pairs are matched on its workers (fmrt_sfm.cluster;
             the files are identical for detector-based matchers, equal within float tolerance for
             FMRT); this process stays the only writer of ``out_dir``.
+        follow_links: follow symbolic links that lead outside ``image_dir`` (default: such
+            images are skipped in listings and refused in pairs).
 
     Returns:
         ``(features_path, matches_path)``.
     """
     r = run_match_stage(image_dir, pairs, conf, out_dir, matcher=matcher, cell_size=cell_size, max_error=max_error,
                         unquantized=unquantized, overwrite=overwrite, device=device, cache_mb=cache_mb,
-                        keep_raw=keep_raw, progress=progress, client=client)
+                        keep_raw=keep_raw, progress=progress, client=client, follow_links=follow_links)
     return r.features_path, r.matches_path

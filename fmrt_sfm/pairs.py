@@ -43,20 +43,31 @@ class PairsError(UserError, ValueError):
 _natural_key = natural_key
 
 
-def list_images(image_dir: PathLike) -> List[str]:
+def list_images(image_dir: PathLike, follow_links: bool = False) -> List[str]:
     """All image files under ``image_dir`` (recursive, :func:`fmrt_sfm.image.walk_images`: hidden
-    files skipped, symlink loops cut), as relative POSIX names in natural order."""
+    files skipped, symlink loops cut, links leading outside ``image_dir`` skipped unless
+    ``follow_links``), as relative POSIX names in natural order."""
     root = Path(image_dir)
     if not root.is_dir():
         raise PairsError(f"{root}: image folder not found; pass the folder that holds the images")
-    names, skipped = walk_images(root)
-    if skipped:
+    names, skipped = walk_images(root, follow_links=follow_links)
+    loops = [n for n, why in skipped if why == "loop"]
+    outside = [n for n, why in skipped if why == "outside"]
+    if loops:
         logger.warning("%s: skipped %d symlinked folder(s) that lead back into folders already listed: %s",
-                       root, len(skipped), ", ".join(skipped[:5]) + (" …" if len(skipped) > 5 else ""))
+                       root, len(loops), _some(loops))
+    if outside:
+        logger.warning("%s: skipped %d symbolic link(s) that lead outside the image folder: %s (pass "
+                       "--follow-links to follow them)", root, len(outside), _some(outside))
     if not names:
         raise PairsError(f"{root}: no images found (looked for {', '.join(IMAGE_EXTENSIONS)} in it and its "
-                         f"sub-folders); point --images at the image root")
-    return sorted(names, key=_natural_key)
+                         f"sub-folders{'; links leading outside it were skipped' if outside else ''}); point "
+                         f"--images at the image root")
+    return names
+
+
+def _some(names: Sequence[str], k: int = 5) -> str:
+    return ", ".join(names[:k]) + (" …" if len(names) > k else "")
 
 
 def unique_pairs(pairs: Iterable[Pair]) -> List[Pair]:
@@ -312,11 +323,16 @@ def pairs_from_spec(spec: str, image_dir: PathLike, names: Optional[Sequence[str
 
 
 def check_pairs(pairs: Sequence[Pair], image_dir: PathLike, names: Optional[Iterable[str]] = None,
-                source: str = "pairs") -> None:
+                source: str = "pairs", follow_links: bool = False, link_roots: Sequence[PathLike] = ()) -> None:
     """Every name must be an image under ``image_dir`` and free of whitespace (pairs files cannot
-    hold it); raises one PairsError naming the first offender."""
+    hold it); raises one PairsError naming the first offender. Unless ``follow_links``, a name
+    whose file lies outside ``image_dir`` (and ``link_roots``) once its links are resolved is
+    refused too."""
+    from .image import resolves_inside
+
     known = set(names) if names is not None else None
     root = Path(image_dir)
+    inside = [root, *link_roots]
     missing: List[str] = []
     for n in sorted({n for pair in pairs for n in pair}):
         if re.search(r"\s", n):
@@ -328,6 +344,9 @@ def check_pairs(pairs: Sequence[Pair], image_dir: PathLike, names: Optional[Iter
                              f"separators; fix the pairs")
         if (known is not None and n not in known) or (known is None and not (root / n).is_file()):
             missing.append(n)
+        elif not follow_links and not resolves_inside(root / n, inside):
+            raise PairsError(f"{root / n}: leads outside {root} through a symbolic link; pass --follow-links to "
+                             f"match it anyway, or copy the image into the folder")
     if missing:
         uniq = sorted(set(missing))
         raise PairsError(f"{source} names {len(uniq)} image(s) not found under {root}, e.g. {uniq[0]!r}; "

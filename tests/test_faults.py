@@ -152,10 +152,18 @@ def test_symlink_loops_are_listed_once_and_end(tmp_path, caplog):
     assert time.monotonic() - t < 10
     assert names == ["01.jpg", "02.jpg", "sub/03.jpg"]
     assert "skipped 3 symlinked folder(s)" in caplog.text and "loop" in caplog.text
-    # a link to a folder outside the root is followed (an ordinary way to assemble an image set)
+    # a link to a folder or file outside the root is skipped with a word, followed only when asked
     other = _images(tmp_path, 1, name="elsewhere")
     (imgs / "more").symlink_to(other, target_is_directory=True)
-    assert "more/01.jpg" in list_images(imgs)
+    (imgs / "one.jpg").symlink_to(other / "01.jpg")
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="fmrt_sfm"):
+        assert list_images(imgs) == ["01.jpg", "02.jpg", "sub/03.jpg"]
+    assert "skipped 2 symbolic link(s) that lead outside" in caplog.text and "--follow-links" in caplog.text
+    assert list_images(imgs, follow_links=True) == ["01.jpg", "02.jpg", "more/01.jpg", "one.jpg", "sub/03.jpg"]
+    # a link that stays inside the root is followed
+    (imgs / "again.jpg").symlink_to("01.jpg")
+    assert "again.jpg" in list_images(imgs)
 
 
 # -- damaged outputs and changed inputs are redone -----------------------------------------------

@@ -68,6 +68,8 @@ def add_parser(sub):
     p.add_argument("--cache-mb", type=float, default=None,
                    help="memory for cached per-image features before spilling to disk (default 2048)")
     p.add_argument("--keep-raw", action="store_true", help="keep OUT/raw (per-pair raw matches) after success")
+    p.add_argument("--follow-links", action="store_true",
+                   help="follow symbolic links in --images that lead outside it (default: skipped, with a warning)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_cluster_args(p)
     p.set_defaults(func=run)
@@ -88,7 +90,7 @@ def run(args) -> int:
                     keypoint_adjustment=args.keypoint_adjustment)
     unquantized = []
     if args.unquantized:
-        names = list_images(args.images)
+        names = list_images(args.images, args.follow_links)
         for pat in args.unquantized:
             hits = [n for n in names if fnmatch.fnmatchcase(n, pat)]
             if not hits:
@@ -98,7 +100,8 @@ def run(args) -> int:
         r = run_match_stage(args.images, args.pairs, conf, args.out, cell_size=args.cell_size,
                             max_error=args.max_error, unquantized=unquantized, overwrite=args.overwrite,
                             device=args.device, cache_mb=DEFAULT_CACHE_MB if args.cache_mb is None else args.cache_mb,
-                            keep_raw=args.keep_raw, progress=not args.no_progress, client=client)
+                            keep_raw=args.keep_raw, progress=not args.no_progress, client=client,
+                            follow_links=args.follow_links)
     print(f"features: {r.features_path}")
     print(f"matches:  {r.matches_path}")
     print(f"pairs:    {r.pairs_path} ({r.num_pairs} pairs, {r.num_images} images)")

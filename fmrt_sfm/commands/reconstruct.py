@@ -43,6 +43,8 @@ def add_parser(sub):
     p.add_argument("--device", help="torch device for the matcher (default: cpu)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace a previous run's outputs in --out (only the files this command writes)")
+    p.add_argument("--follow-links", action="store_true",
+                   help="follow symbolic links in --images that lead outside it (default: skipped, with a warning)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_cluster_args(p)
     p.set_defaults(func=run)
@@ -62,7 +64,7 @@ def run(args) -> int:
                               weights=str(args.weights) if args.weights else None, resize=args.resize,
                               precision=args.precision, keypoint_adjustment=args.keypoint_adjustment,
                               min_num_inliers=args.min_inliers, plots=args.plots, device=args.device,
-                              mapping_threads=args.mapping_threads,
+                              mapping_threads=args.mapping_threads, follow_links=args.follow_links,
                               verbose=args.verbose)
     with cluster_client(args) as client:
         summary = reconstruct(args.images, out, opts, overwrite=args.overwrite, progress=not args.no_progress,

@@ -16,9 +16,16 @@ depend on (a *fingerprint*: inputs, options, versions) and which paths it wrote.
    - our state with another fingerprint, a damaged state, or output names present without a
      state → refused unless ``overwrite``. A state of a run that stopped before it wrote any
      output (it failed on its input) is replaced silently.
-3. **Overwrite removes only what the stage wrote**: the paths the state lists plus the stage's own
-   output names — never other files in ``OUT``, never an input. An ``OUT`` that is an input
-   folder, lies inside one, or would have an input inside one of its outputs is refused.
+3. **Overwrite removes only what the stage wrote**: the paths the state lists (inside the stage's
+   own output names) plus those names — never other files in ``OUT``, never an input. An ``OUT``
+   that is an input folder, lies inside one, or would have an input inside one of its outputs is
+   refused.
+5. **No links are followed inside OUT.** Before anything is decided, the stage's output names
+   are walked without following links: a symbolic link (other than the ones the stage itself
+   makes, ``own_links``), a FIFO, socket or device file there is refused with one line naming
+   it — nothing is written, read, locked or deleted through it. The lock is opened with
+   ``O_NOFOLLOW`` and must be a regular file with one name; removal unlinks regular files and
+   the stage's own links and removes empty folders, never a link's target.
 4. **Write the state once the inputs are accepted** (:meth:`StageRun.begin`). If the stage then
    fails before any output exists, the state (and a folder this run created) is removed, so the
    corrected command is not refused as "other inputs".
@@ -39,7 +46,7 @@ import fcntl
 import hashlib
 import json
 import os
-import shutil
+import stat
 import sys
 from contextlib import contextmanager
 from pathlib import Path
@@ -74,10 +81,20 @@ def fingerprint_diff(old: Mapping[str, Any], new: Mapping[str, Any]) -> str:
     return ", ".join(keys) or "format"
 
 
-def file_signature(path: PathLike) -> List[int]:
-    """[size, mtime_ns] of a file: what tells a re-run that an input or output changed."""
-    st = Path(path).stat()
-    return [int(st.st_size), int(st.st_mtime_ns)]
+SIGNATURE_SPAN = 64 * 1024  # bytes hashed at each end of a file by file_signature
+
+
+def file_signature(path: PathLike) -> List[Any]:
+    """[size, mtime_ns, sha256 of the first and last 64 KiB (16 hex digits)] of a file: what tells
+    a re-run that an input or output changed — also when its bytes changed and its size and
+    mtime were put back. Reads at most 128 KiB."""
+    with open(path, "rb") as f:
+        st = os.fstat(f.fileno())
+        h = hashlib.sha256(f.read(SIGNATURE_SPAN))
+        if st.st_size > SIGNATURE_SPAN:
+            f.seek(max(SIGNATURE_SPAN, st.st_size - SIGNATURE_SPAN))
+            h.update(f.read(SIGNATURE_SPAN))
+    return [int(st.st_size), int(st.st_mtime_ns), h.hexdigest()[:16]]
 
 
 def _within(p: Path, parent: Path) -> bool:
@@ -100,15 +117,76 @@ def check_out_against_inputs(out: Path, inputs: Sequence[PathLike], outputs: Seq
                                 f"writes; choose another {what}")
 
 
-def _remove(path: Path, protected: Sequence[Path]) -> None:
-    r = path.resolve() if not path.is_symlink() else path.parent.resolve() / path.name
+class ForeignLinkError(UserError):
+    """A symbolic link or special file inside the stage's outputs (never followed, never removed)."""
+
+
+def _foreign_entry(out: Path, rel: str, own_links: Sequence[str]) -> Optional[str]:
+    """Why ``out/rel`` (or anything under it) may not be written or removed by the stage, or None.
+    Walks with lstat only: nothing is followed."""
+    own = {Path(n).as_posix() for n in own_links}
+    stack = [Path(rel)]
+    while stack:
+        r = stack.pop()
+        p = out / r
+        try:
+            st = os.lstat(p)
+        except FileNotFoundError:
+            continue
+        except OSError as e:
+            return f"{p}: cannot be inspected ({e.strerror})"
+        if stat.S_ISLNK(st.st_mode):
+            if r.as_posix() in own:
+                continue
+            return (f"{p}: is a symbolic link, which fmrt-sfm never writes, reads or deletes through inside its "
+                    f"output folder; remove the link yourself (its target is not touched) or use another --out")
+        if stat.S_ISDIR(st.st_mode):
+            try:
+                stack.extend(r / e.name for e in os.scandir(p))
+            except OSError as e:
+                return f"{p}: cannot be listed ({e.strerror})"
+        elif not stat.S_ISREG(st.st_mode):
+            return f"{p}: is not a regular file (a FIFO, socket or device); remove it or use another --out"
+    return None
+
+
+def check_no_links(out: Path, names: Sequence[str], own_links: Sequence[str] = ()) -> None:
+    """Refuse (one line) a link or special file at or below any of ``names`` in ``out``."""
+    for n in names:
+        why = _foreign_entry(out, n, own_links)
+        if why:
+            raise ForeignLinkError(why)
+
+
+def _remove(path: Path, protected: Sequence[Path], out: Path, own_links: Sequence[str] = ()) -> None:
+    """Remove one output (a file, or a folder bottom-up) without following any link: regular files
+    and the stage's own links are unlinked, folders removed once empty; a foreign link or special
+    file stops the removal before anything is deleted."""
+    rel = path.relative_to(out).as_posix()
+    why = _foreign_entry(out, rel, own_links)
+    if why:
+        raise ForeignLinkError(why)
+    real_out = out.resolve()
+    if not _within(path.parent.resolve(), real_out):
+        raise UserError(f"{path}: lies outside {out} once its folders are resolved; not removed")
+    r = path.parent.resolve() / path.name
     for p in protected:
         if _within(p, r):
             raise UserError(f"{path}: not removed because it holds the input {p}; remove it yourself")
-    if path.is_symlink() or path.is_file():
-        path.unlink()
-    elif path.is_dir():
-        shutil.rmtree(path)
+    st = os.lstat(path)
+    if not stat.S_ISDIR(st.st_mode):
+        os.unlink(path)
+        return
+    for root, dirs, files in os.walk(path, topdown=False, followlinks=False):
+        for f in files:
+            os.unlink(os.path.join(root, f))
+        for d in dirs:
+            q = os.path.join(root, d)
+            if os.path.islink(q):
+                os.unlink(q)  # one of the stage's own links (others were refused above)
+            else:
+                os.rmdir(q)
+    os.rmdir(path)
 
 
 class StageRun:
@@ -163,9 +241,9 @@ class StageRun:
         return any((self.out / n).exists() for n in self.outputs if (self.out / n) != self.state_path)
 
 
-def _read_lock_holder(path: Path) -> str:
+def _read_lock_holder(fd: int) -> str:
     try:
-        pid = path.read_text().strip()
+        pid = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
     except OSError:
         return ""
     return f" (pid {pid})" if pid.isdigit() else ""
@@ -175,7 +253,8 @@ def _read_lock_holder(path: Path) -> str:
 def open_stage(out: PathLike, stage: str, state_format: str, fingerprint: Dict[str, Any], *,
                outputs: Sequence[str], overwrite: bool = False, inputs: Sequence[PathLike] = (),
                state_file: Optional[str] = None, what: str = "--out",
-               upgrade: Optional[Callable[[Dict[str, Any]], Optional[Dict[str, Any]]]] = None) -> Iterator[StageRun]:
+               upgrade: Optional[Callable[[Dict[str, Any]], Optional[Dict[str, Any]]]] = None,
+               own_links: Sequence[str] = ()) -> Iterator[StageRun]:
     """Open ``out`` for one run of ``stage`` under the rules of the module doc.
 
     ``outputs``: names (relative to ``out``) of the files and folders this stage writes, the state
@@ -200,12 +279,8 @@ def open_stage(out: PathLike, stage: str, state_format: str, fingerprint: Dict[s
     except OSError as e:
         raise UserError(f"{what} {out}: cannot create the folder ({e.strerror}); choose another {what}") from e
     lock_path = out / f".{stage}.lock"
-    lock_existed = lock_path.exists()
-    try:
-        lock = open(lock_path, "a+")
-    except OSError as e:
-        _cleanup(created, None)
-        raise UserError(f"{what} {out}: cannot write into the folder ({e.strerror}); choose another {what}") from e
+    lock_existed = os.path.lexists(lock_path)
+    lock = _open_lock(lock_path, created, what)
     run: Optional[StageRun] = None
     try:
         try:
@@ -213,14 +288,13 @@ def open_stage(out: PathLike, stage: str, state_format: str, fingerprint: Dict[s
         except OSError as e:
             if e.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
                 raise
-            raise StageBusyError(f"{out}: another fmrt-sfm {stage} run{_read_lock_holder(lock_path)} is writing "
+            raise StageBusyError(f"{out}: another fmrt-sfm {stage} run{_read_lock_holder(lock)} is writing "
                                  f"this folder; wait for it to finish or use another {what}") from None
-        lock.seek(0)
-        lock.truncate()
-        lock.write(str(os.getpid()))
-        lock.flush()
+        os.ftruncate(lock, 0)
+        os.pwrite(lock, str(os.getpid()).encode(), 0)
+        check_no_links(out, outputs, own_links)
         previous = _decide(out, stage, state_format, fingerprint, state_file, outputs, overwrite, inputs, what,
-                           upgrade)
+                           upgrade, own_links)
         run = StageRun(out, stage, state_format, fingerprint, state_file, outputs, previous)
         yield run
     except BaseException:
@@ -230,18 +304,50 @@ def open_stage(out: PathLike, stage: str, state_format: str, fingerprint: Dict[s
             if run is not None and run.begun and state.is_file():
                 state.unlink()
             if not isinstance(sys.exc_info()[1], StageBusyError):
-                if not lock_existed and not created and lock_path.exists():
+                if not lock_existed and not created and _is_regular(lock_path):
                     lock_path.unlink()
                 _cleanup(created, lock_path)
         raise
     finally:
-        lock.close()
+        os.close(lock)
+
+
+def _is_regular(p: Path) -> bool:
+    try:
+        return stat.S_ISREG(os.lstat(p).st_mode)
+    except OSError:
+        return False
+
+
+def _open_lock(lock_path: Path, created: List[Path], what: str) -> int:
+    """The lock file's descriptor: created with O_EXCL, or an existing one opened with O_NOFOLLOW
+    that must be a regular file with one name (a link or a hard link to another file is refused)."""
+    flags = os.O_RDWR | os.O_CLOEXEC | os.O_NOFOLLOW
+    try:
+        try:
+            fd = os.open(lock_path, flags | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            fd = os.open(lock_path, flags)
+    except OSError as e:
+        _cleanup(created, None)
+        if e.errno == errno.ELOOP:
+            raise ForeignLinkError(f"{lock_path}: the lock file is a symbolic link, which fmrt-sfm never follows; "
+                                   f"remove it (its target is not touched) or use another {what}") from None
+        raise UserError(f"{what} {lock_path.parent}: cannot write into the folder ({e.strerror}); "
+                        f"choose another {what}") from e
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:
+        os.close(fd)
+        raise ForeignLinkError(f"{lock_path}: the lock file is not a regular file of this folder alone "
+                               f"({'a hard link' if stat.S_ISREG(st.st_mode) else 'a special file'}); remove it "
+                               f"or use another {what}")
+    return fd
 
 
 def _cleanup(created: List[Path], lock_path: Optional[Path]) -> None:
     if not created:
         return
-    if lock_path is not None and lock_path.exists():
+    if lock_path is not None and _is_regular(lock_path):
         lock_path.unlink()
     for d in created:  # deepest first
         try:
@@ -252,21 +358,24 @@ def _cleanup(created: List[Path], lock_path: Optional[Path]) -> None:
 
 def _decide(out: Path, stage: str, state_format: str, fingerprint: Dict[str, Any], state_file: str,
             outputs: Sequence[str], overwrite: bool, inputs: Sequence[PathLike], what: str,
-            upgrade: Optional[Callable[[Dict[str, Any]], Optional[Dict[str, Any]]]] = None
-            ) -> Optional[Dict[str, Any]]:
+            upgrade: Optional[Callable[[Dict[str, Any]], Optional[Dict[str, Any]]]] = None,
+            own_links: Sequence[str] = ()) -> Optional[Dict[str, Any]]:
     """The previous state to resume from (same fingerprint), or None after clearing the way."""
     state_path = out / state_file
     state = read_json_or_none(state_path) if state_path.is_file() else None
     if upgrade is not None and isinstance(state, dict) and state.get("format") != state_format:
         state = upgrade(state) or state
-    present = [n for n in outputs if (out / n).exists() and n != state_file]
+    present = [n for n in outputs if os.path.lexists(out / n) and n != state_file]
     protected = [Path(i).resolve() for i in inputs]
     if state_path.is_file():
         ours = isinstance(state, dict) and state.get("format") == state_format
         if ours and state.get("fingerprint_sha256") == fingerprint_sha(fingerprint) and not overwrite:
             logger.info("%s: resuming a %s run with the same inputs (%s)", out, stage, state.get("status"))
             return state
-        listed = [n for n in (state.get("outputs", []) if ours else []) if isinstance(n, str)]
+        # a state lists only paths inside the stage's own output names; anything else is ignored
+        tops = {Path(n).parts[0] for n in outputs}
+        listed = [n for n in (state.get("outputs", []) if ours else []) if isinstance(n, str) and n
+                  and not Path(n).is_absolute() and ".." not in Path(n).parts and Path(n).parts[0] in tops]
         stale = ours and state.get("status") != "done" and not present
         if not (overwrite or stale):
             if not ours:
@@ -279,10 +388,8 @@ def _decide(out: Path, stage: str, state_format: str, fingerprint: Dict[str, Any
             logger.info("--overwrite: removing the previous %s outputs in %s", stage, out)
         for n in sorted(set(outputs) | set(listed)):
             target = out / n
-            if ".." in Path(n).parts or Path(n).is_absolute():
-                continue  # a state never lists paths outside its folder; ignore one that does
-            if target.exists() or target.is_symlink():
-                _remove(target, protected)
+            if os.path.lexists(target):
+                _remove(target, protected, out, own_links)
         return None
     if present:
         if not overwrite:
@@ -290,5 +397,5 @@ def _decide(out: Path, stage: str, state_format: str, fingerprint: Dict[str, Any
                                     f"run with these inputs; pass --overwrite to replace them, or use another {what}")
         logger.info("--overwrite: removing %s in %s", ", ".join(present), out)
         for n in present:
-            _remove(out / n, protected)
+            _remove(out / n, protected, out, own_links)
     return None

@@ -111,8 +111,9 @@ def sha(obj: Any) -> str:
 
 
 def file_signature(p: Path) -> List[Any]:
-    st = p.stat()
-    return [str(p.resolve()), st.st_size, int(st.st_mtime_ns)]
+    from ..io.stage import file_signature as signature
+
+    return [str(p.resolve()), *signature(p)]
 
 
 def matcher_conf(opts: LocalizeOptions) -> Dict[str, Any]:
@@ -254,6 +255,11 @@ class ImageSpace:
                     raise UserError(f"{p}: exists and is not a symlink; remove it or use another --out")
                 p.symlink_to(target, target_is_directory=True)
 
+    @property
+    def link_roots(self) -> List[Path]:
+        """The folders the image root's own links lead to (the match stage reads through them)."""
+        return [self.db_dir, self.query_dir] if self.linked else []
+
     def db(self, name: str) -> str:
         return self.db_prefix + name
 
@@ -346,7 +352,8 @@ def open_output(out: Path, fingerprint: Dict[str, Any], overwrite: bool, inputs:
     from ..io.stage import open_stage
 
     return open_stage(out, "localize", STATE_FORMAT, fingerprint, outputs=OUTPUTS, inputs=inputs,
-                      overwrite=overwrite, state_file=STATE_FILE, upgrade=_legacy_state)
+                      overwrite=overwrite, state_file=STATE_FILE, upgrade=_legacy_state,
+                      own_links=(f"{LINK_DIR}/db", f"{LINK_DIR}/query"))
 
 
 def run_matching(space: ImageSpace, retrieved: Mapping[str, Sequence[str]], opts: LocalizeOptions, out: Path,
@@ -364,12 +371,12 @@ def run_matching(space: ImageSpace, retrieved: Mapping[str, Sequence[str]], opts
     unq = sorted({space.query(q) for q in retrieved})
     try:
         return run_match_stage(space.root, pairs, conf, out / MATCH_DIR, unquantized=unq, device=opts.device,
-                               progress=progress, client=client)
+                               progress=progress, client=client, link_roots=space.link_roots)
     except OutputExistsError:
         if not overwrite:
             raise
         return run_match_stage(space.root, pairs, conf, out / MATCH_DIR, unquantized=unq, device=opts.device,
-                               overwrite=True, progress=progress, client=client)
+                               overwrite=True, progress=progress, client=client, link_roots=space.link_roots)
 
 
 # -- the batch -----------------------------------------------------------------------------------

@@ -70,6 +70,7 @@ class ReconstructOptions:
     # mapping differs from run to run; 1 makes the whole reconstruction bit-reproducible
     mapping_threads: int = -1
     auto_exhaustive_max: int = 40  # "auto" pairs: exhaustive up to this many images, else retrieval:20
+    follow_links: bool = False  # follow symbolic links in the image folder that lead outside it
     verbose: bool = False
 
 
@@ -78,8 +79,9 @@ def _sha(obj: Any) -> str:
 
 
 def _file_sig(p: Path) -> List[Any]:
-    st = p.stat()
-    return [p.name, st.st_size, int(st.st_mtime_ns)]
+    from ..io.stage import file_signature
+
+    return [p.name, *file_signature(p)]
 
 
 def matcher_conf(opts: ReconstructOptions) -> Dict[str, Any]:
@@ -149,12 +151,12 @@ def _plot_pairs(image_dir: Path, features: Path, matches: Path, db_path: Path, i
     return written
 
 
-def list_reconstruct_images(image_dir: Path) -> List[str]:
+def list_reconstruct_images(image_dir: Path, follow_links: bool = False) -> List[str]:
     """The images of ``image_dir`` by the project's one listing rule, refusing formats COLMAP's
     image reader does not take (it needs each image's size and EXIF)."""
     from ..pairs import list_images
 
-    names = list_images(image_dir)
+    names = list_images(image_dir, follow_links)
     webp = [n for n in names if n.lower().endswith(COLMAP_UNREADABLE)]
     if webp:
         raise UserError(f"{image_dir / webp[0]}: COLMAP cannot read WebP images ({len(webp)} here); convert them to "
@@ -191,14 +193,14 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
     image_dir, out = Path(image_dir), Path(out_dir)
     if not image_dir.is_dir():
         raise UserError(f"{image_dir}: image folder not found; pass the folder that holds the photos")
-    names = list_reconstruct_images(image_dir)
+    names = list_reconstruct_images(image_dir, opts.follow_links)
     if len(names) < 2:
         raise UserError(f"{image_dir}: found {len(names)} image; a reconstruction needs at least 2")
     from ..matchers.registry import default_precision_dropped
 
     conf = matcher_conf(opts)
     options_fp = {k: v for k, v in default_precision_dropped(asdict(opts)).items()
-                  if k not in ("plots", "verbose", "device", "mapping_threads")
+                  if k not in ("plots", "verbose", "device", "mapping_threads", "follow_links")
                   and not (k == "keypoint_adjustment" and v is None)}  # runs from before it existed resume
     options_fp.update(images=sorted(names), version=__version__, image_dir=str(image_dir.resolve()))
     inputs: List[Path] = [image_dir]
@@ -237,7 +239,7 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
         t = time.time()
         match_dir = Path(opts.matches) if opts.matches else out / "matches"
         mres = run_match_stage(image_dir, pairs, conf, match_dir, device=opts.device, progress=progress,
-                               client=client)
+                               client=client, follow_links=opts.follow_links)
         times["matching"] = time.time() - t
         feats, matches = mres.features_path, mres.matches_path
 
