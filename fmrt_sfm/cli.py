@@ -32,8 +32,15 @@ COMMANDS = {
 }
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """Usage errors as one line (the full usage is one ``--help`` away); sub-parsers inherit it."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="fmrt-sfm", description="FMRT feature matching for SfM and visual localization.")
+    parser = OneLineParser(prog="fmrt-sfm", description="FMRT feature matching for SfM and visual localization.")
     parser.add_argument("--version", action="version", version=f"fmrt-sfm {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
@@ -112,6 +119,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     except OSError as e:
         if e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
             print(f"fmrt-sfm {args.command}: error: {_disk_full_message(e)}", file=sys.stderr)
+            return 2
+        if e.errno in (errno.EACCES, errno.EPERM, errno.EROFS) and e.filename:
+            print(f"fmrt-sfm {args.command}: error: {e.filename}: {e.strerror}; check the permissions of the "
+                  f"file and its folder, or choose another path", file=sys.stderr)
             return 2
         raise
 

@@ -28,6 +28,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from .errors import UserError
+from .log import logger
 
 Pair = Tuple[str, str]
 INSTALL_HINT = 'install the optional extra: pip install "fmrt-sfm[distributed]"'
@@ -176,8 +177,46 @@ def make_client(workers: Optional[int] = None, cluster: Optional[str] = None):
                             f"`dask scheduler` and workers with `dask worker {cluster}`") from None
     if not workers or workers < 1:
         raise UserError(f"--workers {workers}: give a number of worker processes ≥ 1")
-    lc = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True, dashboard_address=None)
+    lc = LocalCluster(n_workers=local_workers(int(workers)), threads_per_worker=1, processes=True,
+                      dashboard_address=None)
     return Client(lc)
+
+
+# A worker process's memory: Python, torch and a matcher's weights plus one pair at ~840 px
+# (FMRT's fine windows dominate; fmrt_sfm.matchers.fmrt.FMRTMatcher.memory_estimate).
+WORKER_MEMORY = 2 * 2 ** 30
+
+
+def local_workers(requested: int) -> int:
+    """``requested`` capped at the cores (a worker runs one thread: more workers than cores only
+    add memory) and at the memory available for :data:`WORKER_MEMORY` each; says so when capped."""
+    from .image import available_memory
+
+    cores = os.cpu_count() or 1
+    mem = available_memory()
+    by_mem = max(1, int(mem // WORKER_MEMORY)) if mem else requested
+    n = max(1, min(requested, cores, by_mem))
+    if n < requested:
+        logger.warning("--workers %d: starting %d worker process(es) (%d core(s); ≈ %.1f GiB each, %s available)",
+                       requested, n, cores, WORKER_MEMORY / 2 ** 30,
+                       f"{mem / 2 ** 30:.1f} GiB" if mem else "unknown memory")
+    return n
+
+
+CLUSTER_SCHEMES = ("tcp", "tls", "inproc", "ucx", "ws", "wss")
+
+
+def check_cluster_address(address: str) -> str:
+    """``scheme://host:port`` with a scheme Dask speaks and a port in 1-65535, else one line."""
+    scheme, sep, rest = address.partition("://")
+    host, _, port = rest.rpartition(":")
+    ok = bool(sep) and scheme in CLUSTER_SCHEMES and bool(host) and port.isdigit() and 0 < int(port) < 65536
+    if scheme == "inproc" and sep and rest:
+        ok = True
+    if not ok:
+        raise UserError(f"--cluster {address!r}: expected a Dask scheduler address SCHEME://HOST:PORT with SCHEME "
+                        f"one of {', '.join(CLUSTER_SCHEMES)} and a port 1-65535, e.g. tcp://host:8786")
+    return address
 
 
 def chunks_by_image(pairs: Sequence[Pair], size: int) -> List[List[Pair]]:

@@ -56,3 +56,29 @@ def fundamental_matrix(pts0: np.ndarray, pts1: np.ndarray, max_error: float, see
     if r is None:
         return None
     return np.asarray(r["F"], np.float64), int(r["num_inliers"])
+
+
+def check_camera(cam, where: str) -> None:
+    """Refuse, with one line naming ``where``, a camera (pycolmap.Camera) that cannot be a real
+    one: a non-positive size, non-finite parameters, or a focal length ≤ 0 (a negative focal
+    length gives a pose turned by 180°, NaN a failed PnP, neither says why)."""
+    from .errors import UserError
+
+    params = np.asarray(cam.params, np.float64)
+    if int(cam.width) <= 0 or int(cam.height) <= 0:
+        raise UserError(f"{where}: camera size {int(cam.width)}×{int(cam.height)} must be positive")
+    if not np.all(np.isfinite(params)):
+        raise UserError(f"{where}: camera parameters {params.tolist()} must be finite numbers")
+    focal = params[list(cam.focal_length_idxs())]
+    if np.any(focal <= 0):
+        raise UserError(f"{where}: focal length {focal.tolist()} must be positive (pixels)")
+
+
+def check_camera_model(model: str, where: str) -> str:
+    """``model`` if it names a COLMAP camera model, else one line listing the names."""
+    from .errors import UserError
+
+    names = [n for n in pycolmap.CameraModelId.__members__ if n != "INVALID"]
+    if model not in names:
+        raise UserError(f"{where}: unknown camera model {model!r}; COLMAP's models are {', '.join(names)}")
+    return model

@@ -61,10 +61,123 @@ def _size(n: float) -> str:
     return f"{n / 2 ** 30:.1f} GiB" if n >= 2 ** 30 else f"{n / 2 ** 20:.0f} MiB"
 
 
+def header_size(path: Union[str, Path]) -> Optional[Tuple[int, int]]:
+    """(W, H) from an image file's header alone (JPEG, PNG, BMP, PNM, TIFF, WebP), reading a few
+    KiB; None when the format is not one of these or the header cannot be parsed. The decoders
+    allocate by these numbers, so they are what a memory check must look at before decoding."""
+    import struct
+
+    try:
+        with open(path, "rb") as f:
+            head = f.read(32)
+            if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
+                return struct.unpack(">II", head[16:24])
+            if head[:2] == b"BM" and len(head) >= 26:
+                w, h = struct.unpack("<ii", head[18:26])
+                return abs(w), abs(h)
+            if head[:4] == b"RIFF" and head[8:12] == b"WEBP":
+                f.seek(12)
+                chunk = f.read(30)
+                kind = chunk[:4]
+                if kind == b"VP8X":
+                    return (1 + int.from_bytes(chunk[12:15], "little"), 1 + int.from_bytes(chunk[15:18], "little"))
+                if kind == b"VP8L":
+                    b = int.from_bytes(chunk[9:13], "little")
+                    return (b & 0x3FFF) + 1, ((b >> 14) & 0x3FFF) + 1
+                if kind == b"VP8 ":
+                    w, h = struct.unpack("<HH", chunk[14:18])
+                    return w & 0x3FFF, h & 0x3FFF
+                return None
+            if head[:2] in (b"II", b"MM") and head[2:4] in (b"*\x00", b"\x00*"):
+                return _tiff_size(f, "<" if head[:2] == b"II" else ">")
+            if head[:1] == b"P" and head[1:2] in b"123456" and len(head) > 2:
+                f.seek(2)
+                return _pnm_size(f.read(4096))
+            if head[:2] == b"\xff\xd8":
+                return _jpeg_size(f)
+    except (OSError, struct.error, ValueError):
+        return None
+    return None
+
+
+def _jpeg_size(f) -> Optional[Tuple[int, int]]:
+    import struct
+
+    f.seek(2)
+    for _ in range(10000):  # segments before the frame header (APPn, DQT, ...)
+        b = f.read(1)
+        while b == b"\xff":
+            b = f.read(1)
+        if not b:
+            return None
+        marker = b[0]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            continue
+        seg = f.read(2)
+        if len(seg) < 2:
+            return None
+        length = struct.unpack(">H", seg)[0]
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            sof = f.read(5)
+            h, w = struct.unpack(">HH", sof[1:5])
+            return w, h
+        if length < 2:
+            return None
+        f.seek(length - 2, 1)
+    return None
+
+
+def _tiff_size(f, e: str) -> Optional[Tuple[int, int]]:
+    import struct
+
+    f.seek(4)
+    (ifd,) = struct.unpack(e + "I", f.read(4))
+    f.seek(ifd)
+    (n,) = struct.unpack(e + "H", f.read(2))
+    w = h = None
+    for _ in range(min(n, 4096)):
+        tag, typ, _count, value = struct.unpack(e + "HHI4s", f.read(12))
+        v = struct.unpack(e + ("H" if typ == 3 else "I"), value[:2] if typ == 3 else value)[0]
+        if tag == 256:
+            w = v
+        elif tag == 257:
+            h = v
+    return (w, h) if w is not None and h is not None else None
+
+
+def _pnm_size(data: bytes) -> Optional[Tuple[int, int]]:
+    tokens = []
+    for line in data.split(b"\n"):
+        line = line.split(b"#", 1)[0]
+        tokens += line.split()
+        if len(tokens) >= 2:
+            return int(tokens[0]), int(tokens[1])
+    return None
+
+
+# Bytes per pixel while read_image decodes: the BGR decode plus the RGB copy (colour) or the gray
+# conversion; a 20000×20000 PNG is ≈ 2.8 GB in colour.
+DECODE_BYTES_PER_PIXEL = {False: 7, True: 4}
+
+
+def check_decode_memory(path: Union[str, Path], grayscale: bool = False) -> Optional[Tuple[int, int]]:
+    """Refuse (one line with the estimate) an image whose header says that decoding it needs more
+    memory than is available; returns the header's (W, H), or None when the format has no
+    header :func:`header_size` reads."""
+    size = header_size(path)
+    if size is None:
+        return None
+    w, h = size
+    check_memory(int(w) * int(h) * DECODE_BYTES_PER_PIXEL[bool(grayscale)], f"{path}: decoding this {w}×{h} image",
+                 "downscale the image (e.g. `mogrify -resize 8000x8000\\> FILE`) or use a machine with more memory")
+    return size
+
+
 def decoded_size(path: Union[str, Path]) -> Tuple[int, int]:
     """(W, H) of an image file, decoding it at 1/8 size where the codec allows (a full decode for
     tiny images, which the reduced decoders reject); one clear error if it cannot be decoded."""
     path = Path(path)
+    check_decode_memory(path, grayscale=True)
     try:
         data = np.fromfile(str(path), dtype=np.uint8)
     except OSError as e:
@@ -172,6 +285,7 @@ def read_image(path: Union[str, Path], grayscale: bool = False) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise ImageReadError(f"{path}: image file not found")
+    check_decode_memory(path, grayscale)
     data = np.fromfile(str(path), dtype=np.uint8)
     # Always decode colour: the decoders' own grayscale paths (libjpeg's Y channel, libpng's
     # rgb_to_gray) differ from cvtColor by up to 10 levels, and a file must give the same pixels

@@ -210,21 +210,42 @@ def _resolve_pairs(pairs: Union[str, Sequence[Pair]], image_dir: Path, progress:
     return unique_pairs(out), "pairs"
 
 
+# exhaustive pairs above this count get a warning with the time they would take
+MANY_PAIRS = 2000
+
+
+def warn_many_pairs(pairs: Sequence[Pair], names: Sequence[str], matcher: BaseMatcher, source: str) -> None:
+    """One warning when an exhaustive pair list is large for a per-pair matcher: how many pairs,
+    about how long, and what ``--pairs auto`` would match instead."""
+    if "exhaustive" not in source or len(pairs) <= MANY_PAIRS or matcher.cost_model != "per-pair":
+        return
+    from .pairs import AUTO_EXHAUSTIVE_MAX, AUTO_RETRIEVAL_K
+
+    k = min(AUTO_RETRIEVAL_K, len(names) - 1)
+    est = f"; ≈ {len(pairs) * matcher.seconds_per_pair / 3600:.1f} h at ≈ {matcher.seconds_per_pair:g} s per pair " \
+          f"on 2 CPU cores" if matcher.seconds_per_pair else ""
+    logger.warning("%s: %d pairs for %d images%s. `--pairs retrieval:%d` (what reconstruct's `auto` picks above "
+                   "%d images) would match at most %d", source, len(pairs), len(names), est, k, AUTO_EXHAUSTIVE_MAX,
+                   len(names) * k)
+
+
 def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf: Union[str, Mapping, None],
                     out_dir: PathLike, *, matcher: Optional[BaseMatcher] = None,
                     cell_size: Optional[float] = None, max_error: Optional[float] = None,
                     unquantized: Collection[str] = (), overwrite: bool = False,
                     device: Union[str, torch.device, None] = None, cache_mb: float = DEFAULT_CACHE_MB,
                     keep_raw: bool = False, progress: bool = True, client=None, follow_links: bool = False,
-                    link_roots: Sequence[PathLike] = ()) -> MatchResult:
+                    link_roots: Sequence[PathLike] = (), pairs_source: Optional[str] = None) -> MatchResult:
     """Match image pairs into hloc-layout files. See :func:`match_images_dir` for the arguments;
     returns a :class:`MatchResult` with paths and timing/caching statistics. Images reached
     through a symbolic link that leads outside ``image_dir`` (and ``link_roots``) are refused
-    unless ``follow_links``."""
+    unless ``follow_links``. ``pairs_source`` names where a pair list came from in messages
+    (e.g. ``--pairs exhaustive``)."""
     image_dir, out = Path(image_dir), Path(out_dir)
     if not image_dir.is_dir():
         raise UserError(f"{image_dir}: image folder not found; pass the folder that holds the images")
     pairs, source = _resolve_pairs(pairs, image_dir, progress, follow_links)
+    source = pairs_source or source
     if not pairs:
         raise UserError(f"{source}: no pairs to match (need at least two images)")
     check_pairs(pairs, image_dir, source=source, follow_links=follow_links, link_roots=link_roots)
@@ -245,6 +266,7 @@ def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf
         device = resolve_device(device)
         if device is not None:
             matcher = matcher.to(device)
+    warn_many_pairs(pairs, names, matcher, source)
     cell_size = float(conf["cell_size"] if cell_size is None else cell_size)
     max_error = float(conf["max_error"] if max_error is None else max_error)
     if matcher.detector_free and (cell_size <= 0 or max_error < 0):
@@ -284,6 +306,8 @@ def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf
 
             check_memory(need, f"{big[2]} ({big[0]}×{big[1]} px) with {conf.get('output') or conf['model']['name']}",
                          "pass a smaller --resize (e.g. 1600), or match on a machine with more memory")
+            logger.info("memory estimate: ≈ %.1f GiB per pair for the largest image, %s (%d×%d px)",
+                        need / 2 ** 30, big[2], big[0], big[1])
         images = {n: file_signature(image_dir / n) for n in names}
         before = (run.previous or {}).get("images") or {}
         changed = sorted(n for n in names if n in before and list(before[n]) != images[n])

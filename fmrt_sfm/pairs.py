@@ -30,8 +30,12 @@ from .log import logger
 from .errors import UserError
 from .image import IMAGE_EXTENSIONS, natural_key, walk_images
 from .io.atomic import write_text_atomic
+from .io.text import read_lines
 
 Pair = Tuple[str, str]
+# `reconstruct --pairs auto`: exhaustive up to this many images, else retrieval with this K
+AUTO_EXHAUSTIVE_MAX = 40
+AUTO_RETRIEVAL_K = 20
 PathLike = Union[str, Path]
 
 
@@ -116,9 +120,9 @@ def read_pairs_file(path: PathLike) -> List[Pair]:
         raise PairsError(f"{path}: pairs file not found")
     pairs = []
     try:
-        lines = path.read_text().splitlines()
-    except UnicodeDecodeError as e:
-        raise PairsError(f"{path}: not a text pairs file ({e})") from e
+        lines = read_lines(path, "pairs file")
+    except UserError as e:
+        raise PairsError(str(e)) from None
     for i, line in enumerate(lines, 1):
         s = line.strip()
         if not s or s.startswith("#"):

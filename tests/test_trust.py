@@ -188,3 +188,161 @@ def test_an_image_changed_with_its_size_and_mtime_put_back_is_matched_again(tmp_
         r = run_match_stage(imgs, "exhaustive", SIFT, out, progress=False)
     assert "1 image(s) changed since they were matched" in caplog.text
     assert not r.stats.get("up_to_date")
+
+
+# -- resource exhaustion from small inputs --------------------------------------------------------
+def _png_header_only(path: Path, w: int, h: int) -> Path:
+    """A PNG whose header claims w×h pixels (its data is a stub: the header is what decoders size by)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64))
+                     + chunk(b"IEND", b""))
+    return path
+
+
+def test_an_image_too_large_to_decode_is_refused_from_its_header(tmp_path):
+    from fmrt_sfm.image import decoded_size, header_size, read_image
+
+    p = _png_header_only(tmp_path / "huge.png", 200_000, 200_000)  # 40 G px: ≈ 280 GB to decode
+    assert header_size(p) == (200_000, 200_000)
+    for read in (lambda: read_image(p), lambda: read_image(p, grayscale=True), lambda: decoded_size(p)):
+        with pytest.raises(UserError) as e:
+            read()
+        assert "200000×200000" in _one_line(e.value) and "memory" in str(e.value) and str(p) in str(e.value)
+
+
+def test_a_scene_info_whose_members_unpack_beyond_the_bound_is_refused_before_reading(tmp_path, monkeypatch):
+    import zipfile
+
+    import numpy as np
+
+    from fmrt_sfm.datasets import safe_pickle
+    from fmrt_sfm.datasets.common import DatasetError
+
+    p = tmp_path / "scene.npz"
+    np.savez_compressed(p, depth=np.zeros((1024, 1024, 8), np.float32))  # 32 MiB unpacked, ~30 KiB packed
+    assert p.stat().st_size < 2 ** 20
+    monkeypatch.setattr(safe_pickle, "MAX_SCENE_INFO_BYTES", 16 * 2 ** 20)
+    with pytest.raises(DatasetError) as e:
+        safe_pickle.load_npz_or_pickle(p)
+    assert "more than a scene-info file holds" in _one_line(e.value)
+    # a member whose .npy header claims more than the member holds is refused, not allocated
+    bad = tmp_path / "bad.npz"
+    with zipfile.ZipFile(bad, "w") as z:
+        header = np.lib.format.header_data_from_array_1_0(np.zeros(1, np.float64))
+        header["shape"] = (2 ** 40,)
+        import io
+
+        buf = io.BytesIO()
+        np.lib.format.write_array_header_1_0(buf, header)
+        z.writestr("pairs.npy", buf.getvalue() + b"\0" * 64)
+    with pytest.raises(DatasetError) as e:
+        safe_pickle.load_npz_or_pickle(bad)
+    assert "header claims" in _one_line(e.value)
+
+
+def test_more_workers_than_cores_are_capped_with_a_word(caplog):
+    from fmrt_sfm.cluster import local_workers
+
+    with caplog.at_level("WARNING", logger="fmrt_sfm"):
+        n = local_workers(1000)
+    assert 1 <= n <= (os.cpu_count() or 1)
+    assert "--workers 1000: starting" in caplog.text
+
+
+def test_a_large_exhaustive_pair_list_for_a_per_pair_matcher_gets_a_warning(caplog):
+    from fmrt_sfm.match import MANY_PAIRS, warn_many_pairs
+    from fmrt_sfm.matchers.registry import load_matcher  # the plugin path a user takes
+    from fmrt_sfm.pairs import pairs_exhaustive
+
+    names = [f"{i:03d}.jpg" for i in range(300)]
+    pairs = pairs_exhaustive(names)
+    assert len(pairs) == 44850 > MANY_PAIRS
+    matcher = load_matcher("fmrt")
+    with caplog.at_level("WARNING", logger="fmrt_sfm"):
+        warn_many_pairs(pairs, names, matcher, "--pairs exhaustive")
+    assert "44850 pairs for 300 images" in caplog.text and "h at" in caplog.text
+    assert "retrieval:20" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="fmrt_sfm"):
+        warn_many_pairs(pairs, names, load_matcher("sift-opencv"), "--pairs exhaustive")  # per-image cost
+    assert caplog.text == ""
+
+
+# -- every bad option is one line before any work --------------------------------------------------
+@pytest.mark.parametrize("extra,expect", [
+    (["--min-inliers", "-1"], "--min-inliers"),
+    (["--plots", "-1"], "--plots"),
+    (["--camera-model", "BOGUS"], "unknown camera model 'BOGUS'"),
+    (["--workers", "0"], "--workers"),
+    (["--workers", "-1"], "--workers"),
+    (["--cluster", "xyz://h:1"], "--cluster 'xyz://h:1'"),
+    (["--cluster", "tcp://h:notaport"], "--cluster 'tcp://h:notaport'"),
+    (["--mapping-threads", "0"], "--mapping-threads"),
+    (["--resize", "8"], "--resize"),
+])
+def test_bad_reconstruct_options_are_one_line_before_any_work(tmp_path, capsys, extra, expect):
+    from fmrt_sfm.cli import main
+
+    imgs = _images(tmp_path, 2)
+    out = tmp_path / "out"
+    try:
+        rc = main(["reconstruct", "--images", str(imgs), "--out", str(out), "--no-progress", *extra])
+    except SystemExit as e:  # argparse's exit
+        rc = e.code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and expect in err[0], err
+    assert not out.exists()
+
+
+def test_evaluate_poses_json_into_an_unwritable_place_is_one_line_before_work(tmp_path, capsys):
+    from fmrt_sfm.cli import main
+
+    poses = tmp_path / "p.txt"
+    poses.write_text("a.jpg 1 0 0 0 0 0 0\n")
+    blocker = tmp_path / "afile"
+    blocker.write_text("")
+    rc = main(["evaluate-poses", "--pred", str(poses), "--gt", str(poses), "--json", str(blocker / "r.json")])
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "not a writable folder" in err[0]
+    assert captured.out == ""  # refused before the table was computed
+
+
+# -- wrong answers with exit 0 ---------------------------------------------------------------------
+def test_a_byte_order_mark_does_not_drop_the_first_pose(tmp_path):
+    from fmrt_sfm.localize.poses import evaluate_files, read_poses
+
+    lines = "a.jpg 1 0 0 0 0 0 0\nb.jpg 1 0 0 0 1 0 0\n"
+    gt = tmp_path / "gt.txt"
+    gt.write_text(lines)
+    pred = tmp_path / "pred.txt"
+    pred.write_bytes(b"\xef\xbb\xbf" + lines.encode())
+    assert sorted(read_poses(pred)) == ["a.jpg", "b.jpg"]
+    rep = evaluate_files(pred, gt)
+    assert rep.to_dict()["splits"]["all"]["accuracy"] == [100.0, 100.0, 100.0]  # not 50 %
+
+
+@pytest.mark.parametrize("focal", ["-500", "nan", "0", "inf"])
+def test_non_positive_or_non_finite_intrinsics_are_refused_with_one_line(tmp_path, focal):
+    from fmrt_sfm.localize.run import LocalizeOptions
+    from fmrt_sfm.sfm.colmap import read_intrinsics_file
+
+    with pytest.raises(UserError) as e:
+        LocalizeOptions(camera=f"SIMPLE_PINHOLE 640 480 {focal} 320 240").validate()
+    assert "--camera" in _one_line(e.value)
+    f = tmp_path / "intr.txt"
+    f.write_text(f"01.jpg SIMPLE_RADIAL 320 240 {focal} 160 120 0\n")
+    with pytest.raises(UserError) as e:
+        read_intrinsics_file(f)
+    assert f"{f}:1" in _one_line(e.value)
+    imgs = _images(tmp_path, 2)
+    with pytest.raises(UserError):
+        reconstruct(imgs, tmp_path / "out", ReconstructOptions(matcher="sift-opencv", intrinsics=str(f)),
+                    progress=False)
+    assert not (tmp_path / "out").exists()

@@ -3,10 +3,12 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 
+from ._options import positive_int
+
 
 def add_cluster_args(p) -> None:
     g = p.add_argument_group("matching on several processes or machines (Dask; pip install \"fmrt-sfm[distributed]\")")
-    g.add_argument("--workers", type=int, metavar="N",
+    g.add_argument("--workers", type=positive_int, metavar="N",
                    help="match on a local cluster of N worker processes (one thread each)")
     g.add_argument("--cluster", metavar="ADDRESS",
                    help="match on a running Dask scheduler, e.g. tcp://host:8786 (`dask scheduler`, `dask worker`, "
@@ -23,7 +25,10 @@ def cluster_client(args):
 
     if args.workers and args.cluster:
         raise UserError("--workers and --cluster exclude each other")
-    from ..cluster import make_client
+    from ..cluster import check_cluster_address, make_client
+
+    if args.cluster:
+        check_cluster_address(args.cluster)
 
     client = make_client(args.workers, args.cluster)
     try:

@@ -21,6 +21,7 @@ from typing import Any, Callable, Dict, List, Optional, Tuple
 
 from ..errors import UserError
 from ..io.paths import SHARED_DATA
+from . import _options as O
 
 DEFAULT_PAIR = ("eval/scannet/images/scene0711_00_frame-001680.jpg", "eval/scannet/images/scene0711_00_frame-001995.jpg")
 LOFTR = "loftr"
@@ -295,16 +296,16 @@ def _add_model_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sizes", default="640x480,840x840", help="comma-separated WxH network sizes (default: %(default)s)")
     p.add_argument("--models", default=f"paper,cpu,{LOFTR}",
                    help=f"comma-separated FMRT presets and/or '{LOFTR}' (kornia) (default: %(default)s)")
-    p.add_argument("--repeats", type=int, default=3, help="timed forwards per model and mode (default: %(default)s)")
-    p.add_argument("--fine-matches", type=int, default=2000, metavar="K",
+    p.add_argument("--repeats", type=O.positive_int, default=3, help="timed forwards per model and mode (default: %(default)s)")
+    p.add_argument("--fine-matches", type=O.positive_int, default=2000, metavar="K",
                    help="coarse matches forced into the fine stage for the @K timing (default: %(default)s)")
-    p.add_argument("--threads", type=int, default=None,
+    p.add_argument("--threads", type=O.positive_int, default=None,
                    help="torch threads per worker (default: all cores; use 1 on a busy machine)")
     p.add_argument("--images", nargs=2, type=Path, metavar=("IMAGE0", "IMAGE1"),
                    help="image pair to use (default: a ScanNet pair from ../shared/data, else a synthetic texture)")
     p.add_argument("--json", type=Path, metavar="OUT", help="also write all measurements to this JSON file")
     p.add_argument("--profile", action="store_true", help="record the top operators of each model (torch.profiler)")
-    p.add_argument("--timeout", type=int, default=1800, help="seconds allowed per worker (default: %(default)s)")
+    p.add_argument("--timeout", type=O.positive_int, default=1800, help="seconds allowed per worker (default: %(default)s)")
 
 
 def _run_worker(spec: Dict[str, Any], timeout: int) -> Dict[str, Any]:
@@ -416,8 +417,8 @@ t(one process)) / tasks) and the result bytes received. Wall-clock: only compara
 def _add_match_args(p) -> None:
     p.add_argument("--matchers", default="sift,fmrt", help="comma-separated matcher confs (default sift,fmrt)")
     p.add_argument("--images-dir", type=Path, help="the 40+-image set (default ../shared/data/photos, 48 images)")
-    p.add_argument("--max-images", type=int, default=48)
-    p.add_argument("--resize", type=int, default=640, help="longer side for every matcher (default 640)")
+    p.add_argument("--max-images", type=O.positive_int, default=48)
+    p.add_argument("--resize", type=O.image_side, default=640, help="longer side for every matcher (default 640)")
     p.add_argument("--json", type=Path, help="also write the table as JSON")
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, Dict, List
 
 from ..errors import UserError
+from ._options import count
 
 
 def _parse_opts(kvs: List[str]) -> Dict[str, Any]:
@@ -37,7 +38,7 @@ def _add_check(dsub) -> None:
     p.add_argument("format", metavar="FORMAT", help="dataset format (see `fmrt-sfm datasets formats`)")
     p.add_argument("root", metavar="ROOT", type=Path, help="dataset root folder")
     p.add_argument("--full", action="store_true", help="decode every heavy file and load every pair")
-    p.add_argument("--max-decode", type=int, default=None,
+    p.add_argument("--max-decode", type=count, default=None,
                    help="decode at most N heavy files per kind and N pairs (default 50)")
     p.add_argument("-o", "--option", action="append", default=[], metavar="KEY=VALUE",
                    help="reader option (see the spec's 'options'), e.g. -o pairs=pairs.txt -o resize_max=640")

@@ -18,6 +18,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import List
 
+from . import _options as O
+
 DEFAULT_MATCHERS = "fmrt,sift,disk+lightglue"
 SYNTH, SYNTH_RS = "hpatches-synth", "hpatches-rs"
 
@@ -41,12 +43,12 @@ def add_parser(sub):
                         "(built from the declared validation scenes' photos instead of eval/)")
     p.add_argument("--matchers", default=DEFAULT_MATCHERS,
                    help=f"comma-separated matcher confs (default {DEFAULT_MATCHERS}); see fmrt_sfm.matchers")
-    p.add_argument("--resize", type=int, default=840,
+    p.add_argument("--resize", type=O.image_side, default=840,
                    help="evaluation resolution: longer image side for every matcher (default 840; 0 = native)")
     p.add_argument("--weights", type=Path, help="FMRT weights file (default: the shipped weights)")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:0; default cpu)")
     p.add_argument("--out", type=Path, default=Path("outputs/evaluate"), help="output folder (default outputs/evaluate)")
-    p.add_argument("--max-pairs", type=int, help="evaluate only the first N pairs of each dataset")
+    p.add_argument("--max-pairs", type=O.positive_int, help="evaluate only the first N pairs of each dataset")
     p.add_argument("--overwrite", action="store_true", help="replace existing results in --out")
     p.add_argument("--pose-frame", choices=["original", "resized"], default="original",
                    help="pixel frame of the 0.5 px pose RANSAC threshold: the stored images' (LoFTR, default) "
@@ -54,7 +56,7 @@ def add_parser(sub):
     p.add_argument("--warmup", type=int, default=1, choices=[0, 1],
                    help="match the first pair once untimed before timing (default 1)")
     p.add_argument("--synth-seed", type=int, default=0, help=f"{SYNTH}: generator seed (default 0)")
-    p.add_argument("--synth-sequences", type=int,
+    p.add_argument("--synth-sequences", type=O.positive_int,
                    help=f"{SYNTH}: number of sequences (5 pairs each; default all)")
     p.add_argument("--markdown", action="store_true", help="print the tables as Markdown")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")

@@ -26,9 +26,12 @@ def add_parser(sub):
 
 
 def run(args) -> int:
+    from ..io.atomic import check_writable_file
     from ..localize.poses import evaluate_files, format_accuracy_table, parse_thresholds
     from ..localize.run import write_json_atomic
 
+    if args.json:
+        check_writable_file(args.json, "--json report")
     rep = evaluate_files(args.pred, args.gt, parse_thresholds(args.thresholds), args.split)
     print(format_accuracy_table(rep, title=f"{args.pred} vs {args.gt} (% of queries)"))
     if args.json:

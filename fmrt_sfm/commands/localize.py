@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from . import _options as O
 from ._cluster import add_cluster_args, cluster_client
 from .match import add_precision_arg
 
@@ -38,26 +39,26 @@ def add_parser(sub):
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--matcher", default="fmrt", help="fmrt (default) | fmrt-fast | fmrt-rot | fmrt-guided | sift | disk+lightglue | a plugin")
     p.add_argument("--weights", type=Path, help="FMRT weight file (default: the shipped fmrt_cpu.pt)")
-    p.add_argument("--resize", type=int, metavar="PX", help="longer image side given to the matcher")
+    p.add_argument("--resize", type=O.image_side, metavar="PX", help="longer image side given to the matcher")
     add_precision_arg(p)
     p.add_argument("--pairs", metavar="FILE", help="query -> database retrieval pairs file (hloc format); "
                                                    "default: computed retrieval (VLAD of RootSIFT)")
-    p.add_argument("--num-retrieved", type=int, metavar="K",
+    p.add_argument("--num-retrieved", type=O.positive_int, metavar="K",
                    help="database images per query for computed retrieval (default 10; InLoc 40)")
     p.add_argument("--camera", metavar="'MODEL W H params...'", help="one camera for every query")
     p.add_argument("--intrinsics", type=Path, help="file of 'name MODEL W H params...' lines")
-    p.add_argument("--ransac-thresh", type=float, metavar="PX",
+    p.add_argument("--ransac-thresh", type=O.positive_float, metavar="PX",
                    help="PnP inlier threshold in query pixels (default 12; InLoc: 48 px at a 4032 px longer "
                         "side, scaled to the query's)")
-    p.add_argument("--min-inliers", type=int, default=12, help="PnP inliers a pose needs (default 12)")
-    p.add_argument("--min-inlier-ratio", type=float, default=0.0, metavar="R",
+    p.add_argument("--min-inliers", type=O.int_at_least(3), default=12, help="PnP inliers a pose needs (default 12)")
+    p.add_argument("--min-inlier-ratio", type=O.fraction, default=0.0, metavar="R",
                    help="share of a query's 2D-3D matches that must be PnP inliers (default 0: off, as hloc); "
                         "0.15 rejects chance poses of detector-free matchers on unrelated images")
     p.add_argument("--covisibility-clustering", action="store_true",
                    help="SfM model: try each covisibility cluster of the retrieved images, keep the best")
-    p.add_argument("--lift-radius", type=float, default=2.0, metavar="PX",
+    p.add_argument("--lift-radius", type=O.positive_float, default=2.0, metavar="PX",
                    help="SfM model: max distance from a match to the model keypoint it is lifted through (default 2)")
-    p.add_argument("--min-cutout-matches", type=int, default=20,
+    p.add_argument("--min-cutout-matches", type=O.count, default=20,
                    help="InLoc: skip cutouts with fewer matches (default 20, as hloc)")
     p.add_argument("--gt", type=Path, help="ground-truth poses file: print the accuracy table at the end")
     p.add_argument("--thresholds", nargs="+", metavar="M,DEG",
@@ -88,7 +89,7 @@ def run(args) -> int:
         intrinsics=str(args.intrinsics) if args.intrinsics else None, ransac_thresh=args.ransac_thresh,
         min_inliers=args.min_inliers, min_inlier_ratio=args.min_inlier_ratio,
         covisibility_clustering=args.covisibility_clustering,
-        lift_radius=args.lift_radius, min_cutout_matches=args.min_cutout_matches)
+        lift_radius=args.lift_radius, min_cutout_matches=args.min_cutout_matches).validate()
     progress = not args.no_progress
     if args.gt is not None:  # a malformed --gt is reported before any query is localized
         from ..localize.poses import read_poses

@@ -5,6 +5,7 @@ import fnmatch
 from pathlib import Path
 
 from ..errors import UserError
+from . import _options as O
 from ._cluster import add_cluster_args, cluster_client
 
 DESCRIPTION = """Match image pairs and write OUT/features.h5 and OUT/matches.h5 in hloc's layout
@@ -53,19 +54,19 @@ def add_parser(sub):
                         "(entry-point group fmrt_sfm.matchers)")
     p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument("--weights", type=Path, help="FMRT weight file (default: the shipped fmrt_cpu.pt)")
-    p.add_argument("--resize", type=int, metavar="PX",
+    p.add_argument("--resize", type=O.image_side, metavar="PX",
                    help="longer image side for matching (fmrt: 840; 0 keeps the original size)")
     add_precision_arg(p)
     add_adjustment_arg(p)
-    p.add_argument("--cell-size", type=float, metavar="PX",
+    p.add_argument("--cell-size", type=O.positive_float, metavar="PX",
                    help="quantization cell size for detector-free matches (default 4)")
-    p.add_argument("--max-error", type=float, metavar="PX",
+    p.add_argument("--max-error", type=O.nonneg_float, metavar="PX",
                    help="drop matches farther than this from their cell's keypoint (default 2)")
     p.add_argument("--unquantized", action="append", default=[], metavar="GLOB",
                    help="images (glob on names, e.g. 'query/*') whose keypoints are not quantized; repeatable")
     p.add_argument("--overwrite", action="store_true", help="replace existing results in --out")
     p.add_argument("--device", default=None, help="torch device (default cpu)")
-    p.add_argument("--cache-mb", type=float, default=None,
+    p.add_argument("--cache-mb", type=O.nonneg_float, default=None,
                    help="memory for cached per-image features before spilling to disk (default 2048)")
     p.add_argument("--keep-raw", action="store_true", help="keep OUT/raw (per-pair raw matches) after success")
     p.add_argument("--follow-links", action="store_true",

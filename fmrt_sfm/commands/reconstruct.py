@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from . import _options as O
 from ._cluster import add_cluster_args, cluster_client
 from .match import add_adjustment_arg, add_precision_arg
 
@@ -20,7 +21,7 @@ def add_parser(sub):
                    help="auto (exhaustive up to 40 images, else retrieval:20) | exhaustive | sequential:K[:P] | "
                         "retrieval:K | file:PATH | covisibility:MODEL[:K]")
     p.add_argument("--mapper", choices=["incremental", "global"], default="incremental")
-    p.add_argument("--mapping-threads", type=int, default=-1, metavar="N",
+    p.add_argument("--mapping-threads", type=O.threads, default=-1, metavar="N",
                    help="COLMAP threads for mapping (default -1: all cores; multi-threaded mapping can differ "
                         "from run to run, 1 makes the reconstruction bit-reproducible)")
     p.add_argument("--camera-mode", choices=["auto", "single", "per_image", "per_folder"], default="auto",
@@ -33,11 +34,11 @@ def add_parser(sub):
                         "--pairs and --matcher); default OUT/matches. Lets mapping options change without "
                         "matching again")
     p.add_argument("--weights", type=Path, help="FMRT weight file (default: the shipped fmrt_cpu.pt)")
-    p.add_argument("--resize", type=int, help="longer side given to the matcher (default: the conf's)")
+    p.add_argument("--resize", type=O.image_side, help="longer side given to the matcher (default: the conf's)")
     add_precision_arg(p)
     add_adjustment_arg(p)
-    p.add_argument("--min-inliers", type=int, default=15, help="verified matches a pair needs (default 15)")
-    p.add_argument("--plots", type=int, default=0, metavar="N", help="write match plots of N pairs to OUT/plots")
+    p.add_argument("--min-inliers", type=O.positive_int, default=15, help="verified matches a pair needs (default 15)")
+    p.add_argument("--plots", type=O.count, default=0, metavar="N", help="write match plots of N pairs to OUT/plots")
     p.add_argument("--export", choices=["colmap-undistorted", "nerfstudio"],
                    help="at the end, export the model to OUT/export-<format> (see `fmrt-sfm export`)")
     p.add_argument("--device", help="torch device for the matcher (default: cpu)")
@@ -65,7 +66,7 @@ def run(args) -> int:
                               precision=args.precision, keypoint_adjustment=args.keypoint_adjustment,
                               min_num_inliers=args.min_inliers, plots=args.plots, device=args.device,
                               mapping_threads=args.mapping_threads, follow_links=args.follow_links,
-                              verbose=args.verbose)
+                              verbose=args.verbose).validate()  # before a cluster starts
     with cluster_client(args) as client:
         summary = reconstruct(args.images, out, opts, overwrite=args.overwrite, progress=not args.no_progress,
                               client=client)

@@ -46,6 +46,16 @@ def problem_of(err: Exception, default_path: str = "?") -> Problem:
 
 # --------------------------------------------------------------------------- small text formats
 
+def text_lines(path: PathLike, what: str = "text file") -> List[str]:
+    """The lines of a dataset's text file (fmrt_sfm.io.text: bounded, UTF-8, BOM dropped)."""
+    from ..io.text import TextFileError, read_lines
+
+    try:
+        return read_lines(path, what)
+    except TextFileError as e:
+        raise DatasetError(str(e)) from None
+
+
 def read_matrix_text(path: PathLike, shape: Tuple[int, int], lines: Optional[Sequence[int]] = None,
                      what: str = "matrix") -> np.ndarray:
     """Read a whitespace-separated float matrix of ``shape`` (optionally only the given 0-based
@@ -53,11 +63,7 @@ def read_matrix_text(path: PathLike, shape: Tuple[int, int], lines: Optional[Seq
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: {what} file not found")
-    try:
-        text = path.read_text(errors="strict")
-    except (UnicodeDecodeError, OSError) as e:
-        raise DatasetError(f"{path}: cannot read {what} as text ({e}); replace the file") from e
-    rows = text.splitlines()
+    rows = text_lines(path, f"{what} file")
     if lines is not None:
         if max(lines) >= len(rows):
             raise DatasetError(f"{path}: {what} expected on lines {lines[0] + 1}-{lines[-1] + 1}, "

@@ -32,7 +32,7 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from .common import (DatasetError, PairDataset, PathLike, Problem, check_rigid, list_images, load_image, problem_of,
-                     read_pairs_file)
+                     read_pairs_file, text_lines)
 from .matfile import loadmat
 
 QUERY_DIR = "query/iphone7"
@@ -120,7 +120,7 @@ def read_alignment(path: PathLike) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: InLoc alignment file not found")
-    lines = path.read_text(errors="replace").splitlines()
+    lines = text_lines(path, "alignment file")
     rows = None
     for k, line in enumerate(lines):
         if "after_gicp" in line.lower().replace(" ", "_"):
@@ -190,7 +190,7 @@ def read_gt_poses(root: PathLike) -> Dict[str, Dict]:
     if not path.is_file():
         return {}
     out = {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(text_lines(path, "list file"), 1):
         tok = line.split()
         if not tok or tok[0].startswith("#"):
             continue

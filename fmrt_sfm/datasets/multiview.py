@@ -19,7 +19,7 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 
 from .common import (DatasetError, PairDataset, PathLike, Problem, check_K, list_images, load_image, pair_indices,
-                     problem_of, read_matrix_text, read_pairs_file)
+                     problem_of, read_matrix_text, read_pairs_file, text_lines)
 
 POSES_FILE = "poses_openmvg.txt"
 
@@ -31,7 +31,7 @@ def read_openmvg_poses(path: PathLike) -> Tuple[Optional[np.ndarray], Dict[str, 
         raise DatasetError(f"{path}: poses file not found")
     K = None
     poses: Dict[str, np.ndarray] = {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(text_lines(path, "poses file"), 1):
         s = line.strip()
         if not s:
             continue

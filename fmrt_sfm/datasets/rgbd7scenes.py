@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from .common import (DatasetError, PairDataset, PathLike, Problem, check_rigid, inv_rigid, load_image, pair_indices,
-                     read_matrix_text, read_pairs_file)
+                     read_matrix_text, read_pairs_file, text_lines)
 
 COLOR_K = np.array([[525.0, 0, 320.0], [0, 525.0, 240.0], [0, 0, 1]])
 DEPTH_K = np.array([[585.0, 0, 320.0], [0, 585.0, 240.0], [0, 0, 1]])
@@ -44,7 +44,7 @@ def read_split(root: Path, which: str) -> Optional[List[int]]:
     if not p.is_file():
         return None
     out = []
-    for n, line in enumerate(p.read_text().splitlines(), 1):
+    for n, line in enumerate(text_lines(p, "pose list"), 1):
         s = line.strip()
         if not s:
             continue

@@ -67,8 +67,27 @@ def restricted_loads(data: bytes, source: str = "?") -> Any:
         raise DatasetError(f"{source}: cannot unpickle ({type(e).__name__}: {e}); the file is corrupt") from e
 
 
-def _read_npy_member(raw: bytes, source: str) -> np.ndarray:
-    fp = io.BytesIO(raw)
+# A scene-info file far above MegaDepth's own (its largest are a few hundred MB unpacked) is refused
+# before anything is read into memory; below it, the memory the members need is checked too.
+MAX_SCENE_INFO_BYTES = 4 * 2 ** 30
+
+
+def _check_size(path: Path, nbytes: int, what: str) -> None:
+    from ..image import check_memory
+
+    if nbytes > MAX_SCENE_INFO_BYTES:
+        raise DatasetError(f"{path}: {what} {nbytes / 2 ** 30:.1f} GiB, more than a scene-info file holds (at most "
+                           f"{MAX_SCENE_INFO_BYTES / 2 ** 30:.0f} GiB); the file is not a MegaDepth scene-info file")
+    try:
+        check_memory(2 * nbytes, f"{path}: reading {what} {nbytes / 2 ** 20:.0f} MB",
+                     "free memory or use a machine with more")
+    except Exception as e:  # UserError → the dataset's error type
+        raise DatasetError(str(e)) from None
+
+
+def _read_npy_member(raw, source: str) -> np.ndarray:
+    """One .npy member from bytes or a binary stream (a zip member, read without a copy)."""
+    fp = io.BytesIO(raw) if isinstance(raw, (bytes, bytearray)) else raw
     try:
         version = np.lib.format.read_magic(fp)
         if version == (1, 0):
@@ -82,8 +101,20 @@ def _read_npy_member(raw: bytes, source: str) -> np.ndarray:
         if not isinstance(arr, np.ndarray):
             raise DatasetError(f"{source}: object member did not unpickle to an array")
         return arr
-    fp.seek(0)
-    return np.load(fp, allow_pickle=False)
+    n = int(np.prod(shape, dtype=np.int64)) if len(shape) else 1
+    need = n * dtype.itemsize
+    if need < 0 or need > MAX_SCENE_INFO_BYTES:
+        raise DatasetError(f"{source}: header claims a {shape} {dtype} array ({need / 2 ** 30:.1f} GiB); not a "
+                           f"scene-info member")
+    try:
+        data = fp.read(need)
+    except Exception as e:  # noqa: BLE001 - zip CRC / inflate errors
+        raise DatasetError(f"{source}: cannot read the member ({type(e).__name__}: {e}); the file is corrupt") from e
+    if len(data) != need:
+        raise DatasetError(f"{source}: member holds {len(data)} of the {need} bytes its header says; the file is "
+                           f"truncated")
+    arr = np.frombuffer(data, dtype=dtype)
+    return (arr.reshape(shape[::-1]).T if fortran else arr.reshape(shape)).copy()
 
 
 def load_npz_or_pickle(path: Path) -> Dict[str, Any]:
@@ -91,21 +122,26 @@ def load_npz_or_pickle(path: Path) -> Dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: scene-info file not found")
-    raw = path.read_bytes()
-    if raw[:4] == b"PK\x03\x04":  # zip → npz
+    with open(path, "rb") as f:
+        magic = f.read(8)
+    if magic[:4] == b"PK\x03\x04":  # zip → npz
         out: Dict[str, Any] = {}
         try:
             with zipfile.ZipFile(path) as z:
-                for member in z.namelist():
-                    if not member.endswith(".npy"):
-                        continue
-                    arr = _read_npy_member(z.read(member), f"{path}[{member}]")
+                members = [i for i in z.infolist() if i.filename.endswith(".npy")]
+                _check_size(path, sum(i.file_size for i in members), "members of")
+                for info in members:
+                    member = info.filename
+                    with z.open(info) as stream:
+                        arr = _read_npy_member(stream, f"{path}[{member}]")
                     if arr.dtype == object and arr.ndim == 0:
                         arr = arr.item()
                     out[member[:-4]] = arr
         except zipfile.BadZipFile as e:
             raise DatasetError(f"{path}: corrupt .npz archive ({e}); re-download or regenerate it") from e
         return out
+    _check_size(path, path.stat().st_size, "a file of")
+    raw = path.read_bytes()
     if raw[:6] == b"\x93NUMPY":  # a single .npy holding a pickled dict (np.save of a dict)
         arr = _read_npy_member(raw, str(path))
         obj = arr.item() if arr.dtype == object and arr.ndim == 0 else arr

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from .common import (DatasetError, PairDataset, PathLike, Problem, check_K, check_rigid, inv_rigid, load_image,
-                     problem_of, read_matrix_text)
+                     problem_of, read_matrix_text, text_lines)
 from .safe_pickle import load_npz_or_pickle
 
 SG_TOKENS = 38
@@ -50,7 +50,7 @@ def parse_pairs_with_gt(path: Path) -> List[dict]:
     if not path.is_file():
         raise DatasetError(f"{path}: pairs file not found")
     out = []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(text_lines(path, "pairs file"), 1):
         tok = line.split()
         if not tok or tok[0].startswith("#"):
             continue

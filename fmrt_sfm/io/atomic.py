@@ -44,6 +44,22 @@ def write_json_atomic(path: PathLike, obj: Any, indent: int = 1, **dump_kw) -> P
     return write_text_atomic(path, json.dumps(obj, indent=indent, **dump_kw) + "\n")
 
 
+def check_writable_file(path: PathLike, what: str = "output file") -> Path:
+    """Refuse, before any work, an output file that could not be written: its folder missing and
+    not creatable, not writable, or the path a folder. Creates nothing."""
+    from ..errors import UserError
+
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{path}: is a folder; give a file name for the {what}")
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise UserError(f"{path}: cannot write the {what} ({parent} is not a writable folder); choose another path")
+    return path
+
+
 def read_json_or_none(path: PathLike) -> Optional[Any]:
     """The JSON in ``path``, or None when it is missing or unreadable (e.g. a foreign or damaged state file)."""
     try:

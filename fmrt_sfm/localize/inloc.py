@@ -134,7 +134,7 @@ def localize_inloc(root: R.PathLike, out: R.PathLike, opts: Optional[R.LocalizeO
             names are relative to ``query_images`` (default ``root``).
     """
     t0 = time.time()
-    opts = opts or R.LocalizeOptions()
+    opts = (opts or R.LocalizeOptions()).validate()
     root, out = Path(root), Path(out)
     if not root.is_dir():
         raise UserError(f"{root}: InLoc dataset folder not found")

@@ -39,12 +39,18 @@ def camera_from_string(spec: str, where: str = "--camera") -> pycolmap.Camera:
         raise UserError(f"{where} {spec!r}: expected 'MODEL WIDTH HEIGHT params...', e.g. "
                         f"'SIMPLE_PINHOLE 640 480 500 320 240'")
     model, w, h, *params = parts
+    from ..geometry import check_camera_model
+
+    check_camera_model(model, f"{where} {spec!r}")
     try:
         cam = pycolmap.Camera(model=model, width=int(w), height=int(h), params=[float(p) for p in params])
     except Exception as e:  # noqa: BLE001 - pycolmap raises various types for bad models
         raise UserError(f"{where} {spec!r}: invalid camera ({e})") from e
     if not cam.verify_params():
         raise UserError(f"{where} {spec!r}: wrong number of parameters for camera model {model}")
+    from ..geometry import check_camera
+
+    check_camera(cam, f"{where} {spec!r}")
     return cam
 
 

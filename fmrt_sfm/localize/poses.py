@@ -30,6 +30,7 @@ import numpy as np
 from ..log import logger
 from ..errors import UserError
 from ..io.atomic import write_text_atomic
+from ..io.text import read_lines
 from ..geometry import angle_error_mat, qvec_to_rotmat, rotmat_to_qvec  # noqa: F401 (re-exported)
 
 PathLike = Union[str, Path]
@@ -104,9 +105,9 @@ def read_poses(path: PathLike, with_labels: bool = False
     if not path.is_file():
         raise PosesFileError(f"{path}: poses file not found")
     try:
-        lines = path.read_text().splitlines()
-    except UnicodeDecodeError as e:
-        raise PosesFileError(f"{path}: not a text poses file ({e})") from e
+        lines = read_lines(path, "poses file")
+    except UserError as e:
+        raise PosesFileError(str(e)) from None
     poses: Dict[str, Pose] = {}
     labels: Dict[str, str] = {}
     for n, line in enumerate(lines, 1):
@@ -220,7 +221,7 @@ def split_of(name: str, spec: str, labels: Mapping[str, str], table: Optional[Ma
 def read_split_file(path: PathLike) -> Dict[str, str]:
     path = Path(path)
     out = {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(read_lines(path, "split file"), 1):
         tok = line.split()
         if not tok or tok[0].startswith("#"):
             continue

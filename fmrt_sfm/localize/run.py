@@ -75,6 +75,47 @@ class LocalizeOptions:
     min_cutout_matches: int = 20  # InLoc: skip cutouts with fewer matches (hloc's skip_matches)
     seed: int = 0  # RANSAC seed (results are reproducible)
 
+    def validate(self) -> "LocalizeOptions":
+        """Every option checked before any query is read: one UserError naming the first bad one
+        (the --camera string and the --intrinsics file are parsed here too)."""
+        import math
+
+        def bad(name: str, value: Any, want: str):
+            raise UserError(f"{name} {value!r}: expected {want}")
+
+        def is_int(v: Any) -> bool:
+            return isinstance(v, int) and not isinstance(v, bool)
+
+        def is_num(v: Any) -> bool:
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+        if self.resize is not None and (not is_int(self.resize) or self.resize < 32):
+            bad("--resize", self.resize, "an integer ≥ 32 (pixels)")
+        if self.num_retrieved is not None and (not is_int(self.num_retrieved) or self.num_retrieved < 1):
+            bad("--num-retrieved", self.num_retrieved, "an integer ≥ 1")
+        if self.ransac_thresh is not None and (not is_num(self.ransac_thresh) or self.ransac_thresh <= 0):
+            bad("--ransac-thresh", self.ransac_thresh, "a number > 0 (pixels)")
+        if not is_int(self.min_inliers) or self.min_inliers < 3:
+            bad("--min-inliers", self.min_inliers, "an integer ≥ 3")
+        if not is_num(self.min_inlier_ratio) or not 0 <= self.min_inlier_ratio <= 1:
+            bad("--min-inlier-ratio", self.min_inlier_ratio, "a number in [0, 1]")
+        if not is_num(self.lift_radius) or self.lift_radius <= 0:
+            bad("--lift-radius", self.lift_radius, "a number > 0 (pixels)")
+        if not is_int(self.min_cutout_matches) or self.min_cutout_matches < 0:
+            bad("--min-cutout-matches", self.min_cutout_matches, "an integer ≥ 0")
+        if self.camera is not None and self.intrinsics is not None:
+            raise UserError("--camera and --intrinsics exclude each other; put per-query cameras in the intrinsics "
+                            "file")
+        if self.camera is not None:
+            from .pnp import camera_from_string
+
+            camera_from_string(self.camera)
+        if self.intrinsics is not None:
+            from ..sfm.colmap import read_intrinsics_file
+
+            read_intrinsics_file(Path(self.intrinsics))
+        return self
+
 
 @dataclass
 class LocalizeResult:
@@ -150,7 +191,9 @@ def read_queries(spec: PathLike, list_root: Optional[PathLike] = None) -> QueryS
         raise UserError(f"{spec}: a query list needs the folder its names are relative to (--query-images)")
     root = Path(list_root)
     names, cams = [], {}
-    for n, line in enumerate(spec.read_text().splitlines(), 1):
+    from ..io.text import read_lines
+
+    for n, line in enumerate(read_lines(spec, "query list"), 1):
         tok = line.split()
         if not tok or tok[0].startswith("#"):
             continue

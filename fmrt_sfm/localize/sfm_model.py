@@ -201,7 +201,7 @@ def localize_sfm_model(queries: R.PathLike, reference: R.PathLike, images: R.Pat
         opts: :class:`~fmrt_sfm.localize.run.LocalizeOptions`.
     """
     t0 = time.time()
-    opts = opts or R.LocalizeOptions()
+    opts = (opts or R.LocalizeOptions()).validate()
     out, images = Path(out), Path(images)
     rec, model_dir = load_reference(Path(reference))
     if not images.is_dir():

@@ -117,6 +117,12 @@ class BaseMatcher(nn.Module):
     #: both releases' pairs (fmrt_sfm.match). 0 is left out of the fingerprint, so runs started
     #: before the key existed still resume.
     revision: int = 0
+    #: What a pair costs: ``"per-image"`` (detector-based: features once per image, a pair is
+    #: nearly free) or ``"per-pair"`` (detector-free: the network runs on every pair), with the
+    #: seconds one pair takes on 2 CPU cores at the default resolution when known (for warnings
+    #: and pair budgets; never a promise).
+    cost_model: str = "per-image"
+    seconds_per_pair: Optional[float] = None
 
     def __init__(self, conf: Optional[Mapping[str, Any]] = None):
         super().__init__()

@@ -108,6 +108,8 @@ class FMRTMatcher(BaseMatcher):
         "guided_matching": None,
     }
     detector_free = True
+    cost_model = "per-pair"
+    seconds_per_pair = 1.05  # 840 px, backbone cached per image, 2 cores (docs/results.md, speed)
 
     def __init__(self, conf: Optional[Mapping[str, Any]] = None, model: Optional[FMRT] = None):
         object.__setattr__(self, "_given_model", model)  # before nn.Module.__init__ runs

@@ -52,7 +52,9 @@ def read_intrinsics_file(path: Path) -> Dict[str, pycolmap.Camera]:
     cams = {}
     if not Path(path).is_file():
         raise UserError(f"{path}: intrinsics file not found")
-    for ln, line in enumerate(Path(path).read_text().splitlines(), 1):
+    from ..io.text import read_lines
+
+    for ln, line in enumerate(read_lines(path, "intrinsics file"), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -60,12 +62,18 @@ def read_intrinsics_file(path: Path) -> Dict[str, pycolmap.Camera]:
         if len(parts) < 5:
             raise UserError(f"{path}:{ln}: expected 'name MODEL WIDTH HEIGHT params...', got {line!r}")
         name, model, w, h, *params = parts
+        from ..geometry import check_camera_model
+
+        check_camera_model(model, f"{path}:{ln}")
         try:
             cam = pycolmap.Camera(model=model, width=int(w), height=int(h), params=[float(p) for p in params])
         except Exception as e:  # noqa: BLE001 - pycolmap raises various types for bad models
             raise UserError(f"{path}:{ln}: invalid camera {model} {params}: {e}") from e
         if not cam.verify_params():
             raise UserError(f"{path}:{ln}: wrong number of parameters for camera model {model}")
+        from ..geometry import check_camera
+
+        check_camera(cam, f"{path}:{ln}")
         cams[name] = cam
     return cams
 

@@ -69,9 +69,41 @@ class ReconstructOptions:
     # COLMAP threads for mapping (−1: all cores). Verification is seeded, so only multi-threaded
     # mapping differs from run to run; 1 makes the whole reconstruction bit-reproducible
     mapping_threads: int = -1
-    auto_exhaustive_max: int = 40  # "auto" pairs: exhaustive up to this many images, else retrieval:20
+    auto_exhaustive_max: int = 40  # "auto" pairs: exhaustive up to this many images, else retrieval:20 (pairs.py)
     follow_links: bool = False  # follow symbolic links in the image folder that lead outside it
     verbose: bool = False
+
+    def validate(self) -> "ReconstructOptions":
+        """Every option checked before any stage starts: one UserError naming the first bad one."""
+        from ..geometry import check_camera_model
+
+        def bad(name: str, value: Any, want: str):
+            raise UserError(f"{name} {value!r}: expected {want}")
+
+        def is_int(v: Any) -> bool:
+            return isinstance(v, int) and not isinstance(v, bool)
+
+        if self.mapper not in ("incremental", "global"):
+            bad("--mapper", self.mapper, "'incremental' or 'global'")
+        if self.camera_mode not in C.CAMERA_MODES:
+            bad("--camera-mode", self.camera_mode, f"one of {', '.join(C.CAMERA_MODES)}")
+        if self.camera_model is not None:
+            check_camera_model(self.camera_model, "--camera-model")
+        if not is_int(self.min_num_inliers) or self.min_num_inliers < 1:
+            bad("--min-inliers", self.min_num_inliers, "an integer ≥ 1")
+        if not is_int(self.plots) or self.plots < 0:
+            bad("--plots", self.plots, "an integer ≥ 0")
+        if not is_int(self.mapping_threads) or (self.mapping_threads != -1 and self.mapping_threads < 1):
+            bad("--mapping-threads", self.mapping_threads, "-1 (all cores) or an integer ≥ 1")
+        if self.resize is not None and (not is_int(self.resize) or self.resize < 32):
+            bad("--resize", self.resize, "an integer ≥ 32 (pixels)")
+        if not (isinstance(self.verify_min_inlier_ratio, (int, float)) and 0 < self.verify_min_inlier_ratio <= 1):
+            bad("verify_min_inlier_ratio", self.verify_min_inlier_ratio, "a number in (0, 1]")
+        if not is_int(self.verify_max_num_trials) or self.verify_max_num_trials < 1:
+            bad("verify_max_num_trials", self.verify_max_num_trials, "an integer ≥ 1")
+        if not is_int(self.auto_exhaustive_max) or self.auto_exhaustive_max < 0:
+            bad("auto_exhaustive_max", self.auto_exhaustive_max, "an integer ≥ 0")
+        return self
 
 
 def _sha(obj: Any) -> str:
@@ -95,7 +127,9 @@ def resolve_pairs(spec: str, image_dir: Path, names: Sequence[str], auto_max: in
     from ..pairs import pairs_from_spec
 
     if spec == "auto":
-        spec = "exhaustive" if len(names) <= auto_max else "retrieval:20"
+        from ..pairs import AUTO_RETRIEVAL_K
+
+        spec = "exhaustive" if len(names) <= auto_max else f"retrieval:{AUTO_RETRIEVAL_K}"
         logger.info("pairs: %s (%d images)", spec, len(names))
     return spec, pairs_from_spec(spec, image_dir, names)
 
@@ -189,7 +223,7 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
     from ..io.stage import open_stage
     from ..match import run_match_stage
 
-    opts = opts or ReconstructOptions()
+    opts = (opts or ReconstructOptions()).validate()
     image_dir, out = Path(image_dir), Path(out_dir)
     if not image_dir.is_dir():
         raise UserError(f"{image_dir}: image folder not found; pass the folder that holds the photos")
@@ -239,7 +273,7 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
         t = time.time()
         match_dir = Path(opts.matches) if opts.matches else out / "matches"
         mres = run_match_stage(image_dir, pairs, conf, match_dir, device=opts.device, progress=progress,
-                               client=client, follow_links=opts.follow_links)
+                               client=client, follow_links=opts.follow_links, pairs_source=f"--pairs {pair_spec}")
         times["matching"] = time.time() - t
         feats, matches = mres.features_path, mres.matches_path
 
