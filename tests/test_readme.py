@@ -1,6 +1,7 @@
 """README.md's code blocks run (issue #18): every ```python / ```bash block is executed in a
-temporary folder holding a.jpg, b.jpg and images/ (real frames from tests/data), unless an HTML
-comment right above it says ``readme-test: skip (why)``. A README that no longer works fails CI."""
+temporary folder holding a.jpg, b.jpg, images/ and my_photos/ (real frames from tests/data) and
+my_queries/ (two of those frames as query photos), unless an HTML comment right above it says
+``readme-test: skip (why)``. A README that no longer works fails CI."""
 from __future__ import annotations
 
 import os
@@ -40,6 +41,10 @@ def test_readme_block(lang, code, mark, tmp_path):
     shutil.copy(LUND / "01.jpg", tmp_path / "a.jpg")
     shutil.copy(LUND / "02.jpg", tmp_path / "b.jpg")
     shutil.copytree(LUND, tmp_path / "images")
+    shutil.copytree(LUND, tmp_path / "my_photos")  # the README's "your own photos"
+    (tmp_path / "my_queries").mkdir()
+    for name in ("02.jpg", "05.jpg"):
+        shutil.copy(LUND / name, tmp_path / "my_queries" / f"q{name}")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
     cmd = [sys.executable, "-c", code] if lang == "python" else ["bash", "-euo", "pipefail", "-c", code]
     r = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
