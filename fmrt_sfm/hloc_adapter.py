@@ -10,7 +10,7 @@
 ``hloc.match_dense.confs`` when that module is importable. hloc is not on PyPI: install it from
 its repository; fmrt-sfm itself never needs it.
 
-hloc's contract for dense matchers (reference-conventions §4, ``hloc/matchers/loftr.py``):
+hloc's contract for dense matchers (docs/conventions.md §4, ``hloc/matchers/loftr.py``):
 ``image0``/``image1`` (1×1×H×W grayscale in [0, 1], sides multiples of ``dfactor``) in;
 ``keypoints0``, ``keypoints1`` (M×2, network pixels, pixel-centre convention) and ``scores`` (M)
 out. hloc then rescales and quantizes them.

@@ -1,4 +1,4 @@
-"""The hloc adapter against hloc's documented contract (reference-conventions §4).
+"""The hloc adapter against hloc's documented contract (docs/conventions.md §4).
 
 hloc is not on PyPI, so the package below reproduces the two pieces of hloc the adapter meets:
 ``hloc/utils/base_model.py`` (``BaseModel`` and ``dynamic_load``, copied verbatim from

@@ -1,4 +1,4 @@
-"""Known-answer tests for fmrt_sfm.eval.metrics (reference-conventions §3)."""
+"""Known-answer tests for fmrt_sfm.eval.metrics (docs/conventions.md §3)."""
 from __future__ import annotations
 
 import cv2

@@ -316,7 +316,7 @@ def test_inloc_query_ground_truth_is_exact(inloc_root):
             assert np.abs(cv2.Laplacian(cv2.GaussianBlur(g, (0, 0), 1.0), cv2.CV_32F)).mean() < 1.0
     assert len(best_same) == 6
     assert all(n > 500 for n in best_same.values()), best_same  # every query is covered by a cutout
-    # the query camera follows reference-conventions §6 (f = W·28/36, centre principal point)
+    # the query camera follows docs/conventions.md §6 (f = W·28/36, centre principal point)
     from fmrt_sfm.datasets.inloc import query_K
 
     np.testing.assert_allclose(np.array(info["query_K"]), query_K(160, 120))

@@ -1,6 +1,6 @@
 """InLoc (indoor localization, DUC1/DUC2) layout and the helpers localization needs.
 
-Layout (reference-conventions §6), names relative to ROOT as in hloc's InLoc pairs files:
+Layout (docs/conventions.md §6), names relative to ROOT as in hloc's InLoc pairs files:
 
 * ``query/iphone7/*.JPG`` — queries (4032×3024).
 * ``database/cutouts/<floor>/<scan>/<building>_cutout_<scan>_<yaw>_<pitch>.jpg`` with a sibling

@@ -1,4 +1,4 @@
-"""Matching metrics, computed exactly as the field's reference code does (reference-conventions §3).
+"""Matching metrics, computed exactly as the field's reference code does (docs/conventions.md §3).
 
 Pure numpy / OpenCV functions, no torch, no files. Conventions:
 

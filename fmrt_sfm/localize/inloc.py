@@ -1,4 +1,4 @@
-"""Localization against an InLoc-layout dataset (reference-conventions §6; hloc's ``localize_inloc``).
+"""Localization against an InLoc-layout dataset (docs/conventions.md §6; hloc's ``localize_inloc``).
 
 For each query:
 

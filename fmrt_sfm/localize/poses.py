@@ -1,4 +1,4 @@
-"""Poses files and localization accuracy (reference-conventions §3 and §4), hand-checkable.
+"""Poses files and localization accuracy (docs/conventions.md §3 and §4), hand-checkable.
 
 Poses file (the format the visuallocalization.net / InLoc online benchmark takes, hloc's output)::
 

@@ -299,7 +299,7 @@ INLOC_CUTOUT_HFOV = 60.0  # cutout cameras: square pixels, principal point at th
 
 
 def inloc_query_K(width: int, height: int) -> np.ndarray:
-    """iPhone 7 query intrinsics of reference-conventions §6 in our pixel-centre convention:
+    """iPhone 7 query intrinsics of docs/conventions.md §6 in our pixel-centre convention:
     f = W·28/36, principal point at the image centre (COLMAP's (W/2, H/2) = our ((W-1)/2, (H-1)/2))."""
     f = width * 28.0 / 36.0
     return np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1.0]])

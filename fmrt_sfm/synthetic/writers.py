@@ -1,6 +1,6 @@
 """Writers of rendered data to the standard on-disk formats, plus atomic output folders.
 
-Formats (details in datasets_spec/<format>.json and docs/reference-conventions.md):
+Formats (details in datasets_spec/<format>.json and docs/conventions.md):
 
 - **MegaDepth** (:func:`write_megadepth_scene`): ``Undistorted_SfM/<scene>/images/*.jpg``,
   ``phoenix/S6/zl548/MegaDepth_v1/<scene>/dense0/depths/*.h5`` (dataset ``depth``, float32, 0 =
