@@ -341,26 +341,32 @@ def _check_outputs(features_path: Path, matches_path: Path, names: Sequence[str]
             return f"{p.name} is missing"
         if list(signatures.get(p.name) or []) != file_signature(p):
             deep = True
-    try:
-        with h5py.File(features_path, "r") as f:
+    try:  # through h5io's checked accessors: the files may have been replaced by anyone's
+        with h5io.open_file(features_path) as f:
             for n in names:
-                g = f.get(n)
-                if not isinstance(g, h5py.Group) or not isinstance(g.get("keypoints"), h5py.Dataset):
+                g = h5io.safe_get(f, n, features_path)
+                if not isinstance(g, h5py.Group) or not isinstance(h5io.safe_get(g, "keypoints", features_path),
+                                                                   h5py.Dataset):
                     return f"{features_path.name} has no keypoints for {n!r}"
                 if deep:
-                    for d in g.values():
+                    for k in list(g.keys()):
+                        d = h5io.safe_get(g, k, features_path)
                         if isinstance(d, h5py.Dataset):
-                            d[()]
-        with h5py.File(matches_path, "r") as f:
+                            h5io.read_dataset(d, features_path, f"image {n!r}")
+        with h5io.open_file(matches_path) as f:
             for a, b in pairs:
-                g = f.get(h5io.pair_key(a, b))
-                if not isinstance(g, h5py.Group) or not isinstance(g.get("matches0"), h5py.Dataset):
+                g = h5io.safe_get(f, h5io.pair_key(a, b), matches_path)
+                m0 = h5io.safe_get(g, "matches0", matches_path) if isinstance(g, h5py.Group) else None
+                if not isinstance(m0, h5py.Dataset):
                     return f"{matches_path.name} has no matches for ({a}, {b})"
                 if deep:
-                    g["matches0"][()]
-                    if "matching_scores0" in g:
-                        g["matching_scores0"][()]
-    except (OSError, KeyError, ValueError, RuntimeError) as e:
+                    h5io.read_dataset(m0, matches_path, f"pair ({a}, {b})")
+                    s0 = h5io.safe_get(g, "matching_scores0", matches_path)
+                    if isinstance(s0, h5py.Dataset):
+                        h5io.read_dataset(s0, matches_path, f"pair ({a}, {b})")
+    except h5io.H5UnsafeError as e:  # not damage to redo: someone's file, refused
+        raise h5io.H5UnsafeError(f"{e}; delete it to match again") from None
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError) as e:
         return f"the written files are damaged ({type(e).__name__}: {e})"
     return None
 
