@@ -213,7 +213,8 @@ def localize_inloc(root: R.PathLike, out: R.PathLike, opts: Optional[R.LocalizeO
             by_floor: Dict[str, List[Tuple[np.ndarray, np.ndarray]]] = {}
             for d in e["retrieved"]:
                 c = all_cutouts[d]
-                m, _ = h5io.read_matches(matches, qn, space.db(d))
+                kd = h5io.read_keypoints(features, space.db(d))
+                m, _ = h5io.read_matches(matches, qn, space.db(d), len(kq), len(kd))  # indices fit both
                 info = {"matches": int(len(m)), "points3D": 0, "skipped": len(m) < opts.min_cutout_matches}
                 per_cutout[d] = info
                 if info["skipped"]:
@@ -224,7 +225,7 @@ def localize_inloc(root: R.PathLike, out: R.PathLike, opts: Optional[R.LocalizeO
                 if xyz.shape[:2] != (H_c, W_c):
                     raise UserError(f"{root / (c.name + '.mat')}: XYZcut is {xyz.shape[1]}x{xyz.shape[0]} but the "
                                     f"cutout image is {W_c}x{H_c}; XYZcut must have one point per cutout pixel")
-                X, valid = interpolate_xyz(xyz, fc["keypoints"][m[:, 1]])
+                X, valid = interpolate_xyz(xyz, kd[m[:, 1]])
                 P = D.load_alignment(root, c.floor, c.scan, c.building)
                 Xf = X[valid] @ P[:3, :3].T + P[:3, 3]
                 info["points3D"] = int(valid.sum())

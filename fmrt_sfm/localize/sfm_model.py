@@ -264,8 +264,9 @@ def localize_sfm_model(queries: R.PathLike, reference: R.PathLike, images: R.Pat
             kq = h5io.read_keypoints(features, qn)
             per_image, corr = {}, {}
             for d in e["retrieved"]:
-                m, _ = h5io.read_matches(matches, qn, space.db(d))
-                kd = h5io.read_keypoints(features, space.db(d))[m[:, 1]] if len(m) else np.zeros((0, 2), np.float32)
+                kd = h5io.read_keypoints(features, space.db(d))
+                m, _ = h5io.read_matches(matches, qn, space.db(d), len(kq), len(kd))  # indices fit both
+                kd = kd[m[:, 1]]
                 valid, pids = index.lift(d, kd, opts.lift_radius)
                 qi, pi = m[valid, 0], pids[valid]
                 corr[d] = (qi, pi)

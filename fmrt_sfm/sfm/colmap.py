@@ -109,28 +109,62 @@ def create_database(db_path: Path, image_dir: Path, image_names: Sequence[str], 
     return ids
 
 
-def import_features(db_path: Path, image_ids: Dict[str, int], get_keypoints: Callable[[str], np.ndarray]) -> None:
-    """Write keypoints (hloc convention → COLMAP: +0.5) for every image."""
+def import_features(db_path: Path, image_ids: Dict[str, int], get_keypoints: Callable[[str], np.ndarray],
+                    source: Optional[Path] = None) -> Dict[str, int]:
+    """Write keypoints (hloc convention → COLMAP: +0.5) for every image; returns name → keypoint
+    count. Keypoints outside their image (its camera's size in the database, give or take
+    ``h5io.KEYPOINT_MARGIN``) are refused, naming ``source`` (the features file) and the image."""
+    from ..io import h5 as h5io
+
+    counts = {}
     with pycolmap.Database.open(db_path) as db:
         for name, iid in image_ids.items():
-            kp = np.asarray(get_keypoints(name), np.float32).reshape(-1, 2) + 0.5
-            db.write_keypoints(iid, kp)
+            kp = np.asarray(get_keypoints(name), np.float32).reshape(-1, 2)
+            cam = db.read_camera(db.read_image(iid).camera_id)
+            h5io.check_keypoints(kp, int(cam.width), int(cam.height), source or f"keypoints for {db_path}", name)
+            db.write_keypoints(iid, kp + 0.5)
+            counts[name] = len(kp)
+    return counts
 
 
 def import_matches(db_path: Path, image_ids: Dict[str, int], pairs: Iterable[Tuple[str, str]],
-                   get_matches: Callable[[str, str], np.ndarray]) -> int:
-    """Write raw matches (M×2 keypoint indices) of each pair once; returns the number of pairs written."""
+                   get_matches: Callable[[str, str], np.ndarray], source: Optional[Path] = None) -> int:
+    """Write raw matches (M×2 keypoint indices) of each pair once; returns the number of pairs written.
+    Each index is checked against the keypoint count of its image in the database before COLMAP
+    sees it (an index beyond them crashes COLMAP); ``source`` (the matches file) names the file."""
+    from ..io import h5 as h5io
+
     done = set()
     n = 0
     with pycolmap.Database.open(db_path) as db:
+        counts: Dict[int, int] = {}
+
+        def count(iid: int) -> int:
+            if iid not in counts:
+                counts[iid] = int(db.num_keypoints_for_image(iid))
+            return counts[iid]
+
         for a, b in pairs:
             ia, ib = image_ids[a], image_ids[b]
             key = (min(ia, ib), max(ia, ib))
             if key in done or ia == ib:
                 continue
             done.add(key)
-            m = np.asarray(get_matches(a, b), np.uint32).reshape(-1, 2)
-            db.write_matches(ia, ib, m)
+            m = np.asarray(get_matches(a, b)).reshape(-1, 2)
+            if m.size:
+                bad = None
+                if m.dtype.kind not in "iu":
+                    bad = f"indices of type {m.dtype}"
+                elif m.min() < 0:
+                    bad = f"index {int(m.min())}"
+                elif m[:, 0].max() >= count(ia):
+                    bad = f"index {int(m[:, 0].max())} into {a!r}, which has {count(ia)} keypoints"
+                elif m[:, 1].max() >= count(ib):
+                    bad = f"index {int(m[:, 1].max())} into {b!r}, which has {count(ib)} keypoints"
+                if bad:
+                    raise h5io.H5FormatError(f"{source or 'matches for ' + str(db_path)}: pair ({a}, {b}): {bad}; "
+                                             f"the matches do not fit the features (match the images again)")
+            db.write_matches(ia, ib, m.astype(np.uint32))
             n += 1
     return n
 

@@ -131,9 +131,9 @@ def _plot_pairs(image_dir: Path, features: Path, matches: Path, db_path: Path, i
     with pycolmap.Database.open(db_path) as db:
         pick = [pairs[i] for i in np.linspace(0, len(pairs) - 1, min(n, len(pairs))).round().astype(int)]
         for a, b in pick:
-            m, _ = h5io.read_matches(matches, a, b)
-            k0 = h5io.read_keypoints(features, a)[m[:, 0]]
-            k1 = h5io.read_keypoints(features, b)[m[:, 1]]
+            k0, k1 = h5io.read_keypoints(features, a), h5io.read_keypoints(features, b)
+            m, _ = h5io.read_matches(matches, a, b, len(k0), len(k1))
+            k0, k1 = k0[m[:, 0]], k1[m[:, 1]]
             idx0 = m[:, 0]
             inl = np.zeros(len(idx0), bool)
             if db.exists_two_view_geometry(ids[a], ids[b]):
@@ -256,9 +256,9 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
                 ids = create_database_from_reference(ref, db_path)
             else:
                 ids = C.create_database(db_path, image_dir, names, opts.camera_mode, intr, opts.camera_model)
-            C.import_features(db_path, ids, lambda n: h5io.read_keypoints(feats, n))
-
-            C.import_matches(db_path, ids, pairs, lambda a, b: h5io.read_matches(matches, a, b)[0])
+            nkp = C.import_features(db_path, ids, lambda n: h5io.read_keypoints(feats, n), source=feats)
+            C.import_matches(db_path, ids, pairs, lambda a, b: h5io.read_matches(matches, a, b, nkp[a], nkp[b])[0],
+                             source=matches)
             n_verified = C.verify(db_path, pairs, min_num_inliers=opts.min_num_inliers,
                                   ransac={"min_inlier_ratio": opts.verify_min_inlier_ratio,
                                           "max_num_trials": opts.verify_max_num_trials})
