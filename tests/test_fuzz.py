@@ -94,8 +94,8 @@ STORAGE = ["plain", "plain", "plain", "gzip", "shuffle+gzip", "lzf", "fletcher32
            "external-storage", "virtual"]
 LINKS = ["/", "/kp", "/m0", "/a.jpg", "/a.jpg/keypoints", "/a.jpg/b.jpg", "/a.jpg/b.jpg/matches0", "keypoints",
          "matches0", "x", "/x", "/a.jpg/x", "b.jpg", "..", ".", "/nowhere"]
-int_value = st.one_of(st.integers(-1, 7), st.integers(-3, 40), st.sampled_from([2 ** 31 - 1, -2 ** 31, 2 ** 32, 2 ** 63 - 1, -2 ** 63,
-                                                            2 ** 64 - 1, 255, 65535]))
+int_value = st.one_of(st.integers(-1, 7), st.integers(-3, 40),
+                      st.sampled_from([2 ** 31 - 1, -2 ** 31, 2 ** 32, 2 ** 63 - 1, -2 ** 63, 2 ** 64 - 1, 255, 65535]))
 float_value = st.sampled_from([0.0, -0.5, 0.25, 3.0, 639.5, 1e4, -1e4, 6.5e4, 1e38, 1e300, 1e-45, float("nan"),
                                float("inf"), -float("inf")])
 values = st.one_of(st.lists(int_value, min_size=1, max_size=5), st.lists(float_value, min_size=1, max_size=5))
@@ -297,7 +297,7 @@ def test_h5_layouts_give_results_within_bounds_or_one_clear_error(elsewhere, fil
                  "read_matches": lambda: h5io.read_matches(mp, "a.jpg", "b.jpg"),
                  "read_matches_bounded": lambda: h5io.read_matches(mp, "b.jpg", "a.jpg", n0, n1),
                  "read_matches_as_reconstruct": lambda: h5io.read_matches(  # bounds from the features file
-                     mp, "a.jpg", "b.jpg", len(h5io.read_keypoints(fp, "a.jpg")), len(h5io.read_keypoints(fp, "b.jpg"))),
+                     mp, "a.jpg", "b.jpg", *(len(h5io.read_keypoints(fp, n)) for n in ("a.jpg", "b.jpg"))),
                  "list_pairs": lambda: h5io.list_pairs(mp), "format_version": lambda: h5io.format_version(mp),
                  "check_outputs": lambda: _check_outputs(fp, mp, ["a.jpg", "b.jpg"], [("a.jpg", "b.jpg")], {})}
         for call, fn in calls.items():

@@ -127,7 +127,8 @@ def _hostile_features(path, how, sentinel_dir):
         g = f.create_group("a.jpg")
         g.create_dataset("image_size", data=np.array([640, 480]))
         if how == "external-storage":
-            g.create_dataset("keypoints", shape=(3, 2), dtype="f4", external=[(str(sentinel_dir / "secret.bin"), 0, 24)])
+            g.create_dataset("keypoints", shape=(3, 2), dtype="f4",
+                             external=[(str(sentinel_dir / "secret.bin"), 0, 24)])
         elif how == "external-link":
             g["keypoints"] = h5py.ExternalLink(str(sentinel_dir / "secret.h5"), "/kp")
         elif how == "external-link-group":
