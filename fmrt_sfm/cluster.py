@@ -190,7 +190,7 @@ WORKER_MEMORY = 2 * 2 ** 30
 def local_workers(requested: int) -> int:
     """``requested`` capped at the cores (a worker runs one thread: more workers than cores only
     add memory) and at the memory available for :data:`WORKER_MEMORY` each; says so when capped."""
-    from .image import available_memory
+    from .memory import available_memory
 
     cores = os.cpu_count() or 1
     mem = available_memory()

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from .errors import UserError
+from .memory import available_memory, check_memory  # noqa: F401 (re-exported)
 
 ImageLike = Union[str, Path, np.ndarray, torch.Tensor]
 
@@ -33,32 +34,6 @@ def check_image_size(path: Union[str, Path], width: int, height: int) -> None:
     if min(width, height) < MIN_IMAGE_SIDE:
         raise ImageReadError(f"{path}: image is {width}×{height} px; matching needs at least {MIN_IMAGE_SIDE} px "
                              f"on each side — remove it or drop it from the pairs")
-
-
-def available_memory() -> Optional[int]:
-    """Bytes of memory available to a new allocation (Linux MemAvailable; None where unknown)."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
-        return None
-
-
-def check_memory(need: int, what: str, hint: str) -> None:
-    """Refuse work that would need more memory than is available (one line with both figures)."""
-    have = available_memory()
-    if have is not None and need > 0.8 * have:
-        raise UserError(f"{what} needs ≈ {_size(need)} of memory, {_size(have)} are available; {hint}")
-
-
-def _size(n: float) -> str:
-    return f"{n / 2 ** 30:.1f} GiB" if n >= 2 ** 30 else f"{n / 2 ** 20:.0f} MiB"
 
 
 def header_size(path: Union[str, Path]) -> Optional[Tuple[int, int]]:

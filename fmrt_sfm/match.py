@@ -302,7 +302,7 @@ def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf
         big = check_images_readable(image_dir, names, progress)
         need = matcher.memory_estimate(big[:2]) if len(big) == 3 else None
         if need:
-            from .image import check_memory
+            from .memory import check_memory
 
             check_memory(need, f"{big[2]} ({big[0]}×{big[1]} px) with {conf.get('output') or conf['model']['name']}",
                          "pass a smaller --resize (e.g. 1600), or match on a machine with more memory")

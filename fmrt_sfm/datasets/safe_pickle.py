@@ -73,7 +73,7 @@ MAX_SCENE_INFO_BYTES = 4 * 2 ** 30
 
 
 def _check_size(path: Path, nbytes: int, what: str) -> None:
-    from ..image import check_memory
+    from ..memory import check_memory
 
     if nbytes > MAX_SCENE_INFO_BYTES:
         raise DatasetError(f"{path}: {what} {nbytes / 2 ** 30:.1f} GiB, more than a scene-info file holds (at most "

@@ -253,7 +253,7 @@ def read_dataset(d: h5py.Dataset, path: PathLike, what: str) -> np.ndarray:
     except _H5_ERRORS as e:
         raise H5FormatError(f"{path}: {what}: dataset {d.name!r} cannot be read ({e})") from e
     if nbytes > LARGE_DATASET:
-        from ..image import check_memory
+        from ..memory import check_memory
 
         check_memory(nbytes, f"{path}: {what}: dataset {d.name!r} ({d.dtype} {d.shape})",
                      "the file is damaged or not a features/matches file")

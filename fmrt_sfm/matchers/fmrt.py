@@ -215,7 +215,7 @@ class FMRTMatcher(BaseMatcher):
         if r is not None and h is not None and max(h, w) <= r:
             r = None
         if h is not None:
-            from ..image import check_memory
+            from ..memory import check_memory
 
             at = "its full size" if r is None else f"{r} px"
             check_memory(self.memory_estimate((w, h)), f"FMRT on a {w}×{h} image at {at}",
