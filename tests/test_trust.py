@@ -346,3 +346,29 @@ def test_non_positive_or_non_finite_intrinsics_are_refused_with_one_line(tmp_pat
         reconstruct(imgs, tmp_path / "out", ReconstructOptions(matcher="sift-opencv", intrinsics=str(f)),
                     progress=False)
     assert not (tmp_path / "out").exists()
+
+
+# -- dataset files that are HDF5 underneath read nothing else ---------------------------------------
+def test_inloc_mat_and_megadepth_depth_files_never_read_another_file(tmp_path, elsewhere):
+    import h5py
+    import numpy as np
+
+    from fmrt_sfm.datasets.common import DatasetError
+    from fmrt_sfm.datasets.matfile import loadmat
+    from fmrt_sfm.datasets.megadepth import read_depth_h5
+
+    secret = elsewhere / "victim.txt"
+    mat = tmp_path / "cutout.jpg.mat"  # MATLAB v7.3 = HDF5 with a 512-byte user block
+    with h5py.File(mat, "w", userblock_size=512) as f:
+        f.create_dataset("XYZcut", shape=(len(SENTINEL),), dtype="u1", external=[(str(secret), 0, len(SENTINEL))])
+    with pytest.raises(DatasetError) as e:
+        loadmat(mat, ["XYZcut"])
+    assert "external file" in _one_line(e.value) and "XYZcut" in str(e.value)
+    depth = tmp_path / "depth.h5"
+    with h5py.File(tmp_path / "other.h5", "w") as g:
+        g["depth"] = np.ones((4, 4), np.float32)
+    with h5py.File(depth, "w") as f:
+        f["depth"] = h5py.ExternalLink(str(tmp_path / "other.h5"), "/depth")
+    with pytest.raises(DatasetError) as e:
+        read_depth_h5(depth)
+    assert "external link" in _one_line(e.value)

@@ -144,18 +144,32 @@ def _load_v5(raw: bytes, source: str, want: Optional[set]) -> Dict[str, object]:
 
 
 def _load_v73(path: Path, want: Optional[set]) -> Dict[str, object]:
+    """A v7.3 MAT-file (HDF5) through fmrt_sfm.io.h5's checked readers: no external links,
+    external storage, virtual datasets or unknown filters (they would read other files)."""
+    from ..io.h5 import H5FormatError
+
+    try:
+        return _load_v73_checked(path, want)
+    except H5FormatError as e:
+        raise DatasetError(str(e)) from None
+
+
+def _load_v73_checked(path: Path, want: Optional[set]) -> Dict[str, object]:
     import h5py
 
+    from ..io import h5 as h5io
+
     out: Dict[str, object] = {}
-    with h5py.File(path, "r") as f:
-        for name, obj in f.items():
-            if name.startswith("#") or not isinstance(obj, h5py.Dataset):
+    with h5io.open_file(path) as f:
+        for name in list(f.keys()):
+            if name.startswith("#") or (want is not None and name not in want):
                 continue
-            if want is not None and name not in want:
+            obj = h5io.safe_get(f, name, path)
+            if not isinstance(obj, h5py.Dataset):
                 continue
             cls = obj.attrs.get("MATLAB_class", b"double")
             cls = cls.decode() if isinstance(cls, bytes) else str(cls)
-            data = obj[()]
+            data = h5io.read_dataset(obj, path, f"variable {name!r}")
             if data.dtype.names and {"real", "imag"} <= set(data.dtype.names):
                 data = data["real"] + 1j * data["imag"]
             data = np.asarray(data).T  # MATLAB writes column-major → reversed axes in HDF5

@@ -34,16 +34,19 @@ def read_depth_h5(path: PathLike, dataset: str = "depth") -> np.ndarray:
     """Depth map from an HDF5 file → float32 H×W, 0 where unknown (NaN/negative are errors)."""
     import h5py
 
+    from ..io import h5 as h5io
+
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: depth file not found")
     try:
-        with h5py.File(path, "r") as f:
-            if dataset not in f:
+        with h5io.open_file(path) as f:
+            obj = h5io.safe_get(f, dataset, path)  # no external links / storage, no virtual datasets
+            if not isinstance(obj, h5py.Dataset):
                 raise DatasetError(f"{path}: HDF5 file has no dataset {dataset!r} (has {list(f.keys())})")
-            d = f[dataset][()]
-    except OSError as e:
-        raise DatasetError(f"{path}: not a readable HDF5 file ({e}); re-download it") from e
+            d = h5io.read_dataset(obj, path, "depth")
+    except h5io.H5FormatError as e:
+        raise DatasetError(f"{str(e).replace('; re-run the stage that writes it', '')}; re-download it") from None
     if d.dtype.kind not in "fiu":
         raise DatasetError(f"{path}: depth dataset must be numeric, got {d.dtype}")
     return validate_depth(d, str(path))
