@@ -26,6 +26,7 @@ COMMANDS = {
     "export": "fmrt_sfm.commands.export",
     "evaluate-poses": "fmrt_sfm.commands.evaluate_poses",
     "evaluate": "fmrt_sfm.commands.evaluate",
+    "compare": "fmrt_sfm.commands.compare",
     "datasets": "fmrt_sfm.commands.datasets",
     "train": "fmrt_sfm.commands.train",
     "benchmark": "fmrt_sfm.commands.benchmark",

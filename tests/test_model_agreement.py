@@ -1,13 +1,22 @@
-"""Scoring a reconstruction against reference cameras (fmrt_sfm.eval.model_agreement): known
-answers on a synthetic scene, with real pycolmap models, a real database and real verification."""
+"""Scoring a reconstruction against reference cameras (fmrt_sfm.eval.model_agreement, ``fmrt-sfm
+compare``): known answers on a synthetic scene, with real pycolmap models, a real database and real
+verification; the command on a real SIFT reconstruction of a rendered room against its true cameras."""
+
+import json
+import shutil
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pycolmap
 import pytest
 
+from fmrt_sfm.cli import main
 from fmrt_sfm.eval.model_agreement import camera_agreement, model_poses, verified_pair_errors
+from fmrt_sfm.localize import reference_model_from_poses
 from fmrt_sfm.sfm import colmap as C
+
+PHOTOS = Path(__file__).resolve().parent / "data" / "photos"
 
 W, H, F = 640, 480, 500.0
 K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
@@ -135,45 +144,113 @@ def test_a_reference_of_other_image_sizes_is_refused(tmp_path):
         verified_pair_errors(db, _reconstruction(POSES))
 
 
-def test_cli_prints_the_agreement_and_the_wrong_pairs(tmp_path, capsys):
-    from pipelines.model_agreement import main
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    """A rendered room of 10 views with its ground-truth COLMAP model (sparse/0), and a real SIFT
+    reconstruction of its images (one mapping thread)."""
+    from fmrt_sfm.sfm.reconstruct import ReconstructOptions, reconstruct
+    from fmrt_sfm.synthetic.generate import generate_colmap
 
-    (tmp_path / "ref").mkdir()
-    (tmp_path / "model").mkdir()
-    _reconstruction(POSES).write(str(tmp_path / "ref"))
-    _reconstruction(_similar(POSES)).write(str(tmp_path / "model"))
-    assert main(["--model", str(tmp_path / "model"), "--reference", str(tmp_path / "ref"),
-                 "--json", str(tmp_path / "a.json")]) == 0
-    out = capsys.readouterr().out
-    assert "4/4 reference images registered" in out and "AUC@5/10/20 10" in out
-    assert (tmp_path / "a.json").is_file()
-    assert main(["--model", str(tmp_path / "nope"), "--reference", str(tmp_path / "ref")]) == 2
-    assert "is not a COLMAP model folder" in capsys.readouterr().err
+    root = tmp_path_factory.mktemp("room")
+    generate_colmap(root / "scene", seed=1, scene="room", n_views=10, size=(640, 480), photos=str(PHOTOS),
+                    n_points=2000)
+    s = reconstruct(root / "scene" / "images", root / "rec", ReconstructOptions(matcher="sift", mapping_threads=1),
+                    progress=False)
+    assert s["images_registered"] == 10
+    return root / "scene" / "sparse" / "0", root / "rec", s
 
 
-def test_mapping_variants_rebuild_a_synthetic_scene_and_refuse_bad_input(tmp_path, capsys):
-    """pipelines/mapping_variants.py on a 4-view synthetic database: re-verified and mapped, the
-    cameras come back (AUC@10 near 100 against the true ones); bad arguments get one error line."""
-    from pipelines.mapping_variants import main
+def _cameras(rec):
+    """name → (camera, cam_from_world) of every posed image: what reference_model_from_poses writes."""
+    poses = model_poses(rec)
+    return {im.name: (rec.cameras[im.camera_id], poses[im.name]) for im in rec.images.values() if im.has_pose}
 
-    names = sorted(POSES)
-    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
-    db, images, _ = _synthetic_database(tmp_path, POSES, pairs, seed=2, n_points=400)
-    with pycolmap.Database.open(db) as d:  # the true focal length as the prior, as EXIF would give
-        for cam in d.read_all_cameras():
-            cam.params = [F, W / 2, H / 2, 0.0]
-            d.update_camera(cam)
-    ref = tmp_path / "ref"
-    ref.mkdir()
-    _reconstruction(POSES).write(str(ref))
-    assert main(["--database", str(db), "--images", str(images), "--reference", str(ref),
-                 "--variants", "incremental", "--seeds", "0"]) == 0
-    line = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("incremental")][0]
-    reg, aucs = line.split()[1], line.split()[2].split("/")
-    assert reg == "4/4" and float(aucs[1]) > 95
-    with pytest.raises(SystemExit):
-        main(["--database", str(tmp_path / "nope.db"), "--images", str(images), "--reference", str(ref)])
-    assert "nope.db: database not found" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        main(["--database", str(db), "--images", str(images), "--reference", str(ref), "--variants", "magic"])
-    assert "unknown variant 'magic'" in capsys.readouterr().err
+
+def _compare(capsys, *argv):
+    rc = main(["compare", *map(str, argv)])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_compare_scores_a_sift_model_against_the_true_cameras(room, tmp_path, capsys):
+    gt, rec, s = room
+    # a reconstruct output folder stands for its model/; --json is strict JSON
+    rc, text, _ = _compare(capsys, rec, "--reference", gt, "--database", rec / "database.db",
+                           "--json", tmp_path / "a.json")
+    assert rc == 0 and "10/10 reference images registered" in text
+    res = json.loads((tmp_path / "a.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
+    assert (res["registered"], res["images"], res["unregistered"]) == (10, 10, [])
+    assert res["auc@5"] > 60 and max(res["per_image"].values()) < 2.0  # SIFT on exact renders: near the truth
+    # every verified pair is scored against its true relative pose: the well-supported ones are right
+    pairs = res["verified_pairs"]
+    assert 30 <= len(pairs) <= s["verified_pairs"] and all(p["error"] is not None for p in pairs)
+    assert all(p["error"] < 2 for p in pairs if p["inliers"] >= 400) and sum(p["inliers"] >= 400 for p in pairs) >= 5
+    wrong = [p for p in pairs if p["error"] > 10]
+    assert res["wrong_pairs"] == len(wrong) and f"with a wrong geometry (> 10°): {len(wrong)}," in text
+    for p in wrong:  # each listed, a planar one marked as such
+        planar = p["config"] in ("PLANAR", "PANORAMIC", "PLANAR_OR_PANORAMIC")
+        line = next(ln for ln in text.splitlines() if ln.startswith(f"  {p['pair'][0]} – {p['pair'][1]}: "))
+        assert ("planar" in line) == planar
+    rc, text, _ = _compare(capsys, rec / "model", "--reference", rec)
+    assert rc == 0 and "pose AUC@5/10/20: 100.0 / 100.0 / 100.0" in text  # a model against itself
+
+
+def test_compare_names_the_turned_camera_and_the_missing_one(room, tmp_path, capsys):
+    cams = _cameras(pycolmap.Reconstruction(str(room[0])))
+    names = sorted(cams)
+    turned, missing = names[2], names[-1]
+    ref = {}
+    for name, (cam, T) in cams.items():
+        if name == turned:  # the reference's camera turned by 30° about its own x axis
+            T = T.copy()
+            T[:3, :4] = _rot([1, 0, 0], 30) @ T[:3, :4]
+        ref[name] = (cam, T)
+    reference_model_from_poses(tmp_path / "ref", ref)
+    reference_model_from_poses(tmp_path / "model", {n: c for n, c in cams.items() if n != missing})
+    rc, text, _ = _compare(capsys, tmp_path / "model", "--reference", tmp_path / "ref", "--json", tmp_path / "r.json")
+    assert rc == 0 and "9/10 reference images registered" in text
+    rows = {ln.split()[0]: ln.split()[1:] for ln in text.splitlines() if ln.split() and ln.split()[0] in cams}
+    assert set(rows) == set(names)
+    assert rows[missing][0] == "no" and rows[turned][0] == "yes" and float(rows[turned][1]) > 25
+    assert all(float(r[1]) < 0.01 for n, r in rows.items() if n not in (turned, missing))
+    res = json.loads((tmp_path / "r.json").read_text())
+    assert res["unregistered"] == [missing] and res["per_image"][missing] is None
+    assert abs(res["auc@20"] - 100 * 28 / 45) < 0.1  # 17 of the 45 pairs hold the turned or the missing camera
+
+
+def test_compare_refuses_bad_input_in_one_line_before_writing(room, tmp_path, capfd):
+    gt, rec, _ = room
+    model = rec / "model"
+    (tmp_path / "empty").mkdir()
+    trunc = tmp_path / "truncated"
+    shutil.copytree(model, trunc)
+    data = (trunc / "images.bin").read_bytes()
+    (trunc / "images.bin").write_bytes(data[:len(data) // 2])
+    (tmp_path / "not.db").write_text("not a database\n")
+    cams = _cameras(pycolmap.Reconstruction(str(gt)))
+    reference_model_from_poses(tmp_path / "one", dict(list(cams.items())[:1]))
+    renamed = tmp_path / "renamed"
+    reference_model_from_poses(renamed, {f"other_{n}": c for n, c in cams.items()})
+    cases = [([tmp_path / "nope", "--reference", model], f"{tmp_path / 'nope'}: model folder not found"),
+             ([model, "--reference", tmp_path / "empty"], f"{tmp_path / 'empty'}: no COLMAP model"),
+             ([trunc, "--reference", model], f"{trunc}: COLMAP model does not load"),
+             ([model, "--reference", tmp_path / "one"], "the reference has 1 posed image(s); at least 2 are needed"),
+             ([model, "--reference", renamed], f"is in {renamed}; compare models of the same photos"),
+             ([model, "--reference", model, "--database", tmp_path / "no.db"],
+              f"{tmp_path / 'no.db'}: database not found"),
+             ([model, "--reference", model, "--database", tmp_path / "not.db"],
+              f"{tmp_path / 'not.db'}: not an SQLite file"),
+             ([model, "--reference", model, "--bad", "-1"], "--bad"),
+             ([model, "--reference", model, "--json", tmp_path], f"{tmp_path}: is a folder")]
+    for argv, says in cases:
+        argv = [str(a) for a in argv]
+        report = [] if "--json" in argv else ["--json", str(tmp_path / "x.json")]
+        try:
+            rc = main(["compare", *argv, *report])
+        except SystemExit as e:  # argparse's usage errors
+            rc = e.code
+        out, err = capfd.readouterr()  # file-descriptor level: pycolmap's own log lines would show here
+        assert rc == 2, (argv, out, err)
+        assert says in err and len(err.strip().splitlines()) == 1, (argv, err)
+        assert not (tmp_path / "x.json").exists()
+    assert not (tmp_path / "no.db").exists()  # a missing database is not created
