@@ -483,20 +483,15 @@ def test_fmrt_loss_adds_the_epipolar_terms_with_their_weights_and_logs_them_apar
         dataclasses.replace(cfg, fine_epipolar_weight=-1.0)
 
 
-def test_a_longer_validation_choice_starts_with_the_shorter_one(labels, mv_root, tmp_path):
-    """``validation_noise --skip 48`` relies on it: the pairs after the first N of a longer choice
-    are the ones the N-pair validation never scored."""
+def test_a_longer_validation_choice_starts_with_the_shorter_one(labels, mv_root):
+    """The fresh validation pairs (docs/training.md: the 96 after the 48) rely on it: the pairs after
+    the first N of a longer choice are the ones the N-pair validation never scored."""
     from fmrt_sfm.training.validation import validation_pairs
 
     out, _ = labels
     long = [p.name for p in validation_pairs(out, mv_root[0], num_pairs=12, split="all", min_shared=16)]
     short = [p.name for p in validation_pairs(out, mv_root[0], num_pairs=5, split="all", min_shared=16)]
     assert len(long) == 12 and long[:5] == short and not set(long[5:]) & set(short)
-    from pipelines.validation_noise import main
-
-    w = tmp_path / "w.pt"
-    w.write_bytes(b"")
-    assert main(["--weights", str(w), "--skip", "-1"]) == 2
 
 
 def test_real_validation_scores_exact_matches_perfectly(labels, mv_root):
