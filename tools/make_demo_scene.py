@@ -4,7 +4,7 @@ Downscales a contiguous run of the Lund street walk (OpenSfM sample data, BSD-2-
 Copyright 2014 Mapillary) to a 640 px longer side and keeps each photo's EXIF block, so that
 pycolmap can still infer the camera from the 35 mm-equivalent focal length.
 
-    python pipelines/make_demo_scene.py [--src ../shared/data/scenes/lund] [--first 1 --last 12]
+    python tools/make_demo_scene.py [--src ../shared/data/scenes/lund] [--first 1 --last 12]
 """
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 
 LICENSE = """Lund street walk, frames {first:02d}-{last:02d} of mapillary/OpenSfM data/lund, downscaled to a
-{side} px longer side by pipelines/make_demo_scene.py (EXIF kept).
+{side} px longer side by tools/make_demo_scene.py (EXIF kept).
 
 BSD 2-Clause License. Copyright (c) 2014, Mapillary AB. All rights reserved.
 Redistribution and use in source and binary forms, with or without modification, are permitted

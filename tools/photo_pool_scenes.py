@@ -16,7 +16,7 @@ Rules (all recorded in each scene's SOURCE.txt):
 - each photo is decoded with its EXIF orientation applied, downscaled to a longer side ≤ 1024 px
   (INTER_AREA) and written as JPEG q90 without EXIF; filelist.txt gives the source and scale.
 
-    python -m pipelines.photo_pool_scenes --photos ../shared/data/photos --out data/photo_pool_multiview
+    python tools/photo_pool_scenes.py --photos ../shared/data/photos --out data/photo_pool_multiview
     fmrt-sfm datasets label --root data/photo_pool_multiview --out data/labels/photo_pool
 """
 from __future__ import annotations
@@ -87,7 +87,7 @@ def write_scene(name: str, files: List[Path], out: Path, max_side: int = 1024) -
     (out / name / "filelist.txt").write_text("\n".join(rows) + "\n")
     (out / name / "SOURCE.txt").write_text(
         f"origin: ../shared/data/photos ({ORIGIN.get(name, 'see ../shared/data/README.md')})\n"
-        f"made by: python -m pipelines.photo_pool_scenes (prefix '{name}', {len(files)} photos; the pool's "
+        f"made by: python tools/photo_pool_scenes.py (prefix '{name}', {len(files)} photos; the pool's "
         f"homographic-validation photos left out)\n"
         "licence: as the photo pool's source (research use; do not ship these images)\n"
         f"stored resolution: longer side <= {max_side}, JPEG q90, EXIF orientation applied, no EXIF kept\n"
