@@ -1,14 +1,19 @@
-"""Sceaux castle leave-out localization (SfM-model mode) on real photographs with reference poses.
+"""Sceaux castle leave-out: two real photos localized against an SfM model of the nine others.
 
-Method: the 11 views of ../shared/data/eval/multiview/sceaux are downscaled to a 640 px longer
-side. A COLMAP model is built with ``fmrt-sfm reconstruct`` (exhaustive pairs, one shared camera)
-from 9 views; the 2 left-out views (100_7103, 100_7107) are localized against it with
-``fmrt-sfm localize --reference`` (retrieval k = 10, i.e. all 9 views; PnP 12 px; the query camera
-is the model's refined camera: same device). The model is similarity-aligned to the openMVG
-reference frame by its 9 camera centres (pycolmap LO-RANSAC Sim3), the query poses are mapped with
-the same similarity, and the errors are reported in reference units (the scene's camera spread is
-~4.9 units) and degrees. The mapped views themselves differ from the reference by ~1° (it was
-computed on undistorted images with another principal point): that is the rotation floor.
+Data: the 11 views of eval/multiview/sceaux (2832×2128, openMVG reference poses) under
+$FMRT_SHARED_DATA or ../shared/data next to the clone (or --data), downscaled to a 640 px longer
+side.
+
+Method:
+1. a COLMAP model of 9 views with ``reconstruct`` (exhaustive pairs, one shared camera);
+2. the 2 left-out views (100_7103, 100_7107) localized against it with ``localize_sfm_model``
+   (retrieval k = 10, i.e. all 9 views; PnP at 12 px; the query camera is the model's refined
+   camera: the same device took every view);
+3. the model similarity-aligned to the reference frame by its 9 camera centres (pycolmap LO-RANSAC
+   Sim3), the query poses mapped with the same similarity, and their errors reported in % of the
+   camera spread (max distance of the reference centres from their centroid, ~4.9 units) and
+   degrees. The mapped views themselves are ~1° from the reference (it was computed on undistorted
+   images with another principal point): that is the rotation floor.
 
     python -m pipelines.localize_sceaux [--matchers sift fmrt] [--out outputs/localize_sceaux]
 """
@@ -16,18 +21,28 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 from typing import Any, Dict, Optional
 
 import cv2
 import numpy as np
+import pycolmap
+
+from fmrt_sfm.datasets.multiview import MultiViewDataset
+from fmrt_sfm.errors import UserError
+from fmrt_sfm.localize import LocalizeOptions, apply_similarity, localize_sfm_model, pose_errors
+from fmrt_sfm.localize.pnp import camera_to_string
+from fmrt_sfm.sfm.colmap import align_to_reference_centres
+from fmrt_sfm.sfm.reconstruct import ReconstructOptions, reconstruct
 
 REPO = Path(__file__).resolve().parents[1]
-DATA = REPO.parent / "shared" / "data" / "eval" / "multiview" / "sceaux"
+DATA = Path(os.environ.get("FMRT_SHARED_DATA", REPO.parent / "shared" / "data")) / "eval" / "multiview" / "sceaux"
 LEFT_OUT = ("100_7103.JPG", "100_7107.JPG")
 
 
 def prepare(data: Path, out: Path, side: int = 640):
+    """The 9 database views and the 2 left-out ones, downscaled (written once)."""
     db, qd = out / "images" / "db", out / "images" / "queries"
     if not (db.is_dir() and qd.is_dir()):
         db.mkdir(parents=True, exist_ok=True)
@@ -45,9 +60,6 @@ def align_to_reference(rec, ref: Dict[str, Any], exclude=LEFT_OUT):
     the reference views not in ``exclude``; returns (4×4 matrix, extent of the reference centres =
     max distance from their centroid, rotation errors of the mapped views after the alignment —
     the floor for localized queries), or None when fewer than 3 views are shared."""
-    from fmrt_sfm.localize import apply_similarity, pose_errors
-    from fmrt_sfm.sfm.colmap import align_to_reference_centres
-
     centres = {n: -c["cam_from_world"][:3, :3].T @ c["cam_from_world"][:3, 3] for n, c in ref.items()}
     sim, _ = align_to_reference_centres(rec, {n: centres[n] for n in centres if n not in exclude})
     if sim is None:
@@ -63,36 +75,12 @@ def align_to_reference(rec, ref: Dict[str, Any], exclude=LEFT_OUT):
     return M, extent, db_rot
 
 
-def query_errors(result, queries, M: np.ndarray, extent: float, gt: Dict[str, np.ndarray]) -> Dict[str, Dict]:
-    """Per query of a localization ``result``: matches, 2D–3D correspondences, PnP inliers and,
-    where it got a pose, its error against ``gt`` (cam_from_world 4×4) after the model → reference
-    similarity ``M`` (position in % of ``extent``, rotation in degrees)."""
-    from fmrt_sfm.localize import apply_similarity, pose_errors
-
-    out = {}
-    for q in queries:
-        e = result.log["queries"][q]
-        d = {"matches": e.get("num_matches"), "2d3d": e.get("num_2d3d"), "inliers": e.get("inliers")}
-        if q in result.poses:
-            dp, dr = pose_errors(apply_similarity(result.poses[q], M), gt[q])
-            d.update(position_pct=round(100 * dp / extent, 3), rotation_deg=round(dr, 3))
-        out[q] = d
-    return out
-
-
 def run(matcher: str, out: Path, data: Path = DATA, resize: Optional[int] = None, weights: Optional[str] = None
         ) -> Dict[str, Any]:
-    import pycolmap
-
-    from fmrt_sfm.datasets.multiview import MultiViewDataset
-    from fmrt_sfm.errors import UserError
-    from fmrt_sfm.localize import LocalizeOptions, apply_similarity, localize_sfm_model, pose_errors
-    from fmrt_sfm.localize.pnp import camera_to_string
-    from fmrt_sfm.sfm.reconstruct import ReconstructOptions, reconstruct
-
     tag = matcher.replace("+", "-")
     db, qd = prepare(data, out)
     result: Dict[str, Any] = {"matcher": matcher, "queries": list(LEFT_OUT)}
+    # 1. the model of the 9 views
     try:
         s = reconstruct(db, out / f"model-{tag}", ReconstructOptions(matcher=matcher, pairs="exhaustive",
                                                                      camera_mode="single", resize=resize,
@@ -101,11 +89,12 @@ def run(matcher: str, out: Path, data: Path = DATA, resize: Optional[int] = None
         return {**result, "error": f"reconstruction failed: {e}"}
     result["model"] = {"registered": s["images_registered"], "of": s["images_given"], "points3D": s["points3D"]}
     rec = pycolmap.Reconstruction(str(out / f"model-{tag}" / "model"))
-    cam = next(iter(rec.cameras.values()))
-    camera = camera_to_string(cam)
+    # 2. the 2 left-out views, with the model's camera
+    camera = camera_to_string(next(iter(rec.cameras.values())))
     res = localize_sfm_model(qd, out / f"model-{tag}", db, out / f"localize-{tag}",
                              LocalizeOptions(matcher=matcher, camera=camera, resize=resize, weights=weights),
                              overwrite=True)
+    # 3. errors in the reference frame
     ref = MultiViewDataset(data).cameras()
     aligned = align_to_reference(rec, ref)
     if aligned is None:
@@ -145,11 +134,13 @@ def format_result(r: Dict[str, Any]) -> str:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--matchers", nargs="+", default=["sift"])
-    p.add_argument("--data", type=Path, default=DATA)
+    p.add_argument("--data", type=Path, default=DATA, help="the Sceaux folder (default: %(default)s)")
     p.add_argument("--out", type=Path, default=REPO / "outputs" / "localize_sceaux")
-    p.add_argument("--fmrt-resize", type=int, default=640, help="longer side for fmrt (default 640)")
+    p.add_argument("--fmrt-resize", type=int, default=640, help="longer side for fmrt* (default 640)")
     p.add_argument("--weights", help="FMRT weight file (default: the shipped one)")
     a = p.parse_args(argv)
+    if not a.data.is_dir():
+        p.error(f"{a.data}: Sceaux folder not found (set FMRT_SHARED_DATA or pass --data)")
     results = []
     for m in a.matchers:
         fm = m.startswith("fmrt")
