@@ -91,6 +91,9 @@ def main(argv=None):
     p.add_argument("--fmrt-resize", type=int, default=640)
     p.add_argument("--weights", help="FMRT weight file (default: the shipped one)")
     a = p.parse_args(argv)
+    for data in (localize_sceaux.DATA, localize_7scenes.DATA):
+        if not data.is_dir():
+            p.error(f"{data}: data folder not found (set FMRT_SHARED_DATA to the folder holding eval/)")
     matchers = a.matchers or available(MATCHERS)
     a.out.mkdir(parents=True, exist_ok=True)
     results: Dict[str, Dict[str, Any]] = {}
