@@ -132,16 +132,13 @@ def pairs_from_covisibility(model: Union[PathLike, "pycolmap.Reconstruction"], n
                             ) -> List[Pair]:
     """For each registered image of a COLMAP model, the ``num_matched`` images that observe most of
     the same 3D points (at least ``min_shared``), hloc's ``pairs_from_covisibility``."""
-    import pycolmap
+    from .io.colmap_model import read_model
 
     if isinstance(model, (str, Path)):
         p = Path(model)
         if not p.is_dir():
             raise PairsError(f"{p}: COLMAP model folder not found (expected cameras/images/points3D .bin or .txt)")
-        try:
-            rec = pycolmap.Reconstruction(str(p))
-        except Exception as e:  # noqa: BLE001 - pycolmap raises plain RuntimeError/ValueError
-            raise PairsError(f"{p}: cannot read COLMAP model ({e})") from e
+        rec = read_model(p, PairsError)  # every file checked before pycolmap trusts its counts
     else:
         rec = model
     point_images: Dict[int, List[int]] = {}

@@ -35,16 +35,13 @@ def find_model(root: Path, model: Optional[str] = None) -> Path:
 
 def read_model(path: PathLike):
     """pycolmap.Reconstruction of a model folder, with a clear error if it does not load."""
-    import pycolmap
+    from ..io.colmap_model import read_model as read_colmap_model
 
     path = Path(path)
     for base in ("cameras", "images", "points3D"):
         if not any((path / f"{base}{ext}").is_file() for ext in (".bin", ".txt")):
             raise DatasetError(f"{path / (base + '.bin')}: missing COLMAP model file ({base}.bin or {base}.txt)")
-    try:
-        return pycolmap.Reconstruction(str(path))
-    except Exception as e:  # pycolmap raises RuntimeError/ValueError with C++ messages
-        raise DatasetError(f"{path}: COLMAP model does not load ({type(e).__name__}: {str(e).strip()[:200]})") from e
+    return read_colmap_model(path, DatasetError)  # every file checked before pycolmap trusts its counts
 
 
 def camera_K(camera) -> np.ndarray:

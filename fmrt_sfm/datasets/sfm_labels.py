@@ -165,7 +165,9 @@ def model_poses(model: Any) -> Dict[str, np.ndarray]:
         return model
     import pycolmap
 
-    rec = model if isinstance(model, pycolmap.Reconstruction) else pycolmap.Reconstruction(str(model))
+    from ..io.colmap_model import read_model
+
+    rec = model if isinstance(model, pycolmap.Reconstruction) else read_model(model)
     return {im.name: np.vstack([np.asarray(im.cam_from_world().matrix()), [0.0, 0.0, 0.0, 1.0]])
             for im in rec.images.values() if im.has_pose}
 

@@ -51,7 +51,9 @@ def verified_pair_errors(database: Union[str, Path], reference: Union[str, Path,
     same image sizes)."""
     import pycolmap
 
-    rec = reference if isinstance(reference, pycolmap.Reconstruction) else pycolmap.Reconstruction(str(reference))
+    from ..io.colmap_model import read_model
+
+    rec = reference if isinstance(reference, pycolmap.Reconstruction) else read_model(reference)
     by_name = {im.name: im for im in rec.images.values() if im.has_pose}
     ref = model_poses(rec)
     out: List[Dict[str, Any]] = []

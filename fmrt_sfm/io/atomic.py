@@ -28,6 +28,10 @@ def atomic_path(path: PathLike) -> Iterator[Path]:
         yield Path(tmp)
         os.chmod(tmp, 0o644)  # mkstemp creates 0600; outputs are ordinary files
         os.replace(tmp, path)
+    except OSError as e:
+        if e.filename is None and e.errno is not None:  # a failed flush/close names no file: name the target,
+            raise OSError(e.errno, e.strerror, str(path)) from e  # so a full disk is reported where it is
+        raise
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)

@@ -32,6 +32,7 @@ import pycolmap
 from ..log import logger
 from ..errors import UserError
 from ..io import h5 as h5io
+from ..io.colmap_model import read_model
 from . import run as R
 from .pnp import absolute_pose, camera_from_exif, camera_to_dict
 
@@ -64,10 +65,7 @@ def model_dir_of(path: Path) -> Path:
 
 def load_reference(path: Path) -> Tuple[pycolmap.Reconstruction, Path]:
     d = model_dir_of(path)
-    try:
-        rec = pycolmap.Reconstruction(str(d))
-    except Exception as e:  # noqa: BLE001 - pycolmap raises ValueError/RuntimeError variants
-        raise ReferenceError(f"{d}: not a readable COLMAP model ({e})") from e
+    rec = read_model(d, ReferenceError)  # every file checked before pycolmap trusts its counts
     if rec.num_reg_images() == 0:
         raise ReferenceError(f"{d}: the model has no registered images")
     if rec.num_points3D() == 0:

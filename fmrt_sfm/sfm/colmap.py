@@ -7,8 +7,15 @@ by +0.5 into COLMAP's (top-left pixel centre = (0.5, 0.5)) exactly once, in
 from __future__ import annotations
 
 import contextlib
+import errno
+import faulthandler
 import os
+import shutil
+import signal
+import sqlite3
+import stat
 import sys
+import threading
 from pathlib import Path
 from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 
@@ -17,34 +24,84 @@ import pycolmap
 
 from ..log import logger
 from ..errors import UserError
+from ..io.colmap_model import DamagedModelError, free_bytes, model_records, ply_vertices
 
 VERIFY_PAIRS_FILE = ".verify_pairs.txt"
 CAMERA_MODES = {"auto": pycolmap.CameraMode.AUTO, "single": pycolmap.CameraMode.SINGLE,
                 "per_image": pycolmap.CameraMode.PER_IMAGE, "per_folder": pycolmap.CameraMode.PER_FOLDER}
 
 
+def open_log(path: Path) -> int:
+    """A write-only, appending fd of the log file ``path``, never through a symbolic link (O_NOFOLLOW:
+    a colmap.log that is a link to another file is refused, not followed) and only to a regular file
+    (a FIFO or device is refused instead of blocking or writing elsewhere)."""
+    flags = os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(path, flags, 0o644)
+    except OSError as e:
+        if e.errno in (errno.ELOOP, errno.EMLINK) or path.is_symlink():
+            raise UserError(f"{path}: is a symbolic link; fmrt-sfm writes its COLMAP log only into a regular file "
+                            f"in the output folder and never through a link — remove the link, then re-run") from None
+        if e.errno == errno.ENXIO:
+            raise UserError(f"{path}: is not a regular file (a FIFO?); remove it, then re-run") from None
+        raise
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise UserError(f"{path}: is not a regular file; remove it, then re-run")
+    os.set_blocking(fd, True)
+    return fd
+
+
 @contextlib.contextmanager
 def colmap_log(path: Optional[Path], verbose: bool = False):
-    """Send COLMAP's C++ logging (stdout/stderr at fd level) to ``path`` unless verbose."""
+    """Send COLMAP's C++ logging (stdout/stderr at fd level) to ``path`` unless verbose.
+
+    The redirect never swallows the end of a run: the fds are restored before any error leaves the
+    block; a C++ abort inside COLMAP (it cannot be caught) still prints Python's fault report with
+    the stage's stack on the real stderr (faulthandler, unless already enabled elsewhere); and a log
+    that cannot be written (file size limit: SIGXFSZ) does not kill the process — its writes just fail.
+    """
     if verbose or path is None:
         yield
         return
     path.parent.mkdir(parents=True, exist_ok=True)
+    fd = open_log(path)
     sys.stdout.flush()
     sys.stderr.flush()
     saved = os.dup(1), os.dup(2)
-    with open(path, "ab") as f:
-        os.dup2(f.fileno(), 1)
-        os.dup2(f.fileno(), 2)
-        try:
-            yield
-        finally:
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os.dup2(saved[0], 1)
-            os.dup2(saved[1], 2)
-            os.close(saved[0])
-            os.close(saved[1])
+    fault = not faulthandler.is_enabled()
+    if fault:
+        faulthandler.enable(file=saved[1])
+    xfsz = None
+    if threading.current_thread() is threading.main_thread():
+        xfsz = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    try:
+        os.dup2(fd, 1)
+        os.dup2(fd, 2)
+        yield
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        if fault:
+            faulthandler.disable()
+        if xfsz is not None:
+            signal.signal(signal.SIGXFSZ, xfsz)
+        os.close(saved[0])
+        os.close(saved[1])
+        os.close(fd)
+
+
+def require_free_space(folder: Path, need: int, what: str) -> None:
+    """Refuse with one line, before ``what`` starts, when the file system of ``folder`` has less
+    than ``need`` bytes free: COLMAP aborts the whole process (SIGABRT, no message) when SQLite finds
+    the disk full inside its worker threads."""
+    free = free_bytes(folder)
+    if free is not None and free < need:
+        raise UserError(f"{folder}: {free / 2 ** 20:.1f} MB free on its file system, {what} needs about "
+                        f"{need / 2 ** 20:.1f} MB; free some space or choose an --out on another disk, then re-run "
+                        f"(finished work is kept)")
 
 
 def read_intrinsics_file(path: Path) -> Dict[str, pycolmap.Camera]:
@@ -70,6 +127,14 @@ def read_intrinsics_file(path: Path) -> Dict[str, pycolmap.Camera]:
     return cams
 
 
+def remove_database(db_path: Path) -> None:
+    """Remove a database with its SQLite companions: a write-ahead log left by a killed run would
+    otherwise be replayed into the next database of the same name."""
+    for p in (db_path, *(db_path.with_name(db_path.name + x) for x in ("-wal", "-shm", "-journal"))):
+        if p.is_symlink() or p.exists():
+            p.unlink()
+
+
 def create_database(db_path: Path, image_dir: Path, image_names: Sequence[str], camera_mode: str = "auto",
                     intrinsics: Optional[Dict[str, pycolmap.Camera]] = None,
                     camera_model: Optional[str] = None) -> Dict[str, int]:
@@ -81,8 +146,7 @@ def create_database(db_path: Path, image_dir: Path, image_names: Sequence[str], 
     """
     if camera_mode not in CAMERA_MODES:
         raise UserError(f"--camera-mode must be one of {sorted(CAMERA_MODES)}, got {camera_mode!r}")
-    if db_path.exists():
-        db_path.unlink()
+    remove_database(db_path)
     pycolmap.Database.open(db_path).close()  # import_images needs an existing database
     opts = pycolmap.ImageReaderOptions()
     if camera_model:
@@ -270,16 +334,132 @@ def summarize(rec: Optional[pycolmap.Reconstruction], n_images: int) -> Dict[str
     }
 
 
+def _remove_own(path: Path) -> None:
+    """Remove a temporary folder this module made (a link there is removed, never followed)."""
+    if path.is_symlink() or path.is_file():
+        path.unlink()
+    elif path.is_dir():
+        shutil.rmtree(path)
+
+
+def model_temp_names(out_dir: Path) -> Tuple[Path, Path]:
+    """The temporary folders beside ``out_dir`` that :func:`write_model` uses (new, previous)."""
+    return out_dir.parent / f".{out_dir.name}.tmp", out_dir.parent / f".{out_dir.name}.old"
+
+
+def _verify_written(rec: pycolmap.Reconstruction, tmp: Path) -> None:
+    """Every file :func:`write_model` wrote is complete: pycolmap's writers do not report a full
+    disk (they leave short or empty files), so each is walked and its counts compared with ``rec``."""
+    want = {"cameras": rec.num_cameras(), "images": rec.num_images(), "points3D": rec.num_points3D(),
+            "rigs": len(rec.rigs), "frames": len(rec.frames)}
+    for folder, fmt in ((tmp, "binary"), (tmp / "text", "text")):
+        got_fmt, records = model_records(folder)
+        ext = ".bin" if fmt == "binary" else ".txt"
+        for kind, n in want.items():
+            found, stated = records.get(kind, (None, None))
+            if got_fmt != fmt or found != n or stated != n:
+                raise DamagedModelError(f"{folder / (kind + ext)}: holds {found} of the {n} records written "
+                                        f"(header: {stated})")
+    n = ply_vertices(tmp / "points3D.ply")
+    if n != rec.num_points3D():
+        raise DamagedModelError(f"{tmp / 'points3D.ply'}: {n} of the {rec.num_points3D()} points written")
+
+
 def write_model(rec: pycolmap.Reconstruction, out_dir: Path) -> Dict[str, Path]:
-    """Binary model in out_dir, text model in out_dir/text, PLY point cloud next to it."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    rec.write_binary(str(out_dir))
-    txt = out_dir / "text"
-    txt.mkdir(exist_ok=True)
-    rec.write_text(str(txt))
-    ply = out_dir / "points3D.ply"
-    rec.export_PLY(str(ply))
-    return {"binary": out_dir, "text": txt, "ply": ply}
+    """Binary model in out_dir, text model in out_dir/text, PLY point cloud next to it.
+
+    Written into a temporary folder beside ``out_dir`` and renamed into place only when every file
+    checks complete: a failed write (a full disk) leaves no short file in ``out_dir``, and a previous
+    complete model there stays. The error names the free space of the file system written to."""
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp, old = model_temp_names(out_dir)
+    for p in (tmp, old):  # left by a killed run
+        _remove_own(p)
+    try:
+        tmp.mkdir()
+        rec.write_binary(str(tmp))
+        (tmp / "text").mkdir()
+        rec.write_text(str(tmp / "text"))
+        rec.export_PLY(str(tmp / "points3D.ply"))
+        _verify_written(rec, tmp)
+    except (OSError, DamagedModelError, RuntimeError, ValueError) as e:
+        _remove_own(tmp)
+        free = free_bytes(out_dir.parent)
+        why = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
+        room = f"{free / 2 ** 20:.1f} MB free on the file system of {out_dir.parent}" if free is not None else \
+            "free space unknown"
+        raise UserError(f"{out_dir}: cannot write the model ({why}); {room}; free some space or choose an --out on "
+                        f"another disk, then re-run (finished work is kept)") from None
+    if out_dir.is_symlink() or out_dir.exists():
+        os.replace(out_dir, old)
+    os.replace(tmp, out_dir)
+    _remove_own(old)
+    return {"binary": out_dir, "text": out_dir / "text", "ply": out_dir / "points3D.ply"}
+
+
+# -- checking a database before reuse -------------------------------------------------------------
+def database_contents(db_path: Path) -> Dict[str, int]:
+    """Totals that identify a database's contents (recorded in the stage state, compared on reuse):
+    keypoints, raw matches and verified inlier matches, read with sqlite3 read-only."""
+    with _ro(db_path) as db:
+        q = lambda sql: int(db.execute(sql).fetchone()[0] or 0)  # noqa: E731
+        return {"keypoints": q("SELECT SUM(rows) FROM keypoints"), "matches": q("SELECT SUM(rows) FROM matches"),
+                "inlier_matches": q("SELECT SUM(rows) FROM two_view_geometries")}
+
+
+@contextlib.contextmanager
+def _ro(db_path: Path):
+    db = sqlite3.connect(f"{Path(db_path).absolute().as_uri()}?mode=ro", uri=True)
+    try:
+        yield db
+    finally:
+        db.close()
+
+
+def database_problem(db_path: Path, ids: Dict[str, int], num_keypoints: Callable[[str], int],
+                     verified_pairs: int, contents: Optional[Dict[str, int]] = None) -> Optional[str]:
+    """Why the database at ``db_path`` is not the one this stage wrote (None when it is): missing or
+    not a file, not SQLite, damaged (``PRAGMA quick_check``), other images or ids than ``ids``,
+    other keypoint counts than the features file's (``num_keypoints(name)``), another number of
+    verified pairs, other totals than the recorded ``contents``."""
+    try:
+        st = os.lstat(db_path)
+    except OSError:
+        return "it is missing"
+    if not stat.S_ISREG(st.st_mode):
+        return "it is not a regular file"
+    if st.st_size < 100:
+        return f"it has {st.st_size} bytes, no SQLite database"
+    with open(db_path, "rb") as f:
+        if f.read(16) != b"SQLite format 3\x00":
+            return "it is not an SQLite database"
+    try:
+        with _ro(db_path) as db:
+            check = [r[0] for r in db.execute("PRAGMA quick_check").fetchall()]
+            if check != ["ok"]:
+                return f"SQLite finds it damaged ({'; '.join(map(str, check[:2]))})"
+            have = {str(n): int(i) for i, n in db.execute("SELECT image_id, name FROM images")}
+            if have != {n: int(i) for n, i in ids.items()}:
+                other = sorted(set(have) ^ set(ids)) or sorted(n for n in ids if have.get(n) != ids[n])
+                return f"its images or their ids are not this run's (e.g. {other[0]!r})"
+            rows = {int(i): int(r) for i, r in db.execute("SELECT image_id, rows FROM keypoints")}
+            for n, i in ids.items():
+                k = num_keypoints(n)
+                if rows.get(int(i)) != k:
+                    return f"it holds {rows.get(int(i), 0)} keypoints for {n}, the features file {k}"
+            # pycolmap counts every verified pair it wrote (num_verified_image_pairs: all rows)
+            nv = int(db.execute("SELECT COUNT(*) FROM two_view_geometries").fetchone()[0])
+            if nv != int(verified_pairs):
+                return f"it holds {nv} verified pairs, the stage recorded {verified_pairs}"
+    except sqlite3.Error as e:
+        return f"SQLite cannot read it ({e})"
+    if contents:
+        now = database_contents(db_path)
+        diff = [k for k in contents if now.get(k) != contents[k]]
+        if diff:
+            return f"its {diff[0].replace('_', ' ')} ({now.get(diff[0])}) differ from the recorded {contents[diff[0]]}"
+    return None
 
 
 def camera_centres(rec: pycolmap.Reconstruction) -> Dict[str, np.ndarray]:

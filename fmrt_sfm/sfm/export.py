@@ -25,6 +25,7 @@ import numpy as np
 
 from ..errors import UserError
 from ..io.atomic import file_sha256, write_json_atomic
+from ..io.colmap_model import DamagedModelError, check_model, free_bytes, read_model
 from ..io.stage import file_signature, open_stage
 from ..log import logger
 
@@ -37,14 +38,30 @@ PathLike = Union[str, Path]
 
 
 def _load_model(model_dir: Path):
-    import pycolmap
-
     if not model_dir.is_dir():
         raise UserError(f"{model_dir}: model folder not found; pass a COLMAP model (e.g. a reconstruct OUT/model)")
+    return read_model(model_dir, UserError)  # every file checked before pycolmap trusts its counts
+
+
+def _complete(sparse0: Path) -> bool:
+    """The export's own sparse/0 is whole (a damaged one is exported again)."""
     try:
-        return pycolmap.Reconstruction(str(model_dir))
-    except Exception as e:  # noqa: BLE001 - pycolmap raises several types for a bad model
-        raise UserError(f"{model_dir}: not a COLMAP model ({e})") from e
+        check_model(sparse0)
+    except DamagedModelError as e:
+        logger.warning("%s; exporting again", e)
+        return False
+    return True
+
+
+def _written(sparse0: Path) -> None:
+    """pycolmap's undistorter does not report a full disk (it leaves short files): check its model."""
+    try:
+        check_model(sparse0)
+    except DamagedModelError as e:
+        free = free_bytes(sparse0)
+        room = f" ({free / 2 ** 20:.1f} MB free on the file system of {sparse0})" if free is not None else ""
+        raise UserError(f"{e}{room}; the export was not written completely: free some space or choose an --out on "
+                        f"another disk, then re-run") from None
 
 
 def nerfstudio_transforms(rec) -> Dict[str, Any]:
@@ -85,7 +102,7 @@ def export_model(model_dir: PathLike, images: PathLike, out: PathLike, fmt: str 
                    "pycolmap": pycolmap.__version__}
     with open_stage(out, "export", STATE_FORMAT, fingerprint, outputs=OUTPUTS, inputs=[images, model_dir],
                     overwrite=overwrite) as run:
-        if run.previously_done and (out / "sparse" / "0" / "images.bin").is_file():
+        if run.previously_done and _complete(out / "sparse" / "0"):
             logger.info("%s: up to date; nothing to do", out)
             return out
         run.begin()
@@ -99,8 +116,9 @@ def export_model(model_dir: PathLike, images: PathLike, out: PathLike, fmt: str 
         for f in list(sparse.iterdir()):  # gaussian-splatting and gsplat read sparse/0
             if f.is_file():
                 f.replace(sparse / "0" / f.name)
+        _written(sparse / "0")
         if fmt == "nerfstudio":
-            und = pycolmap.Reconstruction(str(sparse / "0"))
+            und = read_model(sparse / "0", UserError)
             write_json_atomic(out / "transforms.json", nerfstudio_transforms(und), indent=1)
         run.finish()
     return out

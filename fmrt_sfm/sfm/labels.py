@@ -15,6 +15,7 @@ from ..datasets.sfm_labels import (DEFAULT_TEACHER, INDEX_FILE, LABEL_FORMAT, MA
                                    write_scene_labels)
 from ..errors import UserError
 from ..io.atomic import file_sha256, write_json_atomic
+from ..io.colmap_model import read_model
 from ..io.stage import OutputExistsError
 
 
@@ -151,7 +152,7 @@ def label_scenes(root: Path, out: Path, work: Optional[Path] = None, matcher: st
             write_json_atomic(index_path, index, indent=1, sort_keys=True)
             continue
         _, mode, summ = best
-        rec = pycolmap.Reconstruction(summ["model"])
+        rec = read_model(summ["model"])
         teacher = {"matcher": matcher, "matcher_conf": summ["matcher_conf"],
                    "pairs": "exhaustive" if len(names_s) <= MAX_EXHAUSTIVE else f"name-order window {WINDOW}, ring",
                    "camera_mode": mode, "camera_modes_tried": tried or None,

@@ -30,13 +30,16 @@ import pycolmap
 from ..log import __version__, logger
 from ..errors import UserError
 from ..io.atomic import write_json_atomic
+from ..io.colmap_model import DamagedModelError, read_model
 from . import colmap as C
 
 STATE_FILE = "reconstruct_state.json"
 STATE_FORMAT = "fmrt-sfm-reconstruct/1"
 # everything the pipeline writes into OUT (what --overwrite may remove; nothing else is touched)
-OUTPUTS = ("matches", "database.db", "sparse", "model", "plots", "summary.json", "colmap.log", C.VERIFY_PAIRS_FILE,
-           "export-colmap-undistorted", "export-nerfstudio", STATE_FILE)
+OUTPUTS = ("matches", "database.db", "database.db-wal", "database.db-shm", "database.db-journal", "sparse", "model",
+           *(p.name for p in C.model_temp_names(Path("model"))), "plots", "summary.json", "colmap.log",
+           C.VERIFY_PAIRS_FILE, "export-colmap-undistorted", "export-nerfstudio", STATE_FILE)
+DB_SLACK = 4 << 20  # SQLite's schema, cameras, images and its write-ahead log, beyond the estimate
 COLMAP_UNREADABLE = (".webp",)
 
 
@@ -101,8 +104,7 @@ def resolve_pairs(spec: str, image_dir: Path, names: Sequence[str], auto_max: in
 def create_database_from_reference(ref: pycolmap.Reconstruction, db_path: Path) -> Dict[str, int]:
     """A database whose cameras, rigs, frames and images carry the reference model's ids (so that
     pycolmap.triangulate_points can use the model's poses). Returns name → image_id."""
-    if db_path.exists():
-        db_path.unlink()
+    C.remove_database(db_path)
     with pycolmap.Database.open(db_path) as db:
         for cam in ref.cameras.values():
             db.write_camera(cam, use_camera_id=True)
@@ -173,6 +175,46 @@ def _legacy_state(state: Dict[str, Any]) -> Optional[Dict[str, Any]]:
             "mapping_attempts": state.get("mapping_attempts", [])}
 
 
+def _database_reusable(done: Optional[Dict[str, Any]], db_fp: str, db_path: Path, feats: Path) -> bool:
+    """The finished database stage's OUT/database.db may be reused: same inputs (``db_fp``) and the
+    file is the one the stage wrote (images and ids, keypoints per image against the features file,
+    verified pairs and totals against the state). Otherwise one log line says why it is redone."""
+    if not done or done.get("fp") != db_fp:
+        return False
+    from ..io import h5 as h5io
+
+    why = C.database_problem(db_path, done.get("ids") or {}, lambda n: len(h5io.read_keypoints(feats, n)),
+                             done.get("verified_pairs", -1), done.get("contents"))
+    if why is not None:
+        logger.warning("database: %s is not the one this stage wrote (%s); building it again", db_path, why)
+        return False
+    return True
+
+
+def _database_bytes(feats: Path, matches: Path, names: Sequence[str]) -> int:
+    """A low estimate of the database's size: keypoints (2 float32 each) and matches (about the
+    size of the matches file: raw and verified index pairs), plus SQLite's slack."""
+    from ..io import h5 as h5io
+
+    n_kpts = sum(len(h5io.read_keypoints(feats, n)) for n in names)
+    return int(8 * n_kpts + matches.stat().st_size + DB_SLACK)
+
+
+def _reusable_model(model_dir: Path, names: Sequence[str]) -> Optional[pycolmap.Reconstruction]:
+    """The mapping stage's own OUT/model if it is whole (every file checked before pycolmap reads
+    it) and of this run's images; else None, with one log line saying that mapping runs again."""
+    try:
+        rec = read_model(model_dir)
+    except DamagedModelError as e:
+        logger.warning("mapping: cannot reuse the previous model (%s); mapping again", e)
+        return None
+    other = sorted({im.name for im in rec.images.values()} - set(names))
+    if other:
+        logger.warning("mapping: %s holds images this run does not have (e.g. %r); mapping again", model_dir, other[0])
+        return None
+    return rec
+
+
 def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[ReconstructOptions] = None,
                 overwrite: bool = False, progress: bool = True, client=None) -> Dict[str, Any]:
     """Run the whole pipeline; returns the summary dict (also written to OUT/summary.json).
@@ -207,10 +249,7 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
         ref_dir = Path(opts.reference)
         if not ref_dir.is_dir():
             raise UserError(f"{ref_dir}: reference model folder not found")
-        try:
-            ref = pycolmap.Reconstruction(str(ref_dir))
-        except Exception as e:  # noqa: BLE001 - pycolmap raises ValueError/RuntimeError variants
-            raise UserError(f"{ref_dir}: not a COLMAP model ({e})") from e
+        ref = read_model(ref_dir, UserError)  # checked before pycolmap trusts its counts (one line if damaged)
         missing = sorted({im.name for im in ref.images.values()} - set(names))
         if missing:
             raise UserError(f"{ref_dir}: reference images {missing[:3]} are not in {image_dir}; "
@@ -245,11 +284,12 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
         t = time.time()
         db_fp = _sha([options_fp, _file_sig(feats), _file_sig(matches)])
         db_path = out / "database.db"
-        if stages.get("database", {}).get("fp") == db_fp and db_path.is_file():
+        if _database_reusable(stages.get("database"), db_fp, db_path, feats):
             ids = stages["database"]["ids"]
             n_verified = stages["database"]["verified_pairs"]
             logger.info("database: reusing %s (%d verified pairs)", db_path, n_verified)
         else:
+            C.require_free_space(out, _database_bytes(feats, matches, names), "the database stage")
             from ..io import h5 as h5io
 
             if ref is not None:
@@ -262,7 +302,8 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
             n_verified = C.verify(db_path, pairs, min_num_inliers=opts.min_num_inliers,
                                   ransac={"min_inlier_ratio": opts.verify_min_inlier_ratio,
                                           "max_num_trials": opts.verify_max_num_trials})
-            stages["database"] = {"fp": db_fp, "ids": ids, "verified_pairs": n_verified}
+            stages["database"] = {"fp": db_fp, "ids": ids, "verified_pairs": n_verified,
+                                  "contents": C.database_contents(db_path)}
             stages.pop("mapping", None)
             run.save(stages=stages)
         times["database+verification"] = time.time() - t
@@ -275,8 +316,8 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
         t = time.time()
         map_fp = _sha([db_fp, opts.mapper, opts.reference, C.MAPPING_ATTEMPTS])
         model_dir = out / "model"
-        if stages.get("mapping", {}).get("fp") == map_fp and (model_dir / "images.bin").is_file():
-            rec = pycolmap.Reconstruction(str(model_dir))
+        rec = _reusable_model(model_dir, names) if stages.get("mapping", {}).get("fp") == map_fp else None
+        if rec is not None:
             logger.info("mapping: reusing %s", model_dir)
         else:
             sparse = out / "sparse"
@@ -294,9 +335,7 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
             if rec is None or rec.num_reg_images() < 2:
                 raise StageFailed(f"mapping ({opts.mapper}): COLMAP built no model from {n_verified} verified "
                                   f"pairs — no pair has enough baseline/inliers to initialise (see {log_path})")
-            if model_dir.exists():
-                shutil.rmtree(model_dir)
-            C.write_model(rec, model_dir)
+            C.write_model(rec, model_dir)  # via a temporary folder: a failed write leaves the previous model
             stages["mapping"] = {"fp": map_fp, "num_models": len(models)}
             run.save(stages=stages)
         times["mapping"] = time.time() - t
