@@ -97,3 +97,47 @@ def test_bad_export_input_is_one_line(model, tmp_path, capsys):
     empty.mkdir()
     rc = cli_main(["export", str(dist), "--images", str(empty), "--out", str(tmp_path / "o")])
     assert rc == 2 and "are not there" in capsys.readouterr().err
+
+
+def _cut(path: Path, how: str) -> None:
+    data = path.read_bytes()
+    path.write_bytes({"empty": b"", "mid": data[: len(data) // 2], "last-byte": data[:-1]}[how])
+
+
+def _limit_memory():
+    import resource
+
+    cap = 4 << 30  # pycolmap took 22 GB for an empty points3D.bin
+    resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
+
+
+@pytest.mark.parametrize("name,how", [("points3D.bin", "empty"), ("images.bin", "mid"), ("cameras.bin", "last-byte")])
+def test_a_damaged_export_input_is_one_line_naming_the_file(model, tmp_path, name, how):
+    import shutil
+    import subprocess
+    import sys
+
+    root, dist, _ = model
+    bad = tmp_path / "model"
+    shutil.copytree(dist, bad)
+    _cut(bad / name, how)
+    r = subprocess.run([sys.executable, "-m", "fmrt_sfm", "export", str(bad), "--images", str(root / "images"),
+                        "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=600,
+                       preexec_fn=_limit_memory)
+    err = [ln for ln in r.stderr.splitlines() if ": error: " in ln]
+    assert r.returncode == 2 and len(err) == 1 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert err[0].startswith(f"fmrt-sfm export: error: {bad / name}: damaged COLMAP model file: ")
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_damaged_export_in_out_is_exported_again(model, tmp_path, caplog):
+    root, dist, _ = model
+    out = export_model(dist, root / "images", tmp_path / "e")
+    sparse = out / "sparse" / "0"
+    good = {p.name: p.read_bytes() for p in sorted(sparse.iterdir())}
+    _cut(sparse / "points3D.bin", "empty")  # e.g. a full disk during the first export
+    with caplog.at_level("INFO", logger="fmrt_sfm"):
+        export_model(dist, root / "images", out)
+    assert "up to date" not in caplog.text and "points3D.bin: damaged COLMAP model file" in caplog.text
+    assert "exporting again" in caplog.text
+    assert {p.name: p.read_bytes() for p in sorted(sparse.iterdir())} == good

@@ -2,6 +2,7 @@
 folder, symlink loops, damaged outputs redone on re-run, and one clear line where a traceback was."""
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -402,3 +403,269 @@ def test_foreign_outputs_are_never_replaced_without_overwrite(tmp_path):
     with pytest.raises(OutputExistsError, match="already holds matches.h5"):
         run_match_stage(imgs, "exhaustive", SIFT, out, progress=False)
     assert (out / "matches.h5").read_bytes() == b"hloc's file" and sorted(os.listdir(out)) == ["matches.h5"]
+
+
+# -- issue 38: damaged models and databases, full disks --------------------------------------------
+DEMO = REPO / "fmrt_sfm" / "demo" / "lund" / "images"
+DEMO_OPTS = dict(matcher="sift", pairs="exhaustive", mapping_threads=1)  # one thread: the model is bit-reproducible
+AS_LIMIT = 4 << 30  # address-space cap of the processes that read damaged files (pycolmap took 22 GB)
+
+
+def _limit_memory():
+    import resource
+
+    resource.setrlimit(resource.RLIMIT_AS, (AS_LIMIT, AS_LIMIT))
+
+
+def _limited(argv, timeout=600):
+    """Run fmrt-sfm (or python code with ``-c``) with the address space capped at AS_LIMIT."""
+    cmd = [sys.executable, *argv] if argv[0] == "-c" else _cli(*argv)
+    return subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=timeout, preexec_fn=_limit_memory)
+
+
+def _errors(stderr: str):
+    return [ln for ln in stderr.splitlines() if ": error: " in ln]
+
+
+def _cut(path: Path, how: str) -> None:
+    data = path.read_bytes()
+    path.write_bytes({"empty": b"", "header": data[:5], "mid": data[: len(data) // 2], "last-byte": data[:-1]}[how])
+
+
+def _model_bytes(d: Path):
+    return {p.name: p.read_bytes() for p in sorted(d.glob("*.bin"))}
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    """A finished reconstruct of five demo photos (SIFT): (images, OUT, summary)."""
+    root = tmp_path_factory.mktemp("demo")
+    imgs = root / "images"
+    imgs.mkdir()
+    for i in range(1, 6):
+        shutil.copy(DEMO / f"{i:02d}.jpg", imgs / f"{i:02d}.jpg")
+    s = reconstruct(imgs, root / "out", ReconstructOptions(**DEMO_OPTS), progress=False)
+    assert s["images_registered"] == 5
+    return imgs, root / "out", s
+
+
+def _demo_copy(demo, tmp_path: Path):
+    imgs, out, s = demo
+    shutil.copytree(out, tmp_path / "out", symlinks=True)  # mtimes kept: the copy resumes like the original
+    return imgs, tmp_path / "out", s
+
+
+def _demo_cli(imgs, out, *extra):
+    return ("reconstruct", "--images", imgs, "--matcher", "sift", "--pairs", "exhaustive", "--mapping-threads", "1",
+            "--out", out, "--no-progress", *extra)
+
+
+@pytest.mark.parametrize("name,how", [("points3D.bin", "empty"), ("images.bin", "mid"), ("cameras.bin", "last-byte"),
+                                      ("frames.bin", "header"), ("points3D.bin", "last-byte")])
+def test_a_damaged_model_in_out_is_mapped_again(demo, tmp_path, name, how):
+    imgs, out, s = _demo_copy(demo, tmp_path)
+    good = _model_bytes(out / "model")
+    _cut(out / "model" / name, how)
+    r = _limited(_demo_cli(imgs, out))
+    assert r.returncode == 0, r.stderr[-2000:]
+    redo = [ln for ln in r.stderr.splitlines() if "mapping: cannot reuse the previous model" in ln]
+    assert len(redo) == 1 and name in redo[0] and "mapping again" in redo[0]
+    assert "database: reusing" in r.stderr and "mapping attempt" in r.stderr
+    assert _model_bytes(out / "model") == good  # the same model again, every file whole
+    assert json.loads((out / "summary.json").read_text())["images_registered"] == s["images_registered"]
+
+
+@pytest.mark.parametrize("how", ["empty", "mid", "foreign"])
+def test_a_damaged_or_foreign_database_in_out_is_built_again(demo, tmp_path, how, caplog):
+    from fmrt_sfm.sfm import colmap as C
+    from fmrt_sfm.sfm.reconstruct import StageFailed
+
+    imgs, out, s = _demo_copy(demo, tmp_path)
+    good = _model_bytes(out / "model")
+    db = out / "database.db"
+    if how == "foreign":  # another run's database, of other photos under the same names
+        other = tmp_path / "other"
+        other.mkdir()
+        for i in range(1, 6):
+            shutil.copy(DEMO / f"{i + 5:02d}.jpg", other / f"{i:02d}.jpg")
+        try:
+            reconstruct(other, tmp_path / "other-out", ReconstructOptions(**DEMO_OPTS), progress=False)
+        except StageFailed:
+            pass  # its database is written before mapping
+        shutil.copy(tmp_path / "other-out" / "database.db", db)
+    else:
+        _cut(db, how)
+    with caplog.at_level("INFO", logger="fmrt_sfm"):
+        s2 = reconstruct(imgs, out, ReconstructOptions(**DEMO_OPTS), progress=False)
+    redo = [r.getMessage() for r in caplog.records if "is not the one this stage wrote" in r.getMessage()]
+    assert len(redo) == 1 and "building it again" in redo[0] and "database: reusing" not in caplog.text
+    assert "mapping attempt" in caplog.text  # a new database is mapped again
+    assert s2["images_registered"] == s["images_registered"] and _model_bytes(out / "model") == good
+    st = json.loads((out / "reconstruct_state.json").read_text())["stages"]["database"]
+    assert C.database_problem(db, st["ids"], lambda n: len(h5io.read_keypoints(out / "matches" / "features.h5", n)),
+                              st["verified_pairs"], st["contents"]) is None
+
+
+READERS = """
+import json, sys
+from pathlib import Path
+m = Path(sys.argv[1])
+def reader(name, f):
+    try:
+        f()
+        print(json.dumps([name, "loaded", ""]))
+    except BaseException as e:
+        print(json.dumps([name, type(e).__name__, str(e)]))
+from fmrt_sfm.localize.sfm_model import load_reference
+from fmrt_sfm.pairs import pairs_from_covisibility
+from fmrt_sfm.datasets.colmap import read_model
+from fmrt_sfm.datasets.sfm_labels import model_poses
+reader("localize --reference", lambda: load_reference(m))
+reader("--pairs covisibility:", lambda: pairs_from_covisibility(m))
+reader("datasets.colmap", lambda: read_model(m))
+reader("sfm labels", lambda: model_poses(m))
+"""
+
+
+def test_every_reader_of_a_model_refuses_a_damaged_one_in_one_line(demo, tmp_path):
+    model = tmp_path / "model"
+    shutil.copytree(demo[1] / "model", model)
+    _cut(model / "points3D.bin", "empty")  # pycolmap read a 22 GB count from past its end
+    r = _limited(["-c", READERS, str(model)], timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    got = [json.loads(ln) for ln in r.stdout.splitlines() if ln.startswith("[")]
+    assert len(got) == 4
+    for name, kind, msg in got:
+        assert kind in ("ReferenceError", "PairsError", "DatasetError", "DamagedModelError"), (name, kind, msg)
+        assert f"{model / 'points3D.bin'}: damaged COLMAP model file" in msg and "\n" not in msg, (name, msg)
+
+
+@pytest.fixture()
+def small_disk(tmp_path):
+    """mount(size) → a folder on a fresh tmpfs of that size (unmounted after the test). Needs the
+    right to mount (root); skipped with the reason elsewhere."""
+    mounted = []
+
+    def mount(size: str) -> Path:
+        d = tmp_path / f"disk{len(mounted)}"
+        d.mkdir()
+        if shutil.which("mount") is None:
+            pytest.skip("no mount command: the full-disk tests mount a small tmpfs")
+        r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(d)], capture_output=True,
+                           text=True)
+        if r.returncode:
+            pytest.skip(f"cannot mount a small tmpfs here ({r.stderr.strip() or 'mount failed'}); the full-disk "
+                        f"tests need the right to mount (root)")
+        mounted.append(d)
+        return d
+
+    yield mount
+    for d in mounted:
+        subprocess.run(["umount", "-l", str(d)], capture_output=True)
+
+
+def _fill(disk: Path, leave: int) -> Path:
+    """Fill the file system of ``disk`` until ``leave`` bytes are free."""
+    filler = disk / "filler"
+    free = shutil.disk_usage(disk).free
+    with open(filler, "wb") as f:
+        if free > leave:
+            os.posix_fallocate(f.fileno(), 0, free - leave)
+    return filler
+
+
+def _free_mb(line: str) -> float:
+    import re
+
+    m = re.search(r"([0-9.]+) MB free", line)
+    assert m, line
+    return float(m.group(1))
+
+
+def test_a_full_disk_before_the_database_stage_is_one_line_not_an_abort(demo, small_disk, tmp_path):
+    imgs = demo[0]
+    disk = small_disk("320k")  # COLMAP's image import aborted (SIGABRT, nothing printed) on this disk
+    r = _limited(_demo_cli(imgs, disk / "o", "--matches", tmp_path / "matches"))
+    err = _errors(r.stderr)
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    assert len(err) == 1 and "Traceback" not in r.stderr and "Fatal Python error" not in r.stderr
+    assert f"{disk / 'o'}: " in err[0] and "the database stage needs about" in err[0] and _free_mb(err[0]) < 0.35
+    assert not (disk / "o" / "database.db").exists()
+
+
+def test_colmap_aborting_inside_the_log_redirect_still_reports_on_stderr(demo, small_disk):
+    """COLMAP aborts the process (it cannot be caught) when SQLite finds the disk full in a worker
+    thread; stderr was redirected into colmap.log, on that full disk, and nothing reached the user."""
+    imgs = demo[0]
+    disk = small_disk("320k")
+    code = ("import sys; from pathlib import Path; from fmrt_sfm.sfm import colmap as C; "
+            "C.create_database(Path(sys.argv[1]), Path(sys.argv[2]), sorted(p.name for p in Path(sys.argv[2]).iterdir()))")
+    r = _limited(["-c", code, str(disk / "database.db"), str(imgs)], timeout=300)
+    if r.returncode not in (-signal.SIGABRT, 128 + signal.SIGABRT):
+        pytest.skip(f"this pycolmap did not abort on a full disk (exit {r.returncode}); nothing to report")
+    assert "Fatal Python error: Aborted" in r.stderr and "create_database" in r.stderr
+
+
+def test_a_full_disk_during_the_model_write_leaves_no_short_file(demo, small_disk, tmp_path):
+    imgs = demo[0]
+    disk = small_disk("8m")
+    out = disk / "o"
+    cmd = _demo_cli(imgs, out, "--matches", tmp_path / "matches")
+    r = _limited(cmd)
+    assert r.returncode == 0, r.stderr[-2000:]
+    good = _model_bytes(out / "model")
+    shutil.rmtree(out / "model")  # mapping runs again (a missing model is redone) ...
+    filler = _fill(disk, 600 << 10)  # ... onto a disk that cannot hold the model's files
+    r = _limited(cmd)
+    err = _errors(r.stderr)
+    assert r.returncode == 2 and len(err) == 1 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert f"{out / 'model'}: cannot write the model" in err[0] and f"on the file system of {out}" in err[0]
+    assert _free_mb(err[0]) < 8  # this disk's free space, not another file system's
+    assert not (out / "model").exists() and not list(out.glob(".model*"))  # nothing short left behind
+    filler.unlink()
+    r = _limited(cmd)  # with room again, the run finishes
+    assert r.returncode == 0 and _model_bytes(out / "model") == good
+
+
+def test_a_failed_model_write_keeps_the_previous_complete_model(demo, small_disk):
+    from fmrt_sfm.io.colmap_model import read_model
+    from fmrt_sfm.sfm import colmap as C
+
+    rec = read_model(demo[1] / "model")
+    disk = small_disk("4m")
+    C.write_model(rec, disk / "model")
+    before = {p.relative_to(disk): p.read_bytes() for p in sorted(disk.rglob("*")) if p.is_file()}
+    _fill(disk, 300 << 10)
+    with pytest.raises(UserError) as e:
+        C.write_model(rec, disk / "model")
+    msg = str(e.value)
+    assert "\n" not in msg and f"{disk / 'model'}: cannot write the model" in msg and _free_mb(msg) < 0.5
+    after = {p.relative_to(disk): p.read_bytes() for p in sorted(disk.rglob("*")) if p.is_file() and p.name != "filler"}
+    assert after == before and read_model(disk / "model").num_points3D() == rec.num_points3D()
+
+
+def test_a_full_disk_in_an_atomic_write_names_the_file_written(small_disk):
+    from fmrt_sfm.cli import _disk_full_message
+    from fmrt_sfm.io.atomic import write_json_atomic
+
+    disk = small_disk("256k")
+    _fill(disk, 0)
+    target = disk / "state.json"
+    with pytest.raises(OSError) as e:
+        write_json_atomic(target, {"x": "y" * 100_000})
+    assert e.value.errno == errno.ENOSPC and e.value.filename == str(target)
+    msg = _disk_full_message(e.value)
+    assert msg.startswith(f"{target}: cannot write") and _free_mb(msg) < 1  # this disk's, not the cwd's
+    assert sorted(p.name for p in disk.iterdir()) == ["filler"]  # no temporary file left
+
+
+def test_a_colmap_log_that_is_a_link_is_never_written_through(demo, tmp_path):
+    imgs, out, _ = _demo_copy(demo, tmp_path)
+    sentinel = tmp_path / "someone-elses.txt"
+    sentinel.write_text("keep me\n")
+    (out / "colmap.log").unlink()
+    (out / "colmap.log").symlink_to(sentinel)
+    (out / "database.db").write_bytes(b"")  # the database stage runs again and logs COLMAP's output
+    with pytest.raises(UserError, match=r"colmap.log: is a symbolic link; .* never through a link") as e:
+        reconstruct(imgs, out, ReconstructOptions(**DEMO_OPTS), progress=False)
+    assert "\n" not in str(e.value) and sentinel.read_text() == "keep me\n"

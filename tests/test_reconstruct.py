@@ -105,6 +105,33 @@ def test_reference_naming_images_that_are_missing_is_a_clear_error(room, tmp_pat
                     progress=False)
 
 
+def _cut(path: Path, how: str) -> None:
+    data = path.read_bytes()
+    path.write_bytes({"empty": b"", "mid": data[: len(data) // 2], "last-byte": data[:-1]}[how])
+
+
+def _limit_memory():
+    import resource
+
+    cap = 4 << 30  # pycolmap took 22 GB for an empty points3D.bin
+    resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
+
+
+@pytest.mark.parametrize("name,how", [("points3D.bin", "empty"), ("images.bin", "mid"), ("cameras.bin", "last-byte"),
+                                      ("points3D.bin", "last-byte")])
+def test_a_damaged_reference_is_one_line_before_any_work(room, tmp_path, name, how):
+    ref = tmp_path / "ref"
+    shutil.copytree(room / "sparse" / "0", ref)
+    _cut(ref / name, how)
+    r = subprocess.run([sys.executable, "-m", "fmrt_sfm", "reconstruct", "--images", str(room / "images"), "--matcher",
+                        "sift", "--reference", str(ref), "--out", str(tmp_path / "o"), "--no-progress"],
+                       capture_output=True, text=True, timeout=600, preexec_fn=_limit_memory)
+    err = [ln for ln in r.stderr.splitlines() if ": error: " in ln]
+    assert r.returncode == 2 and len(err) == 1 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert err[0].startswith(f"fmrt-sfm reconstruct: error: {ref / name}: damaged COLMAP model file: ")
+    assert not (tmp_path / "o").exists()  # refused before any stage started
+
+
 def test_unrelated_photos_fail_at_verification_with_a_message(tmp_path):
     imgs = tmp_path / "imgs"
     imgs.mkdir()

@@ -10,12 +10,14 @@ read-only memory map, nothing allocated per record):
   track lengths, rig sensors, frame data ids) is bounded by the bytes left before it is used, and
   the records must end exactly at the end of the file;
 * text (the same names, ``.txt``): every data line has the number of fields its own counts imply,
-  ids are in range, a track names existing 2D points, and where COLMAP's header comment states a
-  count (``# Number of points: N``) the file holds N records and ends with a newline.
+  ids are in range, a track names existing 2D points; a file COLMAP wrote (its header) must state
+  its count (``# Number of points: N``), hold N records and end with a newline; an empty file is
+  refused, except ``points3D.txt`` (how a model of known poses is given by hand).
 
 So no count in a file can make the reader allocate more than the file's size implies.
 :func:`read_model` checks and then loads with pycolmap, turning every failure into one line that
-names the file and what is wrong. pycolmap is imported only there (this package's lowest layer).
+names the file and what is wrong. pycolmap is imported inside the functions only (this package is
+the lowest layer).
 """
 from __future__ import annotations
 
@@ -33,6 +35,11 @@ MODEL_FILES = ("cameras", "images", "points3D")
 RIG_FILES = ("rigs", "frames")
 SENSOR_TYPES = (0, 1)  # COLMAP's SensorType: CAMERA, IMU (INVALID = -1 is never written)
 _U32, _U64 = (1 << 32), (1 << 64)
+TEXT_HEADERS = {"cameras": "# Camera list with one line of data per camera:",
+                "images": "# Image list with two lines of data per image:",
+                "points3D": "# 3D point list with one line of data per point:",
+                "rigs": "# Rig calib list with one line of data per calib:",
+                "frames": "# Frame list with one line of data per frame:"}  # the first line COLMAP writes
 
 
 class DamagedModelError(UserError):
@@ -238,8 +245,8 @@ def check_binary_file(path: PathLike) -> Dict[str, int]:
 
 # -- text ----------------------------------------------------------------------------------------
 def _data_lines(path: Path):
-    """(line number, fields) of the data lines, the header's stated count (or None) and whether
-    the file ends with a newline."""
+    """The lines, the header's stated count (or None), whether the file ends with a newline and
+    whether it starts with COLMAP's header (which always states the count)."""
     stated = None
     text = path.read_bytes()
     try:
@@ -257,7 +264,12 @@ def _data_lines(path: Path):
                 num = low.split(":", 1)[1].split(",", 1)[0].strip()
                 if num.isdigit():
                     stated = int(num)
-    return lines, stated, ends_nl
+    # COLMAP's header (which always states the count), or a file cut inside its first line
+    first = lines[0] if lines else ""
+    whole_first = len(lines) > 1 or ends_nl
+    colmap = (first.startswith("#") and "of data per" in first if whole_first else
+              bool(first) and TEXT_HEADERS.get(path.stem, "").startswith(first))
+    return lines, stated, ends_nl, colmap
 
 
 def _ints(fields: List[str], what: str, ln: int, lo: int = 0, hi: int = _U32) -> List[int]:
@@ -276,7 +288,11 @@ def _ints(fields: List[str], what: str, ln: int, lo: int = 0, hi: int = _U32) ->
 def _check_text_file(path: Path, points2D: Dict[int, int]) -> Tuple[int, Optional[int]]:
     kind = path.stem
     _regular(path)
-    lines, stated, ends_nl = _data_lines(path)
+    lines, stated, ends_nl, colmap_header = _data_lines(path)
+    if not lines and kind != "points3D":  # an empty points3D.txt is how known poses are given by hand
+        raise _Damaged("empty (COLMAP writes its header even when there are no records)")
+    if colmap_header and stated is None:
+        raise _Damaged("COLMAP's header comment is cut short (no '# Number of ...' line)")
     nums, ids = camera_model_params() if kind == "cameras" else ({}, {})
     n = 0
     i = 0

@@ -12,6 +12,12 @@ folder protocol of fmrt_sfm.io.stage):
               or, with a reference model, triangulation into its fixed poses
 5. output     the largest model in ``OUT/model`` (binary), ``OUT/model/text`` and
               ``OUT/model/points3D.ply``; ``OUT/summary.json``; match plots in ``OUT/plots``.
+
+A re-run reuses the database only if it is the one the stage wrote (images and ids, keypoints per
+image, verified pairs and totals checked against the state) and the model only if every file of
+it checks whole (fmrt_sfm.io.colmap_model); otherwise that stage runs again and one log line says
+why. The model is written into a temporary folder and renamed into place when complete. A
+``--reference`` model is checked the same way and refused with one line if damaged.
 """
 from __future__ import annotations
 
