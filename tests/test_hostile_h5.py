@@ -145,6 +145,7 @@ def test_an_altered_matches_folder_is_refused_in_one_line(matched, sentinel, tmp
     assert sum("error" in ln.lower() for ln in lines) == 1, r.stderr[-2000:]
     assert str(named) in err and says in err, err
     assert {p: p.read_bytes() for p in sentinel.iterdir()} == before
+    assert not (out / "database.db").exists()  # nothing half-built stays behind
     if fake is not None:  # the other file's keypoints reached no output
         blob = fake.tobytes(), (fake + 0.5).astype(np.float32).tobytes()
         for p in out.rglob("*"):

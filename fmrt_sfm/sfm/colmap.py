@@ -242,7 +242,7 @@ def import_matches(db_path: Path, image_ids: Dict[str, int], pairs: Iterable[Tup
 
 
 # Two-view verification RANSAC: COLMAP's defaults. hloc lowers the minimum inlier ratio to 0.1
-# and raises the trials to 20 000; on three validation scenes (pipelines/mapping_options.py,
+# and raises the trials to 20 000; on three validation scenes (study `mapping_options`, docs/design.md,
 # FMRT matches) that gave the same cameras on Herz-Jesu P8 and slightly worse ones on the British
 # Museum and NLE tower (pairwise AUC@10 32.9 → 30.3 and 5.2 → 0.0), so the defaults stay.
 VERIFY_OPTIONS = {"min_inlier_ratio": 0.25, "max_num_trials": 10000}

@@ -334,16 +334,20 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
             C.require_free_space(out, _database_bytes(feats, matches, names), "the database stage")
             from ..io import h5 as h5io
 
-            if ref is not None:
-                ids = create_database_from_reference(ref, db_path)
-            else:
-                ids = C.create_database(db_path, image_dir, names, opts.camera_mode, intr, opts.camera_model)
-            nkp = C.import_features(db_path, ids, lambda n: h5io.read_keypoints(feats, n), source=feats)
-            C.import_matches(db_path, ids, pairs, lambda a, b: h5io.read_matches(matches, a, b, nkp[a], nkp[b])[0],
-                             source=matches)
-            n_verified = C.verify(db_path, pairs, min_num_inliers=opts.min_num_inliers,
-                                  ransac={"min_inlier_ratio": opts.verify_min_inlier_ratio,
-                                          "max_num_trials": opts.verify_max_num_trials})
+            try:
+                if ref is not None:
+                    ids = create_database_from_reference(ref, db_path)
+                else:
+                    ids = C.create_database(db_path, image_dir, names, opts.camera_mode, intr, opts.camera_model)
+                nkp = C.import_features(db_path, ids, lambda n: h5io.read_keypoints(feats, n), source=feats)
+                C.import_matches(db_path, ids, pairs,
+                                 lambda a, b: h5io.read_matches(matches, a, b, nkp[a], nkp[b])[0], source=matches)
+                n_verified = C.verify(db_path, pairs, min_num_inliers=opts.min_num_inliers,
+                                      ransac={"min_inlier_ratio": opts.verify_min_inlier_ratio,
+                                              "max_num_trials": opts.verify_max_num_trials})
+            except BaseException:  # a refused input or an interruption: no half-built database stays
+                C.remove_database(db_path)
+                raise
             stages["database"] = {"fp": db_fp, "ids": ids, "verified_pairs": n_verified,
                                   "contents": C.database_contents(db_path)}
             stages.pop("mapping", None)
