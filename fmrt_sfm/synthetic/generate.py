@@ -28,7 +28,6 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
-from tqdm import tqdm
 
 from ..log import logger
 from ..errors import UserError
@@ -56,6 +55,8 @@ def texture_factory(photos, max_side: int = 1024, size: int = 256) -> TextureFac
 
 
 def _progress(it, desc: str, total: Optional[int] = None):
+    from tqdm import tqdm  # here: the training path imports this package where tqdm may be missing
+
     return tqdm(it, desc=desc, total=total, unit="view", leave=False, disable=None)
 
 
