@@ -140,8 +140,29 @@ def _run_label(args) -> int:
     return 0
 
 
+def _add_compact_labels(dsub) -> None:
+    p = dsub.add_parser("compact-labels", help="rewrite label sets compactly (what `label` now writes)",
+                        description="Rewrite every label file of each label set as `fmrt-sfm datasets label` now "
+                                    "writes them (a shuffled gzip-9 chunk per dataset, HDF5's latest format, 3D "
+                                    "points in float32, the reprojections computed on reading instead of stored) "
+                                    "and update index.json's sha256 scene by scene. What readers and training see "
+                                    "is unchanged; files whose sha256 already differs from the index are refused.")
+    p.add_argument("labels", nargs="+", type=Path, metavar="LABELS", help="label set folder(s) (with index.json)")
+    p.set_defaults(func=_run_compact_labels)
+
+
+def _run_compact_labels(args) -> int:
+    from ..datasets.sfm_labels import compact_label_set
+
+    for d in args.labels:
+        sizes = compact_label_set(d)
+        before, after = sum(a for a, _ in sizes.values()), sum(b for _, b in sizes.values())
+        print(f"{d}: {len(sizes)} label files, {before / 2 ** 20:.1f} MiB -> {after / 2 ** 20:.1f} MiB")
+    return 0
+
+
 SUBCOMMANDS = {"check": _add_check, "formats": _add_formats, "spec": _add_spec, "generate": _add_generate,
-               "label": _add_label}
+               "label": _add_label, "compact-labels": _add_compact_labels}
 
 
 def add_parser(sub) -> None:

@@ -36,8 +36,8 @@ import cv2
 import numpy as np
 import torch
 
-from ..datasets.sfm_labels import (GT_AGREEMENT_DEG, VALIDATION_SCENES, SceneLabels, project,  # noqa: F401
-                                   read_index, split_scenes, unproject)
+from ..datasets.sfm_labels import (GT_AGREEMENT_DEG, VALIDATION_SCENES, PhotoRoot, SceneLabels,  # noqa: F401
+                                   project, read_index, split_scenes, unproject)
 from ..errors import UserError
 from ..eval.metrics import essential_from_pose
 from ..model.fmb import CELL_OFFSET, COARSE_STRIDE
@@ -59,9 +59,19 @@ def invert(A: np.ndarray) -> np.ndarray:
     return cv2.invertAffineTransform(A)
 
 
-def warp_view(img: np.ndarray, A: np.ndarray, size: Tuple[int, int]) -> Tuple[np.ndarray, np.ndarray]:
+def compose(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """2×3 affine x ↦ A(B(x))."""
+    return np.concatenate([A[:, :2] @ B[:, :2], (A[:, :2] @ B[:, 2] + A[:, 2])[:, None]], 1)
+
+
+def warp_view(img: np.ndarray, A: np.ndarray, size: Tuple[int, int],
+              S: Optional[np.ndarray] = None) -> Tuple[np.ndarray, np.ndarray]:
     """(float image in [0, 1], valid mask) of ``img`` seen through ``A`` at ``size`` = (W, H). A
-    strong downscale is pre-filtered (resize with INTER_AREA) so the warp does not alias."""
+    strong downscale is pre-filtered (resize with INTER_AREA) so the warp does not alias. ``S``:
+    ``A`` maps label pixels and ``img`` is stored downscaled, S mapping label pixels to its pixels
+    (:class:`~fmrt_sfm.datasets.sfm_labels.PhotoRoot`); None: ``img`` is at the labelled size."""
+    if S is not None:
+        A = compose(A, invert(S))
     scale = math.sqrt(abs(np.linalg.det(A[:, :2])))
     src, B = img, A
     if scale < 0.7:
@@ -164,6 +174,7 @@ class SfMLabelPairs(torch.utils.data.Dataset):
                  scale_range: Tuple[float, float] = (0.7, 1.4), zoom_range: Tuple[float, float] = (1.0, 2.4),
                  photometric_strength: float = 1.0, min_shared: int = 50):
         self.labels_dir, self.images_root = Path(labels), Path(images)
+        self.photos = PhotoRoot(self.images_root)  # the labelled photos, or a downscaled copy (train-pack)
         index = read_index(self.labels_dir)
         self.scene_names = split_scenes(index, split, scenes)
         self.scenes: List[SceneLabels] = []
@@ -189,7 +200,7 @@ class SfMLabelPairs(torch.utils.data.Dataset):
         self.length, self.seed, self.epoch = length, seed, 0
         self.max_angle, self.scale_range, self.zoom_range = max_angle, tuple(scale_range), tuple(zoom_range)
         self.strength = photometric_strength
-        self._cache: Dict[Tuple[int, int], np.ndarray] = {}
+        self._cache: Dict[Tuple[int, int], Tuple[np.ndarray, Optional[np.ndarray]]] = {}
         # scenes are drawn ∝ sqrt(usable pairs): big scenes count more, tiny ones are not repeated ad nauseam
         w = np.sqrt([len(p) for p in self.pairs])
         self.scene_p = w / w.sum()
@@ -204,28 +215,22 @@ class SfMLabelPairs(torch.utils.data.Dataset):
     def num_pairs(self) -> int:
         return int(sum(len(p) for p in self.pairs))
 
-    def image(self, s: int, k: int) -> np.ndarray:
+    def image(self, s: int, k: int) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+        """(gray photo, S): S maps label pixels to a downscaled photo's pixels (None: labelled size)."""
         if (s, k) not in self._cache:
             lab = self.scenes[s]
-            p = self.images_root / lab.images_root / lab.images[k].name
-            img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
-            if img is None:
-                raise UserError(f"{p}: cannot read the photo a label file names; point sfm_labels.images at the "
-                                f"folder the labels were made from")
-            cam = lab.images[k].camera
-            if img.shape != (cam.height, cam.width):
-                raise UserError(f"{p}: is {img.shape[1]}×{img.shape[0]} but was labelled at {cam.width}×{cam.height}")
-            self._cache[(s, k)] = img
+            self._cache[(s, k)] = self.photos.read(f"{lab.images_root}/{lab.images[k].name}", lab.images[k].camera)
         return self._cache[(s, k)]
 
-    def _views(self, rng, img_a, img_b, pa, pb):
-        """Similarity warps of both images to the network size, centred on one shared point."""
+    def _views(self, rng, hw_a, hw_b, pa, pb):
+        """Similarity warps of both images (labelled sizes ``hw``) to the network size, centred on one
+        shared point."""
         W, H = self.size
         dst = np.array([W / 2, H / 2]) + rng.uniform(-0.2, 0.2, 2) * [W, H]
         mats = []
         zoom = math.exp(rng.uniform(*np.log(self.zoom_range)))  # one zoom for both views
-        for v, (img, p) in enumerate(((img_a, pa), (img_b, pb))):
-            h, w = img.shape
+        for v, (hw, p) in enumerate(((hw_a, pa), (hw_b, pb))):
+            h, w = hw
             base = max(W / w, H / h)
             if v == 0:
                 angle, rel = math.radians(rng.uniform(-10, 10)), 1.0
@@ -246,11 +251,13 @@ class SfMLabelPairs(torch.utils.data.Dataset):
         if rng.random() < 0.5:
             a, b, idx_a, idx_b = b, a, idx_b, idx_a
         k = int(rng.integers(len(idx_a)))
-        img_a, img_b = self.image(s, a), self.image(s, b)
-        A_a, A_b = self._views(rng, img_a, img_b, lab.images[a].xy[idx_a[k]].astype(np.float64),
+        (img_a, S_a), (img_b, S_b) = self.image(s, a), self.image(s, b)
+        ca, cb = lab.images[a].camera, lab.images[b].camera
+        A_a, A_b = self._views(rng, (ca.height, ca.width), (cb.height, cb.width),
+                               lab.images[a].xy[idx_a[k]].astype(np.float64),
                                lab.images[b].xy[idx_b[k]].astype(np.float64))
-        v0, ok0 = warp_view(img_a, A_a, self.size)
-        v1, ok1 = warp_view(img_b, A_b, self.size)
+        v0, ok0 = warp_view(img_a, A_a, self.size, S_a)
+        v1, ok1 = warp_view(img_b, A_b, self.size, S_b)
         w_pt0 = labelled_cell_warps(lab, a, b, idx_a, A_a, A_b, self.size)
         w_pt1 = labelled_cell_warps(lab, b, a, idx_b, A_b, A_a, self.size)
         ia, ib = lab.images[a], lab.images[b]

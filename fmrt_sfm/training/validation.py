@@ -19,31 +19,45 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
-from ..datasets.sfm_labels import GT_AGREEMENT_DEG, SceneLabels, read_index, split_scenes, unproject
+from ..datasets.sfm_labels import GT_AGREEMENT_DEG, PhotoRoot, SceneLabels, read_index, split_scenes, unproject
 from ..eval.metrics import pose_auc, relative_pose_error
 
 MatchFn = Callable[[np.ndarray, np.ndarray], Tuple[np.ndarray, np.ndarray]]
 
 
 class RealPair:
-    def __init__(self, labels: SceneLabels, m: int, images_root: Path):
+    def __init__(self, labels: SceneLabels, m: int, images_root: Path, photos: Optional[PhotoRoot] = None):
         self.labels, self.m = labels, m
         a, b = (int(x) for x in labels.pairs[m])
         self.a, self.b = a, b
         root = Path(images_root) / labels.images_root
         self.paths = (root / labels.images[a].name, root / labels.images[b].name)
+        self.rel = tuple(f"{labels.images_root}/{labels.images[k].name}" for k in (a, b))
+        self.photos = photos if photos is not None else PhotoRoot(Path(images_root))
         self.cams = (labels.images[a].camera, labels.images[b].camera)
         self.T_0to1 = labels.relative_pose(m)
         self.name = f"{labels.scene}:{labels.images[a].name}-{labels.images[b].name}"
+        self.scales: Tuple[Optional[np.ndarray], Optional[np.ndarray]] = (None, None)
 
     def images(self, grayscale: bool = False) -> Tuple[np.ndarray, np.ndarray]:
-        flag = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR
-        out = []
-        for p in self.paths:
-            im = cv2.imread(str(p), flag)
-            if im is None:
+        """The pair's photos as stored (RGB, or gray); a downscaled copy's (``PhotoRoot``) scales
+        are kept for :meth:`to_label_pixels`."""
+        out, scales = [], []
+        for p, rel, cam in zip(self.paths, self.rel, self.cams):
+            if not p.is_file():
                 raise FileNotFoundError(f"{p}: validation photo not found")
+            im, S = self.photos.read(rel, cam, grayscale)
             out.append(im if grayscale else im[:, :, ::-1].copy())
+            scales.append(S)
+        self.scales = (scales[0], scales[1])
+        return out[0], out[1]
+
+    def to_label_pixels(self, k0: np.ndarray, k1: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """Keypoints in the stored photos' pixels (as read by :meth:`images`) → the labels' pixels."""
+        out = []
+        for k, S in zip((k0, k1), self.scales):
+            k = np.asarray(k, np.float64).reshape(-1, 2)
+            out.append(k if S is None else (k - S[:, 2]) / np.diag(S[:, :2]))
         return out[0], out[1]
 
 
@@ -53,13 +67,14 @@ def validation_pairs(labels: Path, images: Path, num_pairs: int = 48, seed: int 
     """A fixed choice of pairs of the ``split`` scenes, as balanced across scenes as they allow."""
     index = read_index(labels)
     names = split_scenes(index, split, scenes)
+    photos = PhotoRoot(Path(images))
     per_scene = []
     for s in names:
         lab = SceneLabels(Path(labels) / f"{s}.h5")
         ok = np.nonzero((lab.overlap >= min_overlap) & (lab.overlap <= max_overlap) & (lab.shared >= min_shared)
                         & ~(lab.gt_rel_err > GT_AGREEMENT_DEG))[0]
         rng = np.random.default_rng([seed, len(per_scene)])
-        per_scene.append([RealPair(lab, int(m), images) for m in rng.permutation(ok)])
+        per_scene.append([RealPair(lab, int(m), images, photos) for m in rng.permutation(ok)])
     out: List[RealPair] = []
     while len(out) < num_pairs and any(per_scene):
         for lst in per_scene:
@@ -161,6 +176,7 @@ def validate_real(match: MatchFn, pairs: Sequence[RealPair], grayscale: bool = F
         t0 = time.perf_counter()
         k0, k1 = match(im0, im1)
         seconds += time.perf_counter() - t0
+        k0, k1 = p.to_label_pixels(k0, k1)
         records.append(evaluate_pair(k0, k1, p, ransac_runs=ransac_runs))
     summary = summarize(records, seconds)
     summary["real_ransac_runs"] = max(1, ransac_runs)
