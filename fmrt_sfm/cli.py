@@ -28,6 +28,7 @@ COMMANDS = {
     "evaluate": "fmrt_sfm.commands.evaluate",
     "datasets": "fmrt_sfm.commands.datasets",
     "train": "fmrt_sfm.commands.train",
+    "train-pack": "fmrt_sfm.commands.train_pack",
     "benchmark": "fmrt_sfm.commands.benchmark",
 }
 
