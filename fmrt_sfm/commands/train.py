@@ -10,7 +10,10 @@ from ..errors import UserError
 def add_parser(sub):
     p = sub.add_parser("train", help="train FMRT (resumable, logs, checkpoints)",
                        description="Train FMRT. Re-running with the same --out resumes from OUT/last.pt. "
-                                   "Multi-process: torchrun --nproc_per_node N -m fmrt_sfm train ...")
+                                   "Multi-process: torchrun --nproc_per_node N -m fmrt_sfm train ... "
+                                   "Score trained weights (e.g. returned from a GPU window, fmrt-sfm train-pack) "
+                                   "against the shipped ones, and ship them only if they win: "
+                                   "fmrt-sfm train score WEIGHTS [--ship].")
     p.add_argument("--config", type=Path, help="training config JSON (keys of fmrt_sfm.training.train.TrainConfig)")
     p.add_argument("--out", help="output folder (checkpoints, log.jsonl, exported weights)")
     p.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",
@@ -20,6 +23,27 @@ def add_parser(sub):
                    help="start over in --out: remove the run's checkpoint, log and exported weights "
                         "(default: resume from OUT/last.pt)")
     p.set_defaults(func=run)
+    tsub = p.add_subparsers(dest="train_command", metavar="SUBCOMMAND")
+    s = tsub.add_parser("score", help="score trained weights against the shipped ones on the validation split",
+                        description="Score weight files (e.g. a GPU window's returned fmrt_cpu_gpu.pt) and the "
+                                    "shipped weights on the declared validation split with the 16-run protocol "
+                                    "(840 px, the network alone, 16 RANSAC runs per pair): the 48 pairs every "
+                                    "checkpoint since v8 was chosen on, then the 96 fresh ones after them. A file "
+                                    "wins when its AUC@10 is at least 1.0 above the shipped weights' on the 48 "
+                                    "and not below on the 96; --ship then copies it over the shipped weights "
+                                    "with the scores in its card. docs/training.md, 'The GPU window'.")
+    s.add_argument("weights", nargs="+", type=Path, help="weight files to score")
+    s.add_argument("--against", type=Path, default=None, help="the weights to beat (default: the shipped fmrt_cpu.pt)")
+    s.add_argument("--labels", type=Path, default=Path("data/labels/train_multiview"),
+                   help="label set holding the validation scenes (default data/labels/train_multiview)")
+    s.add_argument("--images", type=Path, default=None,
+                   help="their photos at full size (default ../shared/data/train_multiview)")
+    s.add_argument("--no-fresh", action="store_true", help="score the 48 pairs only (half the time; cannot --ship)")
+    s.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    s.add_argument("--json", type=Path, help="also write the scores to this JSON file")
+    s.add_argument("--ship", action="store_true",
+                   help="with one weight file: copy it over the shipped weights if it wins (exit 1 if not)")
+    s.set_defaults(func=run_score)
 
 
 def clear_run(out: Path, export_name: str) -> list:
@@ -72,4 +96,54 @@ def run(args) -> int:
             print(f"--overwrite: removed {len(removed)} file(s) of the previous run in {cfg.out}")
     path = train(cfg)
     print(f"weights: {path}")
+    return 0
+
+
+def run_score(args) -> int:
+    import torch
+
+    from ..io.atomic import file_sha256, write_json_atomic
+    from ..io.paths import SHARED_DATA
+    from ..training.validation import score_weights, wins
+    from ..weights import DEFAULT_WEIGHTS, load_model, save_weights
+
+    against = args.against or DEFAULT_WEIGHTS
+    images = args.images or SHARED_DATA / "train_multiview"
+    for w in [against, *args.weights]:
+        if not Path(w).is_file():
+            raise UserError(f"{w}: no such weight file")
+    if not images.is_dir():
+        raise UserError(f"{images}: the validation photos at full size are needed (pass --images ROOT)")
+    if args.ship and (len(args.weights) != 1 or args.no_fresh):
+        raise UserError("--ship takes one weight file, scored on the fresh pairs too (no --no-fresh)")
+    torch.set_num_threads(max(1, args.threads))
+    scores = score_weights([against, *args.weights], args.labels, images, fresh=not args.no_fresh,
+                           progress=lambda msg: print(f"scoring {msg}", flush=True))
+    base = scores[str(against)]
+    print(f"{'weights':48s} {'set':8s} AUC@5  AUC@10 AUC@20 epi<=1px matches/pair")
+    for w, sets in scores.items():
+        for name, r in sets.items():
+            print(f"{str(w)[-48:]:48s} {name:8s} {r['real_auc@5']:5.1f}  {r['real_auc@10']:5.1f}  "
+                  f"{r['real_auc@20']:5.1f}  {r['real_epi@1px']:.3f}    {r['real_matches_per_pair']:.0f}")
+    verdicts = {}
+    for w in args.weights:
+        ok, why = wins(scores[str(w)], base)
+        verdicts[str(w)] = {"wins": ok, "why": why}
+        print(f"{w}: {'WINS' if ok else 'does not win'}: {why}")
+    if args.json:
+        write_json_atomic(args.json, {"against": str(against), "scores": scores, "verdicts": verdicts}, indent=1)
+    if not args.ship:
+        return 0
+    w = args.weights[0]
+    if not verdicts[str(w)]["wins"]:
+        print(f"not shipped: {DEFAULT_WEIGHTS} stays")
+        return 1
+    model = load_model(w)
+    card = dict(model.card or {})
+    card["shipped_on"] = {"protocol": "declared validation split, 840 px, network alone, 16 RANSAC runs per pair",
+                          "scores": scores[str(w)], "replaced": {"sha256": file_sha256(Path(against)),
+                                                                 "scores": base},
+                          "rule": verdicts[str(w)]["why"]}
+    save_weights(model, DEFAULT_WEIGHTS, card=card)
+    print(f"shipped: {w} -> {DEFAULT_WEIGHTS} (card: {DEFAULT_WEIGHTS}.json); record the scores in docs/training.md")
     return 0

@@ -19,7 +19,8 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
-from ..datasets.sfm_labels import GT_AGREEMENT_DEG, PhotoRoot, SceneLabels, read_index, split_scenes, unproject
+from ..datasets.sfm_labels import (GT_AGREEMENT_DEG, VALIDATION_SCENES, PhotoRoot, SceneLabels, read_index,
+                                   split_scenes, unproject)
 from ..eval.metrics import pose_auc, relative_pose_error
 
 MatchFn = Callable[[np.ndarray, np.ndarray], Tuple[np.ndarray, np.ndarray]]
@@ -199,3 +200,53 @@ def fmrt_match_fn(model, resize: int = 640, scale_search: bool = False, subpixel
         return r["keypoints0"], r["keypoints1"]
 
     return match
+
+
+# -- scoring a returned checkpoint against the shipped weights (docs/training.md, "The GPU window") --
+SCORE_PAIRS = 48  # the pairs every checkpoint since v8 was chosen on
+FRESH_PAIRS = 96  # the validation pairs after them, which chose nothing
+SCORE_RESIZE = 840
+SCORE_RANSAC_RUNS = 16
+WIN_MARGIN_AUC10 = 1.0  # about twice the 16-run spread of one estimate (±0.7, docs/training.md)
+
+
+def score_weights(weights: Sequence[Path], labels: Path, images: Path, fresh: bool = True,
+                  progress: Optional[Callable[[str], None]] = None) -> Dict[str, Dict[str, Dict[str, float]]]:
+    """Score each weight file on the declared validation split with the 16-run protocol: the
+    network at 840 px (no scale search, no sub-pixel step; as every continuation since v8 was
+    scored), 16 RANSAC runs per pair, on the 48 pairs (``"pairs48"``) and, with ``fresh``, the
+    96 after them (``"fresh96"``). Returns {file: {set: summary}}."""
+    from ..weights import load_model
+
+    pairs = validation_pairs(Path(labels), Path(images), num_pairs=SCORE_PAIRS + (FRESH_PAIRS if fresh else 0))
+    if not pairs:
+        from ..errors import UserError
+
+        raise UserError(f"{labels}: no validation pairs (the declared validation scenes: {', '.join(VALIDATION_SCENES)})")
+    sets = {"pairs48": pairs[:SCORE_PAIRS]}
+    if fresh and len(pairs) > SCORE_PAIRS:  # a label set with fewer pairs has no fresh ones
+        sets["fresh96"] = pairs[SCORE_PAIRS:]
+    out: Dict[str, Dict[str, Dict[str, float]]] = {}
+    for w in weights:
+        model = load_model(w)
+        fn = fmrt_match_fn(model, SCORE_RESIZE)
+        out[str(w)] = {}
+        for name, ps in sets.items():
+            if progress:
+                progress(f"{w}: {name} ({len(ps)} pairs, {SCORE_RANSAC_RUNS} RANSAC runs each)")
+            out[str(w)][name] = validate_real(fn, ps, ransac_runs=SCORE_RANSAC_RUNS)[0]
+    return out
+
+
+def wins(candidate: Dict[str, Dict[str, float]], shipped: Dict[str, Dict[str, float]]) -> Tuple[bool, str]:
+    """The ship rule: AUC@10 on the 48 pairs at least :data:`WIN_MARGIN_AUC10` above the shipped
+    weights', and (where scored) not below theirs on the 96 fresh pairs. Returns (wins, why)."""
+    d48 = candidate["pairs48"]["real_auc@10"] - shipped["pairs48"]["real_auc@10"]
+    if d48 < WIN_MARGIN_AUC10:
+        return False, f"AUC@10 on the 48 pairs {d48:+.1f} against the shipped weights (needs ≥ +{WIN_MARGIN_AUC10:g})"
+    if "fresh96" in candidate and "fresh96" in shipped:
+        df = candidate["fresh96"]["real_auc@10"] - shipped["fresh96"]["real_auc@10"]
+        if df < 0:
+            return False, f"AUC@10 {d48:+.1f} on the 48 pairs but {df:+.1f} on the 96 fresh ones"
+        return True, f"AUC@10 {d48:+.1f} on the 48 pairs and {df:+.1f} on the 96 fresh ones"
+    return True, f"AUC@10 {d48:+.1f} on the 48 pairs (fresh pairs not scored)"
