@@ -300,8 +300,6 @@ def train(cfg: TrainConfig) -> Path:
             else torch.device("cpu")
     if distributed:
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    if device.type == "cuda":  # fixed training crops: let cuDNN pick its fastest kernels
-        torch.backends.cudnn.benchmark = True
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
