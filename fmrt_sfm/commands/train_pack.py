@@ -24,6 +24,9 @@ def add_parser(sub):
     p.add_argument("--max-side", type=int, default=640, help="longest side of a packed photo, px (default 640)")
     p.add_argument("--quality", type=int, default=None,
                    help="JPEG quality (default: the best of 90, 85, 80, 75 that fits the budget)")
+    p.add_argument("--resume", type=Path, default=None,
+                   help="a resume.pt returned by an earlier call: packed as OUT/resume.pt, the call continues from it "
+                        "(default: keep OUT/resume.pt if there)")
     p.set_defaults(func=run)
 
 
@@ -33,7 +36,7 @@ def run(args) -> int:
     kw = {"labels": args.labels} if args.labels is not None else {}
     m = build_pack(args.out, images=args.images, photos=args.photos,
                    budget_mib=args.budget_mib if args.budget_mib is not None else BUDGET_MIB,
-                   max_side=args.max_side, quality=args.quality, **kw)
+                   max_side=args.max_side, quality=args.quality, resume=args.resume, **kw)
     b = m["bytes"]
     print(f"pack: {args.out}  {b['pack'] / 2 ** 20:.1f} MiB ({m['images']['photos']} labelled photos of "
           f"{len(m['labels']['train_scenes'])} train + {len(m['labels']['validation_scenes'])} validation scenes, "

@@ -56,8 +56,10 @@ WINDOW_CONFIG: Dict[str, Any] = {
     "lr": 1e-3,
     "lr_schedule": "cosine_time",
     "lr_floor": 0.05,
-    "epoch_steps": 1000,  # a fresh data loader (and rendered scenes) per 32k pairs
-    "warmup_epochs": 0.2,  # 200 steps of each call
+    # a fresh data loader per 64k pairs (its 15 workers start, and build their rendered scenes,
+    # again at each epoch: a stall of seconds), with 16 rendered scenes per epoch (v8's 8 per 32k)
+    "epoch_steps": 2000,
+    "warmup_epochs": 0.1,  # 200 steps of each call
     "max_steps": 10_000_000,  # the call's time budget ends the run (run.sh: stop_at)
     "amp": True,
     "workers": 15,
@@ -70,8 +72,8 @@ WINDOW_CONFIG: Dict[str, Any] = {
     "mirror_max_mib": 15.5,
 }
 WINDOW_WEIGHTS = {"sfm_labels": 0.6, "homographic": 0.2, "rendered": 0.2}  # v8's mix
-# run.sh --smoke: the same config on the CPU, 2 steps of batch 2 at a small crop
-SMOKE_SET = ["device=cpu", "amp=false", "workers=0", "threads=1", "batch_size=2", "size=[160,120]", "max_new_steps=2",
+# run.sh --smoke: the same config on the CPU, 2 steps of batch 2 at a small crop, 2 data workers
+SMOKE_SET = ["device=cpu", "amp=false", "workers=2", "threads=1", "batch_size=2", "size=[160,120]", "max_new_steps=2",
              "val_every=0", "ckpt_every_minutes=0", "log_every=1"]
 
 
@@ -165,7 +167,7 @@ def window_config(pack_rel: str, labels_rel: str) -> Dict[str, Any]:
         "sfm_labels": {"labels": labels_rel, "images": f"{pack_rel}/train_multiview", "split": "train",
                        "weight": WINDOW_WEIGHTS["sfm_labels"]},
         "homographic": {"root": f"{pack_rel}/photos", "weight": WINDOW_WEIGHTS["homographic"]},
-        "rendered": {"photos": f"{pack_rel}/photos", "weight": WINDOW_WEIGHTS["rendered"]},
+        "rendered": {"photos": f"{pack_rel}/photos", "weight": WINDOW_WEIGHTS["rendered"], "scenes_per_epoch": 16},
     }
     return cfg
 
@@ -176,7 +178,7 @@ RUN_SH = r'''#!/usr/bin/env bash
 #   trains until LIMIT - 90 s after it started (LIMIT: the call's limit, default 600), writing the
 #   fp16 weights, a compact resume.pt, log.jsonl and train.log into $OUT every 2 minutes and at
 #   the end; resumes from PACK/resume.pt when it is there (a returned one, copied back).
-#   --smoke: 2 steps on the CPU, batch 2, no workers (checks the pack and the code, not the GPU).
+#   --smoke: 2 steps on the CPU, batch 2, 2 data workers (checks the pack and the code, not the GPU).
 set -euo pipefail
 START=$(date +%s)
 PACK="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -239,10 +241,15 @@ A call with a shorter limit: `bash {pack_rel}/run.sh --limit SECONDS`. Check fir
 
 ## Resuming in a later call
 
-Copy the returned `resume.pt` into `{pack_rel}/resume.pt` and make the same call: run.sh continues
-from it (the weights, the optimizer moments, the step count and the lineage; each call warms up
-over its first 200 steps and decays its own cosine). Remove `{pack_rel}/resume.pt` to start again
-from the shipped weights. Never leave a smoke run's resume.pt there.
+Build the pack again with the returned file, which then travels in it (15 MiB: the builder counts
+it and may choose a lower JPEG quality to stay in the budget):
+
+    fmrt-sfm train-pack --out {pack_rel} --resume RETURNED/resume.pt
+
+and make the same call: run.sh continues from `{pack_rel}/resume.pt` (the weights, the optimizer
+moments, the step count and the lineage; each call warms up over its first 200 steps and decays
+its own cosine). A rebuild keeps a `resume.pt` that is there; remove it to start again from the
+shipped weights. Never leave a smoke run's resume.pt there.
 
 ## Back on the CPU: score, and ship only if it wins
 
@@ -260,8 +267,11 @@ Record the result in docs/training.md either way.
 def build_pack(out: Path, labels: Path = REPO / "data" / "labels" / "train_multiview",
                images: Optional[Path] = None, photos: Optional[Path] = None, repo: Path = REPO,
                budget_mib: float = BUDGET_MIB, max_side: int = 640, quality: Optional[int] = None,
-               log=print) -> Dict[str, Any]:
+               resume: Optional[Path] = None, log=print) -> Dict[str, Any]:
     """Write the pack into ``out`` (an ignored folder of ``repo``; module doc) and return its manifest.
+
+    ``resume``: a returned ``resume.pt`` to continue from, packed as ``out/resume.pt`` (an
+    existing ``out/resume.pt`` is kept when none is given); it travels too, so it counts.
 
     ``labels``: a label set inside the repository (it travels as tracked files); ``images``: the
     photo root it was labelled from (default ../shared/data/train_multiview); ``photos``: the
@@ -307,6 +317,18 @@ def build_pack(out: Path, labels: Path = REPO / "data" / "labels" / "train_multi
                             f"labelled from)")
 
     tree = tree_bytes(repo)  # the pack is ignored: carried, not counted here
+    resume_src = Path(resume) if resume is not None else (out_abs / "resume.pt" if (out_abs / "resume.pt").is_file()
+                                                          else None)
+    resume_bytes, resume_info = 0, None
+    if resume_src is not None:
+        from .train import read_resume
+
+        st = read_resume(resume_src)  # one clear line for a file that is not one
+        resume_bytes = resume_src.stat().st_size
+        resume_info = {"from": str(resume_src), "bytes": resume_bytes, "step": int(st["step"]),
+                       "optimizer_moments": st.get("optim") is not None}
+        log(f"train-pack: {resume_src} goes into the pack as resume.pt ({resume_bytes / 2 ** 20:.1f} MiB): the call "
+            f"continues from it")
     budget = budget_mib * 2 ** 20
     ladder: List[Tuple[int, int]] = []
     for s_, q_ in LADDER:  # the ladder under the --max-side cap; a given --quality at every side
@@ -323,8 +345,9 @@ def build_pack(out: Path, labels: Path = REPO / "data" / "labels" / "train_multi
         sizes = {ph.dst[len("train_multiview/"):]: [int(img.shape[1]), int(img.shape[0])]
                  for ph, img in zip(todo, cache) if ph.gray}
         texts = _texts(repo, pack_rel.as_posix(), labels_rel.as_posix(), up, side, q, todo, sizes, blobs, tree,
-                       budget_mib, index, labels, images, photos, train, val, DOWNSCALED_FORMAT, DOWNSCALED_FILE)
-        total_pack = sum(len(b) for b in blobs) + sum(len(t.encode()) for t in texts.values())
+                       budget_mib, index, labels, images, photos, train, val, DOWNSCALED_FORMAT, DOWNSCALED_FILE,
+                       resume_info)
+        total_pack = sum(len(b) for b in blobs) + sum(len(t.encode()) for t in texts.values()) + resume_bytes
         tried.append((side, q, total_pack))
         log(f"train-pack: long side {side} px, JPEG quality {q}: pack {total_pack / 2 ** 20:.1f} MiB + tree "
             f"{tree / 2 ** 20:.1f} MiB = {(total_pack + tree) / 2 ** 20:.1f} MiB (budget {budget_mib:g} MiB)")
@@ -347,6 +370,8 @@ def build_pack(out: Path, labels: Path = REPO / "data" / "labels" / "train_multi
             (tmp / name).write_text(text)
         os.chmod(tmp / "run.sh", 0o755)
         os.chmod(tmp, 0o755)
+        if resume_src is not None:
+            shutil.copy2(resume_src, tmp / "resume.pt")
         old = None
         if out_abs.exists():
             old = out_abs.with_name(f".{out_abs.name}.old.{os.getpid()}")
@@ -361,7 +386,7 @@ def build_pack(out: Path, labels: Path = REPO / "data" / "labels" / "train_multi
 
 
 def _texts(repo, pack_rel, labels_rel, up, side, q, todo, sizes, blobs, tree, budget_mib, index, labels, images,
-           photos, train, val, downscaled_format, downscaled_file) -> Dict[str, str]:
+           photos, train, val, downscaled_format, downscaled_file, resume_info=None) -> Dict[str, str]:
     """The pack's text files (their sizes count too)."""
     cfg = window_config(pack_rel, labels_rel)
     n_label = sum(1 for ph in todo if ph.gray)
@@ -375,6 +400,7 @@ def _texts(repo, pack_rel, labels_rel, up, side, q, todo, sizes, blobs, tree, bu
         "jpeg": {"max_side": side, "quality": q},
         "bytes": {"images": images_bytes, "tree": tree},
         "budget_mib": budget_mib,
+        "resume": resume_info,
     }
     down = json.dumps({"format": downscaled_format, "max_side": side, "quality": q, "from": str(images),
                        "images": sizes}, indent=0, sort_keys=True) + "\n"
@@ -383,7 +409,7 @@ def _texts(repo, pack_rel, labels_rel, up, side, q, todo, sizes, blobs, tree, bu
     run_sh = RUN_SH.replace("@UP@", shlex.quote(up)).replace("@SMOKE@", " ".join(shlex.quote(a) for a in SMOKE_SET))
     texts = {"config.json": json.dumps(cfg, indent=2) + "\n", "run.sh": run_sh,
              f"train_multiview/{downscaled_file}": down}
-    total = images_bytes
+    total = images_bytes + (resume_info["bytes"] if resume_info else 0)
     for _ in range(8):  # the README and the manifest state the pack's size, which includes themselves
         manifest["bytes"]["pack"] = total
         texts[MANIFEST] = json.dumps(manifest, indent=1) + "\n"
@@ -392,7 +418,7 @@ def _texts(repo, pack_rel, labels_rel, up, side, q, todo, sizes, blobs, tree, bu
             n_train=len(train), n_val=len(val), labels_rel=labels_rel, n_photos=len(todo) - n_label, side=side,
             quality=q, pack_mib=total / 2 ** 20, tree_mib=tree / 2 ** 20, total_mib=(total + tree) / 2 ** 20,
             budget=budget_mib)
-        now = images_bytes + sum(len(t.encode()) for t in texts.values())
+        now = images_bytes + (resume_info["bytes"] if resume_info else 0) + sum(len(t.encode()) for t in texts.values())
         if now == total:
             break
         total = now
