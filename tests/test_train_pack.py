@@ -51,7 +51,7 @@ def room(tmp_path_factory):
     for scene in ("room", VAL_SCENE):
         shutil.copytree(tmp / "render" / "images", root / scene / "images")
     labels = tmp / "labels"
-    label_scenes(root, labels, matcher="sift", progress=False)
+    label_scenes(root, labels, work=tmp / "work", matcher="sift", progress=False)  # the teacher's files stay out
     return root, labels
 
 
@@ -273,8 +273,13 @@ def test_run_sh_smoke_trains_from_the_pack_alone_without_pycolmap_and_resumes(tr
     resume = torch.load(out1 / "resume.pt", map_location="cpu", weights_only=True)
     assert resume["step"] == 2 and resume["optim"] is not None  # the moments fit: a true resume
     assert all(v.dtype == torch.float16 for v in resume["model"].values() if v.is_floating_point())
-    shutil.copy2(out1 / "resume.pt", repo / "pack" / "resume.pt")
-    shutil.rmtree(repo / "runs")
+    r = _cli(["train-pack", "--out", "pack", "--labels", "data/labels/room", "--images", str(tree[1]), "--photos",
+              "tests/data/photos", "--max-side", "320", "--resume", str(out1 / "resume.pt")], cwd=repo, pythonpath=repo)
+    assert r.returncode == 0, r.stderr
+    m = json.loads((repo / "pack" / "manifest.json").read_text())
+    assert m["resume"]["step"] == 2 and m["bytes"]["pack"] == sum(
+        p.stat().st_size for p in (repo / "pack").rglob("*") if p.is_file())  # the resume state counts
+    shutil.rmtree(repo / "runs")  # a fresh machine: only the pack and the tree
     try:
         r = subprocess.run(["bash", "pack/run.sh", "--smoke"], cwd=repo, env={**env, "OUT": str(out2)},
                            capture_output=True, text=True, timeout=900)
