@@ -370,9 +370,18 @@ def test_a_run_stops_at_its_deadline_and_mirrors_a_resumable_checkpoint(tmp_path
     assert sorted(p.name for p in mirror.iterdir()) == ["log.jsonl", "resume.pt", "w.pt", "w.pt.json"]
     st = read_resume(mirror / "resume.pt")
     assert st["step"] == log[-1]["step"] and st["optim"] is not None
-    # a small size limit drops the moments first; the resume then restarts AdamW, and says so
+    raw = torch.load(mirror / "resume.pt", weights_only=True)["optim"]["state"]
+    assert {v["exp_avg_sq"].dtype for v in raw.values()} == {torch.bfloat16}  # fp16 would flush them to zero
+    last = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
+    for v in last["optim"]["state"].values():
+        v["step"] = torch.tensor(4001.0)  # not a bf16 number
+    import io
+
     from fmrt_sfm.training.train import compact_resume
 
+    back = torch.load(io.BytesIO(compact_resume(last, 15.5)[0]), weights_only=True)
+    assert {float(v["step"]) for v in back["optim"]["state"].values()} == {4001.0}  # AdamW's counts stay exact
+    # a small size limit drops the moments first; the resume then restarts AdamW, and says so
     data, dropped = compact_resume(torch.load(tmp_path / "run" / "last.pt", weights_only=True), max_mib=0.001)
     assert dropped == ["optim"]
     (tmp_path / "small.pt").write_bytes(data)

@@ -161,8 +161,9 @@ RESUME_FORMAT = "fmrt-sfm-resume/1"
 
 
 def _half(sd: Dict[str, Any], dtype) -> Dict[str, Any]:
-    return {k: v.detach().cpu().to(dtype) if torch.is_tensor(v) and v.is_floating_point() else v
-            for k, v in sd.items()}
+    """Floating tensors of ``sd`` in ``dtype`` on the CPU; AdamW's ``step`` counts stay exact."""
+    return {k: v.detach().cpu().to(dtype) if torch.is_tensor(v) and v.is_floating_point() and k != "step"
+            else v for k, v in sd.items()}
 
 
 def compact_resume(state: Dict[str, Any], max_mib: float) -> tuple:
