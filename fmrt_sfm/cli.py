@@ -29,6 +29,7 @@ COMMANDS = {
     "compare": "fmrt_sfm.commands.compare",
     "datasets": "fmrt_sfm.commands.datasets",
     "train": "fmrt_sfm.commands.train",
+    "train-pack": "fmrt_sfm.commands.train_pack",
     "benchmark": "fmrt_sfm.commands.benchmark",
 }
 

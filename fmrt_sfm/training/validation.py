@@ -19,31 +19,46 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
-from ..datasets.sfm_labels import GT_AGREEMENT_DEG, SceneLabels, read_index, split_scenes, unproject
+from ..datasets.sfm_labels import (GT_AGREEMENT_DEG, VALIDATION_SCENES, PhotoRoot, SceneLabels, read_index,
+                                   split_scenes, unproject)
 from ..eval.metrics import pose_auc, relative_pose_error
 
 MatchFn = Callable[[np.ndarray, np.ndarray], Tuple[np.ndarray, np.ndarray]]
 
 
 class RealPair:
-    def __init__(self, labels: SceneLabels, m: int, images_root: Path):
+    def __init__(self, labels: SceneLabels, m: int, images_root: Path, photos: Optional[PhotoRoot] = None):
         self.labels, self.m = labels, m
         a, b = (int(x) for x in labels.pairs[m])
         self.a, self.b = a, b
         root = Path(images_root) / labels.images_root
         self.paths = (root / labels.images[a].name, root / labels.images[b].name)
+        self.rel = tuple(f"{labels.images_root}/{labels.images[k].name}" for k in (a, b))
+        self.photos = photos if photos is not None else PhotoRoot(Path(images_root))
         self.cams = (labels.images[a].camera, labels.images[b].camera)
         self.T_0to1 = labels.relative_pose(m)
         self.name = f"{labels.scene}:{labels.images[a].name}-{labels.images[b].name}"
+        self.scales: Tuple[Optional[np.ndarray], Optional[np.ndarray]] = (None, None)
 
     def images(self, grayscale: bool = False) -> Tuple[np.ndarray, np.ndarray]:
-        flag = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR
-        out = []
-        for p in self.paths:
-            im = cv2.imread(str(p), flag)
-            if im is None:
+        """The pair's photos as stored (RGB, or gray); a downscaled copy's (``PhotoRoot``) scales
+        are kept for :meth:`to_label_pixels`."""
+        out, scales = [], []
+        for p, rel, cam in zip(self.paths, self.rel, self.cams):
+            if not p.is_file():
                 raise FileNotFoundError(f"{p}: validation photo not found")
+            im, S = self.photos.read(rel, cam, grayscale)
             out.append(im if grayscale else im[:, :, ::-1].copy())
+            scales.append(S)
+        self.scales = (scales[0], scales[1])
+        return out[0], out[1]
+
+    def to_label_pixels(self, k0: np.ndarray, k1: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """Keypoints in the stored photos' pixels (as read by :meth:`images`) → the labels' pixels."""
+        out = []
+        for k, S in zip((k0, k1), self.scales):
+            k = np.asarray(k, np.float64).reshape(-1, 2)
+            out.append(k if S is None else (k - S[:, 2]) / np.diag(S[:, :2]))
         return out[0], out[1]
 
 
@@ -53,13 +68,14 @@ def validation_pairs(labels: Path, images: Path, num_pairs: int = 48, seed: int 
     """A fixed choice of pairs of the ``split`` scenes, as balanced across scenes as they allow."""
     index = read_index(labels)
     names = split_scenes(index, split, scenes)
+    photos = PhotoRoot(Path(images))
     per_scene = []
     for s in names:
         lab = SceneLabels(Path(labels) / f"{s}.h5")
         ok = np.nonzero((lab.overlap >= min_overlap) & (lab.overlap <= max_overlap) & (lab.shared >= min_shared)
                         & ~(lab.gt_rel_err > GT_AGREEMENT_DEG))[0]
         rng = np.random.default_rng([seed, len(per_scene)])
-        per_scene.append([RealPair(lab, int(m), images) for m in rng.permutation(ok)])
+        per_scene.append([RealPair(lab, int(m), images, photos) for m in rng.permutation(ok)])
     out: List[RealPair] = []
     while len(out) < num_pairs and any(per_scene):
         for lst in per_scene:
@@ -161,6 +177,7 @@ def validate_real(match: MatchFn, pairs: Sequence[RealPair], grayscale: bool = F
         t0 = time.perf_counter()
         k0, k1 = match(im0, im1)
         seconds += time.perf_counter() - t0
+        k0, k1 = p.to_label_pixels(k0, k1)
         records.append(evaluate_pair(k0, k1, p, ransac_runs=ransac_runs))
     summary = summarize(records, seconds)
     summary["real_ransac_runs"] = max(1, ransac_runs)
@@ -183,3 +200,53 @@ def fmrt_match_fn(model, resize: int = 640, scale_search: bool = False, subpixel
         return r["keypoints0"], r["keypoints1"]
 
     return match
+
+
+# -- scoring a returned checkpoint against the shipped weights (docs/training.md, "The GPU window") --
+SCORE_PAIRS = 48  # the pairs every checkpoint since v8 was chosen on
+FRESH_PAIRS = 96  # the validation pairs after them, which chose nothing
+SCORE_RESIZE = 840
+SCORE_RANSAC_RUNS = 16
+WIN_MARGIN_AUC10 = 1.0  # about twice the 16-run spread of one estimate (±0.7, docs/training.md)
+
+
+def score_weights(weights: Sequence[Path], labels: Path, images: Path, fresh: bool = True,
+                  progress: Optional[Callable[[str], None]] = None) -> Dict[str, Dict[str, Dict[str, float]]]:
+    """Score each weight file on the declared validation split with the 16-run protocol: the
+    network at 840 px (no scale search, no sub-pixel step; as every continuation since v8 was
+    scored), 16 RANSAC runs per pair, on the 48 pairs (``"pairs48"``) and, with ``fresh``, the
+    96 after them (``"fresh96"``). Returns {file: {set: summary}}."""
+    from ..weights import load_model
+
+    pairs = validation_pairs(Path(labels), Path(images), num_pairs=SCORE_PAIRS + (FRESH_PAIRS if fresh else 0))
+    if not pairs:
+        from ..errors import UserError
+
+        raise UserError(f"{labels}: no validation pairs (the declared validation scenes: {', '.join(VALIDATION_SCENES)})")
+    sets = {"pairs48": pairs[:SCORE_PAIRS]}
+    if fresh and len(pairs) > SCORE_PAIRS:  # a label set with fewer pairs has no fresh ones
+        sets["fresh96"] = pairs[SCORE_PAIRS:]
+    out: Dict[str, Dict[str, Dict[str, float]]] = {}
+    for w in weights:
+        model = load_model(w)
+        fn = fmrt_match_fn(model, SCORE_RESIZE)
+        out[str(w)] = {}
+        for name, ps in sets.items():
+            if progress:
+                progress(f"{w}: {name} ({len(ps)} pairs, {SCORE_RANSAC_RUNS} RANSAC runs each)")
+            out[str(w)][name] = validate_real(fn, ps, ransac_runs=SCORE_RANSAC_RUNS)[0]
+    return out
+
+
+def wins(candidate: Dict[str, Dict[str, float]], shipped: Dict[str, Dict[str, float]]) -> Tuple[bool, str]:
+    """The ship rule: AUC@10 on the 48 pairs at least :data:`WIN_MARGIN_AUC10` above the shipped
+    weights', and (where scored) not below theirs on the 96 fresh pairs. Returns (wins, why)."""
+    d48 = candidate["pairs48"]["real_auc@10"] - shipped["pairs48"]["real_auc@10"]
+    if d48 < WIN_MARGIN_AUC10:
+        return False, f"AUC@10 on the 48 pairs {d48:+.1f} against the shipped weights (needs ≥ +{WIN_MARGIN_AUC10:g})"
+    if "fresh96" in candidate and "fresh96" in shipped:
+        df = candidate["fresh96"]["real_auc@10"] - shipped["fresh96"]["real_auc@10"]
+        if df < 0:
+            return False, f"AUC@10 {d48:+.1f} on the 48 pairs but {df:+.1f} on the 96 fresh ones"
+        return True, f"AUC@10 {d48:+.1f} on the 48 pairs and {df:+.1f} on the 96 fresh ones"
+    return True, f"AUC@10 {d48:+.1f} on the 48 pairs (fresh pairs not scored)"
