@@ -372,3 +372,25 @@ def test_inloc_mat_and_megadepth_depth_files_never_read_another_file(tmp_path, e
     with pytest.raises(DatasetError) as e:
         read_depth_h5(depth)
     assert "external link" in _one_line(e.value)
+
+
+def test_colmap_logs_into_out_and_writes_no_log_files_elsewhere(tmp_path):
+    """glog (inside pycolmap) would write .INFO/.WARNING files into $TMPDIR; the run's COLMAP lines,
+    INFO included (registrations, structure-less fallbacks), go to OUT/colmap.log instead."""
+    import subprocess
+    import sys
+
+    imgs = _images(tmp_path, 8)
+    tmpdir = tmp_path / "tmpdir"
+    tmpdir.mkdir()
+    env = {**os.environ, "TMPDIR": str(tmpdir), "OMP_NUM_THREADS": "1"}
+    env.pop("GLOG_logtostderr", None)
+    env.pop("GLOG_minloglevel", None)
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "fmrt_sfm", "reconstruct", "--images", str(imgs), "--out", str(out),
+                        "--matcher", "sift", "--pairs", "exhaustive", "--no-progress"], env=env, capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert sorted(p.name for p in tmpdir.iterdir()) == []
+    log = (out / "colmap.log").read_text()
+    assert "Registering image #" in log and "=> Image sees" in log

@@ -9,6 +9,7 @@ Every (model, size) is measured in a fresh subprocess (``python -m fmrt_sfm.comm
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import platform
@@ -488,9 +489,45 @@ def _run_match(args) -> int:
     return 0
 
 
+def _add_reconstruct_args(p) -> None:
+    from ..sfm.benchmark import SCENES
+
+    p.add_argument("--out", type=Path, default=Path("outputs/benchmark_reconstruct"),
+                   help="work folder: the reconstructions, runs/*.json, benchmark.json and benchmark.md")
+    p.add_argument("--scenes", default=",".join(SCENES), help=f"comma-separated, of {', '.join(SCENES)} (default all)")
+    p.add_argument("--matchers", default="fmrt,sift", help="comma-separated matcher confs (default fmrt,sift)")
+    p.add_argument("--data", type=Path, help="the data folder (scenes/, train_multiview/, photos/; default "
+                                             "$FMRT_SHARED_DATA); only the demo runs without it")
+    p.add_argument("--rerun", action="store_true", help="measure runs again that OUT/runs already holds")
+    p.add_argument("--tag", default="", help="suffix of the run files, to keep a variant beside the default runs")
+    p.add_argument("reconstruct_args", nargs="*", metavar="-- ARGS",
+                   help="after --: extra `fmrt-sfm reconstruct` options for every run (e.g. -- --pairs exhaustive)")
+
+
+def _run_reconstruct(args) -> int:
+    import os
+
+    from ..sfm.benchmark import run_benchmark
+
+    data = args.data or (Path(os.environ["FMRT_SHARED_DATA"]) if os.environ.get("FMRT_SHARED_DATA") else None)
+    scenes = [s.strip() for s in args.scenes.split(",") if s.strip()]
+    if data is None and any(s != "demo" for s in scenes):
+        raise UserError("--scenes other than demo need the data folder: pass --data DIR or set FMRT_SHARED_DATA")
+    rows = run_benchmark(args.out, scenes, [m.strip() for m in args.matchers.split(",") if m.strip()], data,
+                         rerun=args.rerun, extra=args.reconstruct_args, tag=args.tag)
+    print((args.out / f"benchmark{args.tag}.md").read_text())
+    return 0 if all(r.get("status") == "ok" for r in rows) else 1
+
+
+RECONSTRUCT_HELP = importlib.import_module("fmrt_sfm.sfm.benchmark").__doc__ or ""  # light: no pycolmap
+
+
 BENCHMARKS: Dict[str, Tuple[Callable, Callable, str, str]] = {
     "model": (_add_model_args, _run_model, "FMRT presets vs kornia LoFTR: time per pair and peak memory", MODEL_HELP),
     "match": (_add_match_args, _run_match, "the match stage: one process vs local Dask clusters", MATCH_HELP),
+    "reconstruct": (_add_reconstruct_args, _run_reconstruct,
+                    "whole reconstructions, fmrt and sift side by side: stage times, memory, registered, accuracy",
+                    RECONSTRUCT_HELP),
 }
 
 

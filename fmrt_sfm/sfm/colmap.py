@@ -61,11 +61,20 @@ def colmap_log(path: Optional[Path], verbose: bool = False):
     the stage's stack on the real stderr (faulthandler, unless already enabled elsewhere); and a log
     that cannot be written (file size limit: SIGXFSZ) does not kill the process — its writes just fail.
     """
+    level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 0  # INFO lines too (registrations, fallbacks), into the log
     if verbose or path is None:
-        yield
+        try:
+            yield
+        finally:
+            pycolmap.logging.minloglevel = level
         return
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd = open_log(path)
+    try:
+        fd = open_log(path)
+    except BaseException:
+        pycolmap.logging.minloglevel = level
+        raise
     sys.stdout.flush()
     sys.stderr.flush()
     saved = os.dup(1), os.dup(2)
@@ -91,6 +100,7 @@ def colmap_log(path: Optional[Path], verbose: bool = False):
         os.close(saved[0])
         os.close(saved[1])
         os.close(fd)
+        pycolmap.logging.minloglevel = level
 
 
 def require_free_space(folder: Path, need: int, what: str) -> None:

@@ -69,6 +69,9 @@ def add_generate_parser(dsub) -> None:
     p = ksub.add_parser("colmap", help=KINDS["colmap"], description=KINDS["colmap"])
     _common(p)
     p.add_argument("--scene", default="room", choices=["room", "street"], help="scene kind (default room)")
+    p.add_argument("--trajectory", default="collection", choices=["collection", "walk"],
+                   help="collection: photos around a few focus points (default); walk: a video along a street "
+                        "(--scene street)")
     p.add_argument("--views", type=int, default=24, help="number of images (default 24)")
     p.add_argument("--points", type=int, default=5000, help="3D points in the model (default 5000)")
     p.add_argument("--photometric", type=float, default=0.5, help="photometric change strength (default 0.5)")
@@ -92,7 +95,8 @@ def run_generate(args) -> int:
                   pitches=tuple(args.pitches), queries=args.queries, unmatchable=args.unmatchable,
                   xyz_dtype=args.xyz_dtype, topk=args.topk)
     elif kind == "colmap":
-        kw = dict(scene=args.scene, n_views=args.views, n_points=args.points, photometric=args.photometric)
+        kw = dict(scene=args.scene, n_views=args.views, n_points=args.points, photometric=args.photometric,
+                  trajectory=args.trajectory)
     else:  # pragma: no cover - argparse restricts KIND
         raise UserError(f"unknown KIND {kind!r}; choose one of {', '.join(KINDS)}")
     info = GENERATORS[kind](args.out, **common, **kw)

@@ -446,26 +446,62 @@ def _query_camera(sc: Scene, rng, K, W, H, db_views: Sequence[View], min_share: 
 
 
 # ---------------------------------------------------------------------------------------------
+def sample_walk(scene: Scene, rng: np.random.Generator, n: int, width: int, height: int,
+                hfov: float = 60.0, prefix: str = "") -> List[Camera]:
+    """``n`` frames of a hand-held video walked along a street scene (+x), like the Lund demo:
+    eye height on one sidewalk, looking across and ahead at the far façades (yaw panning
+    smoothly between 20° and 70° from the walking direction), with the small sway of a walk.
+    Frames are evenly spaced, so every k-th frame of a walk is the same walk at 1/k the rate."""
+    if scene.kind != "street":
+        raise UserError(f"--trajectory walk needs --scene street (got {scene.kind})")
+    K = intrinsics(width, height, hfov)
+    x0, x1 = scene.free_lo[0] + 1.0, scene.free_hi[0] - 1.0
+    y = scene.free_lo[1] + 0.6
+    phase = rng.uniform(0, 2 * math.pi)
+    cams = []
+    for i in range(n):
+        s = i / max(1, n - 1)
+        x = x0 + s * (x1 - x0)
+        yaw = 45.0 + 25.0 * math.sin(phase + 2 * math.pi * 1.5 * s)
+        pitch = 4.0 + 2.0 * math.sin(phase + 2 * math.pi * 7 * s)
+        c = np.array([x, y + 0.05 * math.sin(2 * math.pi * 9 * s), 1.6 + 0.03 * math.sin(2 * math.pi * 18 * s)])
+        d = np.array([math.cos(math.radians(pitch)) * math.cos(math.radians(yaw)),
+                      math.cos(math.radians(pitch)) * math.sin(math.radians(yaw)), math.sin(math.radians(pitch))])
+        R = look_at(c, c + d, roll_deg=1.5 * math.sin(phase + 2 * math.pi * 5 * s))
+        cams.append(Camera.from_center(K, R, c, width, height, f"{prefix}{i:04d}.jpg"))
+    return cams
+
+
+TRAJECTORIES = ("collection", "walk")
+
+
 def generate_colmap(out, seed: int = 0, scene: str = "room", n_views: int = 24, size=(640, 480), photos=None,
-                    photometric: float = 0.5, n_points: int = 5000, overwrite: bool = False) -> Dict[str, Any]:
+                    photometric: float = 0.5, n_points: int = 5000, overwrite: bool = False,
+                    trajectory: str = "collection") -> Dict[str, Any]:
     """``images/*.jpg`` and the ground-truth COLMAP model ``sparse/0`` (binary + text): PINHOLE
-    cameras, exact poses, ``n_points`` surface points seen by ≥ 2 views with their tracks."""
+    cameras, exact poses, ``n_points`` surface points seen by ≥ 2 views with their tracks.
+    ``trajectory``: ``collection`` (groups of photos around a few focus points, baselines from
+    small to wide) or ``walk`` (a video along a street: :func:`sample_walk`)."""
     W, H = _check_size(size)
     n_views = _positive("--views", n_views, 2)
     n_points = _positive("--points", n_points)
     if scene not in ("room", "street"):
         raise UserError(f"--scene {scene!r}: choose room or street")
+    if trajectory not in TRAJECTORIES:
+        raise UserError(f"--trajectory {trajectory!r}: choose {' or '.join(TRAJECTORIES)}")
     tf = texture_factory(photos)
     rng = np.random.default_rng([seed, 5])
     sc = build_scene(scene, rng, tf)
-    cams = sample_collection(sc, rng, n_views, W, H)
+    cams = (sample_walk(sc, rng, n_views, W, H) if trajectory == "walk"
+            else sample_collection(sc, rng, n_views, W, H))
     with atomic_dir(Path(out), overwrite) as tmp:
         views = _render_all(sc, cams, "colmap render")
         for c, v in zip(cams, views):
             write_image(tmp / "images" / c.name, photometric_rgb(v.rgb, rng, photometric))
         X, colors, tracks = surface_points(views, rng, n_points)
         rec = write_colmap_model(tmp / "sparse" / "0", cams, X, colors, tracks)
-        info = {"kind": "colmap", "seed": seed, "scene": scene, "size": [W, H], "views": len(cams),
+        info = {"kind": "colmap", "seed": seed, "scene": scene, "trajectory": trajectory, "size": [W, H],
+                "views": len(cams),
                 "points3D": int(rec.num_points3D()), "mean_track_length": float(rec.compute_mean_track_length())}
         _summary(tmp, info)
     return info
