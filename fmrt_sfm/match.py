@@ -219,14 +219,14 @@ def warn_many_pairs(pairs: Sequence[Pair], names: Sequence[str], matcher: BaseMa
     about how long, and what ``--pairs auto`` would match instead."""
     if "exhaustive" not in source or len(pairs) <= MANY_PAIRS or matcher.cost_model != "per-pair":
         return
-    from .pairs import AUTO_EXHAUSTIVE_MAX, AUTO_RETRIEVAL_K
+    from .pairs import auto_spec
 
-    k = min(AUTO_RETRIEVAL_K, len(names) - 1)
+    auto = auto_spec(names, per_pair=True)
+    k = sum(int(t.split(":")[1]) for t in auto.split("+") if ":" in t)
     est = f"; ≈ {len(pairs) * matcher.seconds_per_pair / 3600:.1f} h at ≈ {matcher.seconds_per_pair:g} s per pair " \
           f"on 2 CPU cores" if matcher.seconds_per_pair else ""
-    logger.warning("%s: %d pairs for %d images%s. `--pairs retrieval:%d` (what reconstruct's `auto` picks above "
-                   "%d images) would match at most %d", source, len(pairs), len(names), est, k, AUTO_EXHAUSTIVE_MAX,
-                   len(names) * k)
+    logger.warning("%s: %d pairs for %d images%s. `--pairs %s` (what reconstruct's `auto` picks for this matcher) "
+                   "would match at most %d", source, len(pairs), len(names), est, auto, len(names) * k)
 
 
 def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf: Union[str, Mapping, None],

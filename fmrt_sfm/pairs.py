@@ -112,6 +112,52 @@ def pairs_sequential(names: Sequence[str], window: int, loop_period: int = 0) ->
     return unique_pairs(pairs)
 
 
+_TRAILING_NUMBER = re.compile(r"^(.*?)(\d+)(\D*)$")
+
+
+def is_sequence(names: Sequence[str], max_gap: int = 3) -> bool:
+    """Whether the names number the frames of one capture: in every folder, the stems share one
+    prefix and suffix around a number that rises in steps of at most ``max_gap`` (video frames,
+    ``IMG_0412.JPG, IMG_0413.JPG, …``, a numbered walk). Consecutive names are then neighbours."""
+    groups: Dict[Tuple[str, str, str], List[int]] = {}
+    for n in names:
+        folder, _, base = n.rpartition("/")
+        m = _TRAILING_NUMBER.match(base.rsplit(".", 1)[0])
+        if m is None:
+            return False
+        groups.setdefault((folder, m.group(1), m.group(3)), []).append(int(m.group(2)))
+    if not names or len(groups) > max(1, len({n.rpartition("/")[0] for n in names})):
+        return False  # several naming patterns in one folder: not one capture
+    for nums in groups.values():
+        nums = sorted(nums)
+        if len(nums) >= 2 and max(b - a for a, b in zip(nums, nums[1:])) > max_gap:
+            return False
+    return True
+
+
+# `--pairs auto` for a matcher whose cost is per pair (detector-free: the network runs on every pair):
+# a budget of pairs per photo instead of every pair (docs/design.md, "Pairs for a per-pair matcher")
+AUTO_PER_PAIR_EXHAUSTIVE_MAX = 10  # up to this many photos every pair is matched (≤ 45 pairs)
+AUTO_SEQUENTIAL = 5  # a sequence: each frame with the next K ...
+AUTO_SEQUENCE_RETRIEVAL = 5  # ... and its R most similar frames (loop closures, crossings)
+AUTO_COLLECTION_RETRIEVAL = 10  # an unordered collection: each photo with its K most similar
+
+
+def auto_spec(names: Sequence[str], per_pair: bool, exhaustive_max: int = AUTO_EXHAUSTIVE_MAX) -> str:
+    """The pair spec ``--pairs auto`` stands for. A per-image matcher (SIFT: pairs are nearly
+    free): every pair up to ``exhaustive_max`` photos, else retrieval:20. A per-pair matcher:
+    every pair up to :data:`AUTO_PER_PAIR_EXHAUSTIVE_MAX` photos; a sequence (:func:`is_sequence`)
+    its neighbours plus retrieval; otherwise retrieval."""
+    n = len(names)
+    if not per_pair:
+        return "exhaustive" if n <= exhaustive_max else f"retrieval:{AUTO_RETRIEVAL_K}"
+    if n <= AUTO_PER_PAIR_EXHAUSTIVE_MAX:
+        return "exhaustive"
+    if is_sequence(names):
+        return f"sequential:{AUTO_SEQUENTIAL}+retrieval:{AUTO_SEQUENCE_RETRIEVAL}"
+    return f"retrieval:{AUTO_COLLECTION_RETRIEVAL}"
+
+
 def read_pairs_file(path: PathLike) -> List[Pair]:
     """An hloc/COLMAP pairs file: "name0 name1" per line; blank lines and '#' comments skipped.
     Extra columns are not allowed, so a name with a space is reported, not split silently."""
@@ -275,7 +321,8 @@ def pairs_from_retrieval(image_dir: PathLike, names: Sequence[str], num_matched:
 # -- specs -------------------------------------------------------------------------------------
 SPEC_HELP = ("exhaustive | sequential:K[:P] (next K images, plus loop-closure pairs among every P-th) | "
              "retrieval:K (K most similar images by a VLAD-of-RootSIFT global descriptor) | "
-             "file:PATH (hloc pairs file) | covisibility:MODEL_DIR[:K] (COLMAP model, K most covisible, default 20)")
+             "file:PATH (hloc pairs file) | covisibility:MODEL_DIR[:K] (COLMAP model, K most covisible, default 20) "
+             "| SPEC+SPEC (the union, e.g. sequential:5+retrieval:5)")
 
 
 def _int(s: str, spec: str) -> int:
@@ -297,7 +344,14 @@ def kind_of(spec: str) -> str:
 def pairs_from_spec(spec: str, image_dir: PathLike, names: Optional[Sequence[str]] = None, progress=None
                     ) -> List[Pair]:
     """Pairs for a spec string (see the module docstring) over the images of ``image_dir``. A plain
-    path to an existing file is read as a pairs file (hloc's habit: ``--pairs pairs.txt``)."""
+    path to an existing file is read as a pairs file (hloc's habit: ``--pairs pairs.txt``). Specs
+    joined by ``+`` give the union of their pairs (``sequential:5+retrieval:5``)."""
+    if "+" in spec and not Path(spec).is_file():
+        parts = spec.split("+")
+        if all(kind_of(p) in ("exhaustive", "sequential", "retrieval", "covisibility") for p in parts):
+            if names is None:
+                names = list_images(image_dir)
+            return unique_pairs(p for part in parts for p in pairs_from_spec(part, image_dir, names, progress))
     if kind_of(spec) == "file" and not spec.startswith("file:"):
         return read_pairs_file(spec)
     kind, _, arg = spec.partition(":")

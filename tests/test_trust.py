@@ -267,7 +267,7 @@ def test_a_large_exhaustive_pair_list_for_a_per_pair_matcher_gets_a_warning(capl
     with caplog.at_level("WARNING", logger="fmrt_sfm"):
         warn_many_pairs(pairs, names, matcher, "--pairs exhaustive")
     assert "44850 pairs for 300 images" in caplog.text and "h at" in caplog.text
-    assert "retrieval:20" in caplog.text
+    assert "`--pairs sequential:5+retrieval:5`" in caplog.text  # 000.jpg … 299.jpg: a sequence
     caplog.clear()
     with caplog.at_level("WARNING", logger="fmrt_sfm"):
         warn_many_pairs(pairs, names, load_matcher("sift-opencv"), "--pairs exhaustive")  # per-image cost

@@ -18,8 +18,10 @@ def add_parser(sub):
     p.add_argument("--out", type=Path, help="output folder (default: <images>/../fmrt-sfm-<matcher>)")
     p.add_argument("--matcher", default="fmrt", help="fmrt (default) | fmrt-fast | fmrt-rot | fmrt-guided | sift | disk+lightglue | a plugin")
     p.add_argument("--pairs", default="auto",
-                   help="auto (exhaustive up to 40 images, else retrieval:20) | exhaustive | sequential:K[:P] | "
-                        "retrieval:K | file:PATH | covisibility:MODEL[:K]")
+                   help="auto (for fmrt: every pair up to 10 photos, else each photo's neighbours in a numbered "
+                        "sequence plus its most similar photos, or its most similar photos alone; for sift: every "
+                        "pair up to 40 photos, else retrieval:20; the log says what it chose) | exhaustive | "
+                        "sequential:K[:P] | retrieval:K | file:PATH | covisibility:MODEL[:K] | SPEC+SPEC (union)")
     p.add_argument("--mapper", choices=["incremental", "global"], default="incremental")
     p.add_argument("--mapping-threads", type=O.threads, default=-1, metavar="N",
                    help="COLMAP threads for mapping (default -1: all cores; multi-threaded mapping can differ "
@@ -38,6 +40,9 @@ def add_parser(sub):
     add_precision_arg(p)
     add_adjustment_arg(p)
     p.add_argument("--min-inliers", type=O.positive_int, default=15, help="verified matches a pair needs (default 15)")
+    p.add_argument("--max-keypoints", type=O.int_at_least(100), metavar="N",
+                   help="at most N keypoints per image into the database, those matched in the most pairs "
+                        "(a quicker, sparser model; default: all)")
     p.add_argument("--plots", type=O.count, default=0, metavar="N", help="write match plots of N pairs to OUT/plots")
     p.add_argument("--export", choices=["colmap-undistorted", "nerfstudio"],
                    help="at the end, export the model to OUT/export-<format> (see `fmrt-sfm export`)")
@@ -66,6 +71,7 @@ def run(args) -> int:
                               precision=args.precision, keypoint_adjustment=args.keypoint_adjustment,
                               min_num_inliers=args.min_inliers, plots=args.plots, device=args.device,
                               mapping_threads=args.mapping_threads, follow_links=args.follow_links,
+                              max_keypoints=args.max_keypoints,
                               verbose=args.verbose).validate()  # before a cluster starts
     with cluster_client(args) as client:
         summary = reconstruct(args.images, out, opts, overwrite=args.overwrite, progress=not args.no_progress,

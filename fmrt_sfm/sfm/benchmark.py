@@ -56,30 +56,29 @@ class Scene:
     camera_mode: str = "auto"
 
 
-def _train_multiview_gt(scene_dir: Path) -> Callable[[], Dict[str, np.ndarray]]:
-    def load():
-        from ..datasets.sfm_labels import gt_cameras
+def _train_multiview_gt(scene_dir: Path) -> Optional[Callable[[], Dict[str, np.ndarray]]]:
+    """The scene's reference cameras (fmrt_sfm.datasets.sfm_labels.gt_cameras), or None when
+    its gt/ folder holds none that are ground truth."""
+    from ..datasets.sfm_labels import gt_cameras
 
-        gt, why = gt_cameras(scene_dir)
-        if gt is None:
-            raise UserError(f"{scene_dir}: no reference cameras ({why})")
-        return gt
-    return load
+    gt, _why = gt_cameras(scene_dir)
+    return (lambda: gt) if gt else None
 
 
-def _walk(out: Path, data: Optional[Path], every: int) -> Scene:
-    """The rendered walk (built once into OUT/scenes/walk100), every ``every``-th frame."""
+def _walk(out: Path, data: Optional[Path], every: int, frames: int = WALK_FRAMES, seed: int = 3) -> Scene:
+    """The rendered walk (built once into OUT/scenes/), every ``every``-th frame."""
     from ..synthetic.generate import generate_colmap
 
-    full = out / "scenes" / f"walk{WALK_FRAMES}"
+    tag = "" if seed == 3 else f"s{seed}"
+    full = out / "scenes" / f"walk{frames}{tag}"
     if not (full / "sparse" / "0").is_dir():
         photos = data / "photos" if data is not None and (data / "photos").is_dir() else None
-        logger.info("rendering the street walk (%d frames) into %s", WALK_FRAMES, full)
-        generate_colmap(full, seed=3, scene="street", trajectory="walk", n_views=WALK_FRAMES, size=(640, 480),
+        logger.info("rendering the street walk (%d frames, seed %d) into %s", frames, seed, full)
+        generate_colmap(full, seed=seed, scene="street", trajectory="walk", n_views=frames, size=(640, 480),
                         photos=str(photos) if photos else None, overwrite=True)
     names = sorted(p.name for p in (full / "images").iterdir())[::every]
     n = len(names)
-    images = full / "images" if every == 1 else out / "scenes" / f"walk{n}" / "images"
+    images = full / "images" if every == 1 else out / "scenes" / f"walk{n}{tag}" / "images"
     if every != 1 and not images.is_dir():
         tmp = images.parent / ".images.tmp"
         shutil.rmtree(tmp, ignore_errors=True)
@@ -94,7 +93,8 @@ def _walk(out: Path, data: Optional[Path], every: int) -> Scene:
         poses = model_poses(full / "sparse" / "0")
         return {k: v for k, v in poses.items() if k in set(names)}
     rate = "full rate" if every == 1 else f"1/{every} rate"
-    return Scene(f"walk{n}", images, f"rendered street walk, {n} frames ({rate}; exact cameras)", gt, "single")
+    return Scene(f"walk{n}{tag}", images, f"rendered street walk{' ' + tag if tag else ''}, {n} frames ({rate}; "
+                 f"exact cameras)", gt, "single")
 
 
 def scenes(names: Sequence[str], out: Path, data: Optional[Path]) -> List[Scene]:
@@ -106,10 +106,22 @@ def scenes(names: Sequence[str], out: Path, data: Optional[Path]) -> List[Scene]
             found.append(Scene("demo", DEMO_DIR / "images", "demo: Lund street, 12 frames"))
             continue
         if s.startswith("walk"):
+            m = re.fullmatch(r"walk:(\d+):(\d+)", s)  # walk:FRAMES:SEED, another rendered walk
             every = {"walk100": 1, "walk50": 2}.get(s)
-            if every is None:
-                raise UserError(f"--scenes: unknown scene {s!r}; known: {', '.join(SCENES)}")
-            found.append(_walk(out, data, every))
+            if m is None and every is None:
+                raise UserError(f"--scenes: unknown scene {s!r}; known: {', '.join(SCENES)}, walk:FRAMES:SEED, tm:NAME")
+            found.append(_walk(out, data, 1, int(m.group(1)), int(m.group(2))) if m else _walk(out, data, every))
+            continue
+        if s.startswith("tm:"):  # any scene of the data folder's train_multiview/
+            if data is None:
+                raise UserError(f"--scenes {s}: needs the data folder; pass --data DIR or set FMRT_SHARED_DATA")
+            from .labels import choose_camera_mode
+
+            d = data / "train_multiview" / s[3:]
+            if not (d / "images").is_dir():
+                raise UserError(f"--scenes {s}: {d / 'images'} not found")
+            found.append(Scene(s[3:], d / "images", f"{s[3:]} (train_multiview)",
+                               _train_multiview_gt(d) if (d / "gt").is_dir() else None, choose_camera_mode(d)))
             continue
         if s not in SCENES:
             raise UserError(f"--scenes: unknown scene {s!r}; known: {', '.join(SCENES)}")
@@ -117,14 +129,10 @@ def scenes(names: Sequence[str], out: Path, data: Optional[Path]) -> List[Scene]
             raise UserError(f"--scenes {s}: needs the data folder; pass --data DIR or set FMRT_SHARED_DATA")
         if s == "lund":
             found.append(Scene("lund", data / "scenes" / "lund", "Lund street walk, 29 frames (no reference)"))
-        elif s == "castle_p30":
-            d = data / "train_multiview" / "strecha_castle_p30"
-            found.append(Scene(s, d / "images", "Strecha castle-P30, 30 photos (reference cameras)",
-                               _train_multiview_gt(d), "single"))
-        elif s == "temple_ring":
-            d = data / "train_multiview" / "middlebury_temple_ring"
-            found.append(Scene(s, d / "images", "Middlebury temple ring, 47 photos (reference cameras)",
-                               _train_multiview_gt(d), "single"))
+        elif s in ("castle_p30", "temple_ring"):
+            d = data / "train_multiview" / {"castle_p30": "strecha_castle_p30", "temple_ring": "middlebury_temple_ring"}[s]
+            title = {"castle_p30": "Strecha castle-P30, 30 photos", "temple_ring": "Middlebury temple ring, 47 photos"}[s]
+            found.append(Scene(s, d / "images", f"{title} (reference cameras)", _train_multiview_gt(d), "single"))
     for sc in found:
         if not sc.images.is_dir():
             raise UserError(f"{sc.images}: images of scene {sc.name} not found; check --data")

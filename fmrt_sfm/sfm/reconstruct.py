@@ -80,6 +80,7 @@ class ReconstructOptions:
     mapping_threads: int = -1
     auto_exhaustive_max: int = 40  # "auto" pairs: exhaustive up to this many images, else retrieval:20 (pairs.py)
     follow_links: bool = False  # follow symbolic links in the image folder that lead outside it
+    max_keypoints: Optional[int] = None  # at most this many keypoints per image into the database (sfm/density.py)
     verbose: bool = False
 
     def validate(self) -> "ReconstructOptions":
@@ -110,6 +111,8 @@ class ReconstructOptions:
             bad("verify_min_inlier_ratio", self.verify_min_inlier_ratio, "a number in (0, 1]")
         if not is_int(self.verify_max_num_trials) or self.verify_max_num_trials < 1:
             bad("verify_max_num_trials", self.verify_max_num_trials, "an integer ≥ 1")
+        if self.max_keypoints is not None and (not is_int(self.max_keypoints) or self.max_keypoints < 100):
+            bad("--max-keypoints", self.max_keypoints, "an integer ≥ 100")
         if not is_int(self.auto_exhaustive_max) or self.auto_exhaustive_max < 0:
             bad("auto_exhaustive_max", self.auto_exhaustive_max, "an integer ≥ 0")
         return self
@@ -132,14 +135,28 @@ def matcher_conf(opts: ReconstructOptions) -> Dict[str, Any]:
                     keypoint_adjustment=opts.keypoint_adjustment)
 
 
-def resolve_pairs(spec: str, image_dir: Path, names: Sequence[str], auto_max: int) -> Tuple[str, List[Tuple[str, str]]]:
-    from ..pairs import pairs_from_spec
+def per_pair_cost(conf: Dict[str, Any]) -> bool:
+    """Whether the conf's matcher costs per pair (detector-free) rather than per image."""
+    from ..matchers.registry import get_matcher_class
+
+    try:
+        return get_matcher_class(conf["model"]["name"]).cost_model == "per-pair"
+    except (KeyError, UserError):
+        return False
+
+
+def resolve_pairs(spec: str, image_dir: Path, names: Sequence[str], auto_max: int, per_pair: bool = False
+                  ) -> Tuple[str, List[Tuple[str, str]]]:
+    """(the spec used, its pairs); ``auto`` is chosen by fmrt_sfm.pairs.auto_spec for the matcher's
+    cost model and said in one log line."""
+    from ..pairs import auto_spec, pairs_from_spec
 
     if spec == "auto":
-        from ..pairs import AUTO_RETRIEVAL_K
-
-        spec = "exhaustive" if len(names) <= auto_max else f"retrieval:{AUTO_RETRIEVAL_K}"
-        logger.info("pairs: %s (%d images)", spec, len(names))
+        spec = auto_spec(names, per_pair, auto_max)
+        pairs = pairs_from_spec(spec, image_dir, names)
+        logger.info("pairs: auto → %s (%d pairs for %d images, %s matcher)", spec, len(pairs), len(names),
+                    "a per-pair" if per_pair else "a per-image")
+        return spec, pairs
     return spec, pairs_from_spec(spec, image_dir, names)
 
 
@@ -308,7 +325,7 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
                     overwrite=overwrite, state_file=STATE_FILE, upgrade=_legacy_state) as run:
         # 1. pairs (a bad spec or pairs file is refused before the state is written)
         t = time.time()
-        pair_spec, pairs = resolve_pairs(opts.pairs, image_dir, names, opts.auto_exhaustive_max)
+        pair_spec, pairs = resolve_pairs(opts.pairs, image_dir, names, opts.auto_exhaustive_max, per_pair_cost(conf))
         times["pairs"] = time.time() - t
         stages: Dict[str, Any] = dict((run.previous or {}).get("stages") or {})
         run.begin(stages=stages)
@@ -339,9 +356,17 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
                     ids = create_database_from_reference(ref, db_path)
                 else:
                     ids = C.create_database(db_path, image_dir, names, opts.camera_mode, intr, opts.camera_model)
-                nkp = C.import_features(db_path, ids, lambda n: h5io.read_keypoints(feats, n), source=feats)
-                C.import_matches(db_path, ids, pairs,
-                                 lambda a, b: h5io.read_matches(matches, a, b, nkp[a], nkp[b])[0], source=matches)
+                get_kp = lambda n: h5io.read_keypoints(feats, n)  # noqa: E731
+                if opts.max_keypoints:
+                    from .density import capped_readers, read_all_matches
+
+                    counts = {n: len(get_kp(n)) for n in ids}
+                    every = read_all_matches(pairs, lambda a, b: h5io.read_matches(matches, a, b, counts[a], counts[b]))
+                    get_kp, get_m, _ = capped_readers(counts, every, get_kp, opts.max_keypoints)
+                nkp = C.import_features(db_path, ids, get_kp, source=feats)
+                if not opts.max_keypoints:
+                    get_m = lambda a, b: h5io.read_matches(matches, a, b, nkp[a], nkp[b])[0]  # noqa: E731
+                C.import_matches(db_path, ids, pairs, get_m, source=matches)
                 n_verified = C.verify(db_path, pairs, min_num_inliers=opts.min_num_inliers,
                                       ransac={"min_inlier_ratio": opts.verify_min_inlier_ratio,
                                               "max_num_trials": opts.verify_max_num_trials})
