@@ -151,3 +151,43 @@ def test_a_plain_path_is_a_pairs_file(tmp_path):
     assert pairs_from_spec(str(p), tmp_path / "imgs") == pairs_from_spec(f"file:{p}", tmp_path / "imgs")
     with pytest.raises(UserError, match="unknown pair spec"):
         pairs_from_spec(str(tmp_path / "missing.txt"), tmp_path / "imgs")
+
+
+# -- pairs for a per-pair matcher (issue #41) ------------------------------------------------------
+@pytest.mark.parametrize("names,expect", [
+    ([f"{i:02d}.jpg" for i in range(1, 30)], True),                      # a numbered walk (lund)
+    ([f"frame_{i:05d}.png" for i in range(0, 200, 2)], True),            # every second video frame
+    ([f"IMG_{i}.JPG" for i in (412, 413, 415, 416)], True),              # a camera's numbering, a gap of 2
+    (["IMG_1.JPG", "IMG_2.JPG", "IMG_9.JPG"], False),                    # a gap: not one capture
+    (["a.jpg", "b.jpg", "c.jpg"], False),                                # no numbers
+    (["x_1.jpg", "x_2.jpg", "y_1.jpg", "y_2.jpg"], False),               # two naming patterns in one folder
+    (["left/1.jpg", "left/2.jpg", "right/1.jpg", "right/2.jpg"], True),  # one per folder
+])
+def test_a_sequence_is_told_from_its_names(names, expect):
+    from fmrt_sfm.pairs import is_sequence
+
+    assert is_sequence(names) is expect
+
+
+def test_auto_spends_a_pair_budget_for_a_per_pair_matcher_only():
+    from fmrt_sfm.pairs import AUTO_PER_PAIR_EXHAUSTIVE_MAX, auto_spec
+
+    seq = [f"{i:03d}.jpg" for i in range(100)]
+    coll = [f"photo_{c}.jpg" for c in "abcdefghijklmnopqrstuvwxyz"]
+    assert auto_spec(seq[:30], per_pair=False) == "exhaustive"  # SIFT: pairs are nearly free
+    assert auto_spec(seq, per_pair=False).startswith("retrieval:")
+    assert auto_spec(seq[:AUTO_PER_PAIR_EXHAUSTIVE_MAX], per_pair=True) == "exhaustive"
+    assert auto_spec(seq, per_pair=True).startswith("sequential:") and "+retrieval:" in auto_spec(seq, True)
+    assert auto_spec(coll, per_pair=True).startswith("retrieval:")
+
+
+def test_pair_specs_joined_by_plus_give_the_union(tmp_path):
+    names = [f"{i:02d}.jpg" for i in range(1, 13)]
+    _touch_images(tmp_path, names)
+    a = pairs_from_spec("sequential:2", tmp_path, names)
+    b = pairs_from_spec("sequential:1:4", tmp_path, names)
+    u = pairs_from_spec("sequential:2+sequential:1:4", tmp_path, names)
+    key = lambda ps: {tuple(sorted(p)) for p in ps}  # noqa: E731
+    assert key(u) == key(a) | key(b) and len(u) == len(key(u))  # no pair twice
+    with pytest.raises(UserError):
+        pairs_from_spec("sequential:2+bogus:3", tmp_path, names)
