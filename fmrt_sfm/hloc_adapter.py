@@ -22,9 +22,9 @@ does the same: it feeds hloc's image1 to FMRT as image 0 and hloc's image0 as im
 the outputs back, so ``keypoints0`` are refined and ``keypoints1`` lie on image 1's grid (or on
 the grid of image 1 rescaled, where the scale search rescales it).
 
-The confs search as fmrt-sfm's matcher confs do (``scale_search`` in all three, plus
-``rotation_search`` in ``fmrt_rot``), through the same functions (:mod:`fmrt_sfm.model.search`),
-and refine the points as they do (``subpixel``, :mod:`fmrt_sfm.model.subpixel`).
+One inference path: the model runs FMRT through :class:`fmrt_sfm.inference.FMRTInference`, as
+fmrt-sfm's matcher plugin and ``match_images`` do, so a conf searches, refines and finalises
+exactly as the matcher conf with the same options.
 """
 from __future__ import annotations
 
@@ -38,6 +38,8 @@ import torch
 import torch.nn.functional as F
 
 from .errors import UserError
+from .inference import FMRTInference, InferenceOptions
+from .matchers.fmrt import load_fmrt
 
 # Mirrors hloc.match_dense.confs["loftr"] / ["loftr_aachen"] (same keys, FMRT's resolution 840),
 # with fmrt-sfm's `fmrt` conf's scale search and sub-pixel step (docs/design.md "Scale search");
@@ -79,70 +81,26 @@ class FMRTHlocMixin:
     required_inputs = ["image0", "image1"]
 
     def _init(self, conf):
-        from .weights import load_model, read_weights
-
-        path = conf.get("weights") or _default_weights()
-        cfg = None
-        if conf.get("match_threshold") is not None:
-            stored, _, _ = read_weights(path)
-            cfg = stored.replace(match_threshold=float(conf["match_threshold"]))
-        self.net = load_model(path, config=cfg)
-        from .model.subpixel import check_step
-
-        check_step(conf.get("subpixel"))
-        from .model.search import guide_options
-
-        self._guide = guide_options(conf.get("guided_matching"))
+        options = InferenceOptions.from_conf(conf)  # a bad option is one error before any weights load
+        self.net = load_fmrt(conf.get("weights"), conf.get("match_threshold"))
+        self.inference = FMRTInference(self.net, options, convert_in_place=True)
+        self.net = self.inference.model
 
     def _forward(self, data):
         img0, img1 = data["image0"], data["image1"]
         if img0.shape[0] != 1 or img1.shape[0] != 1:
             raise ValueError("the FMRT hloc matcher takes one pair at a time (batch size 1), as hloc's match_dense")
-        # swap: hloc's image1 is FMRT's image 0 (grid side), hloc's image0 is FMRT's image 1 (refined)
-        a, mask_a = _pad8(img1)
-        b, mask_b = _pad8(img0)
-        rot, scl = bool(self.conf.get("rotation_search")), bool(self.conf.get("scale_search"))
-        if rot or scl or self._guide:  # the fmrt matcher's searches (turn / rescale, and the network
-            # decides) and its epipolar-guided second pass
-            from .model.fmrt import to_original
-            from .model.search import match_views, search_descriptors, search_views
-
-            if rot or scl:
-                x_a, x_b = self.net.extract(a, mask_a, search_map=True), self.net.extract(b, mask_b, search_map=True)
-                views = search_views(search_descriptors(self.net, a, mask_a, rot, scl, upright=x_a.pop("search_c")),
-                                     search_descriptors(self.net, b, mask_b, rot, scl, upright=x_b.pop("search_c")),
-                                     rot, scl)
-            else:
-                x_a, x_b, views = self.net.extract(a, mask_a), self.net.extract(b, mask_b), [(0, 0, 0)]
-            pred, f_a = match_views(self.net, x_a, x_b, (a, mask_a), (b, mask_b), views,
-                                    self.conf.get("max_num_matches"), guide=self._guide)
-            if pred is None:
-                empty = img0.new_zeros(0, 2)
-                return {"keypoints0": empty, "keypoints1": empty.clone(), "scores": img0.new_zeros(0)}
-            if f_a is not None:  # grid points of a rescaled hloc image1 → its own network pixels
-                pred["keypoints0"] = to_original(pred["keypoints0"], f_a)
-        else:
-            pred = self.net({"image0": a, "image1": b, "mask0": mask_a, "mask1": mask_b})
-        if self.conf.get("subpixel") == "photometric":  # as the fmrt matcher (fmrt_sfm.model.subpixel)
-            from .model.subpixel import refine_photometric
-
-            pred = dict(pred, keypoints1=refine_photometric(a, b, pred["keypoints0"].float(),
-                                                            pred["keypoints1"].float(),
-                                                            valid0=tuple(img1.shape[-2:])[::-1],
-                                                            valid1=tuple(img0.shape[-2:])[::-1])[0])
-        from .model.fmrt import finalize_matches
-
-        h0, w0 = img0.shape[-2:]
-        kp_grid, kp_refined, scores = finalize_matches(pred["keypoints0"], pred["keypoints1"], pred["confidence"],
-                                                       (w0, h0), self.conf.get("max_num_matches"))
+        # swap: hloc's image1 is FMRT's image 0 (grid side), hloc's image0 is FMRT's image 1 (refined);
+        # no scale: the points stay in hloc's input pixels (hloc rescales them)
+        inf = self.inference
+        fa = inf.extract(*_pad8(img1), None, tuple(img1.shape[-2:])[::-1])
+        fb = inf.extract(*_pad8(img0), None, tuple(img0.shape[-2:])[::-1])
+        r = inf.match(fa, fb)
+        if r is None:
+            empty = img0.new_zeros(0, 2)
+            return {"keypoints0": empty, "keypoints1": empty.clone(), "scores": img0.new_zeros(0)}
         # swap back: refined points on image 0, as hloc expects
-        return {"keypoints0": kp_refined, "keypoints1": kp_grid, "scores": scores}
-
-
-def _default_weights():
-    from .weights import DEFAULT_WEIGHTS
-
-    return DEFAULT_WEIGHTS
+        return {"keypoints0": r["keypoints1"], "keypoints1": r["keypoints0"], "scores": r["scores"]}
 
 
 def _pad8(img: torch.Tensor):

@@ -2,7 +2,7 @@
 
 The quantization (fmrt_sfm.quantize) gives every image one keypoint per 4 px cell and replaces each
 match point by the nearest keypoint within 2 px. A detector-free matcher's refined points are
-sub-pixel (fmrt_sfm.model.subpixel), but after this snapping a track's observations are only
+sub-pixel (fmrt_sfm.inference.subpixel), but after this snapping a track's observations are only
 consistent to the cell: the refined point of pair (A, B) in B is replaced by B's grid point, up to
 2 px away, which is the cell centre FMRT matched in pair (B, C). Bundle adjustment then sees
 observations of one 3D point that disagree by up to 2 px. The same problem, and this fix, is what
@@ -21,7 +21,7 @@ one uses the photometric fit of the sub-pixel step instead of learnt feature map
    to the previous level), at most ``max_depth`` = 6 links deep (a bound on the cost, and on the
    error that every chained link adds);
 4. level by level, each keypoint is refined against its parent's (already adjusted) position with
-   :func:`fmrt_sfm.model.subpixel.refine_photometric` on the original images, its patch pre-warped
+   :func:`fmrt_sfm.inference.subpixel.refine_photometric` on the original images, its patch pre-warped
    by the local affine map of that pair's match field; a keypoint whose fit fails any of that
    step's checks (or would move farther than ``max_move``) keeps its quantized position.
 
@@ -35,7 +35,7 @@ from typing import Callable, Collection, Dict, List, Mapping, Optional, Sequence
 import numpy as np
 import torch
 
-from .model.subpixel import affine_at, gradient, refine_photometric
+from .inference.subpixel import affine_at, gradient, refine_photometric
 
 METHODS = (None, "photometric")  # values of the matcher confs' ``keypoint_adjustment`` key
 

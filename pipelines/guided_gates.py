@@ -47,7 +47,7 @@ def main(argv=None) -> int:
     import pycolmap
     import torch
 
-    import fmrt_sfm.model.search as search
+    import fmrt_sfm.inference.core as search  # match_views calls its epipolar_guided_pass
     from fmrt_sfm.device import tune_cpu_allocator
     from fmrt_sfm.geometry import fundamental_matrix
     from fmrt_sfm.io.atomic import write_json_atomic

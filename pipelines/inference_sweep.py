@@ -26,7 +26,7 @@ import torch
 
 def fmrt_fn(threshold: float, resize: int, weights=None, rotation_search: bool = False, turn: int = 0,
             scale_search: bool = False, precision: str = "fp32", subpixel="photometric"):
-    from fmrt_sfm.matchers.fmrt import unturn_points
+    from fmrt_sfm.inference.search import unturn_points
     from fmrt_sfm.matchers.registry import conf_for, load_matcher
 
     conf = conf_for("fmrt", weights=weights, resize=resize, precision=precision)
@@ -55,7 +55,7 @@ def turn_check(pairs, resize: int, weights=None, ratios=(1.0, 0.9, 0.8), both_wa
     each (ratio, upright margin) rule."""
     import numpy as np
 
-    from fmrt_sfm.matchers.fmrt import pick_turn, rotation_descriptors, turn_scores
+    from fmrt_sfm.inference.search import pick_turn, rotation_descriptors, turn_scores
     from fmrt_sfm.matchers.registry import conf_for, load_matcher
 
     m = load_matcher(conf_for("fmrt", weights=weights, resize=resize))
@@ -114,7 +114,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.skip < 0:
         ap.error(f"--skip {a.skip}: must be ≥ 0")
-    from fmrt_sfm.model.subpixel import STEPS
+    from fmrt_sfm.inference.subpixel import STEPS
 
     subpixels = [None if v.strip() == "none" else v.strip() for v in a.subpixels.split(",")]
     bad = [v for v in subpixels if v not in STEPS]

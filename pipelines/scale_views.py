@@ -56,7 +56,8 @@ def run_views(matcher, pair, ransac_runs: int) -> list:
     """Per view: matches in stored-image pixels and their scores (see the module's docstring)."""
     import torch
 
-    from fmrt_sfm.model.search import SEARCH_SCALES, match_views, view_scores
+    from fmrt_sfm.inference import match_views
+    from fmrt_sfm.inference.search import SEARCH_SCALES, view_scores
     from fmrt_sfm.training.validation import evaluate_pair
 
     im0, im1 = pair.images(True)
@@ -72,8 +73,8 @@ def run_views(matcher, pair, ransac_runs: int) -> list:
         # image 0's valid cells in this view, as search.rescaled sizes it (sides rounded to whole cells)
         n0 = max(1, round(h0 * f)) * max(1, round(w0 * f)) if f != 1.0 else int(f0["mask_c"].sum())
         cells = min(n0, int(f1["mask_c"].sum()))
-        r = matcher.pair_output(res, fac, f0, f1)
-        k0, k1 = r["keypoints0"], r["keypoints1"]
+        r = matcher.inference.finish(res, fac, f0, f1)
+        k0, k1 = (np.zeros((0, 2), np.float32),) * 2 if r is None else (r["keypoints0"].numpy(), r["keypoints1"].numpy())
         raw = 0 if res is None else int(res["keypoints0"].shape[0])
         rec = evaluate_pair(k0, k1, pair, ransac_runs=ransac_runs)
         out.append({"view": list(v), "matches": len(k0), "cells": cells, "share": raw / max(cells, 1), "trunk": trunk[v],
@@ -85,7 +86,7 @@ def run_views(matcher, pair, ransac_runs: int) -> list:
 def shipped_candidates(rec: list, margin: float = 1.3) -> list:
     """Indices of the views the shipped rule runs (search.candidate_views, no turns), from the
     trunk scores stored per view."""
-    from fmrt_sfm.model.search import candidates_from_scores
+    from fmrt_sfm.inference.search import candidates_from_scores
 
     views = [tuple(r["view"]) for r in rec]
     return [views.index(v) for v in candidates_from_scores({v: r["trunk"] for v, r in zip(views, rec)}, 1, margin)]

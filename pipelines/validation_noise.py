@@ -61,7 +61,7 @@ def main(argv=None) -> int:
         if not w.is_file():
             print(f"error: {w}: no such weight file", file=sys.stderr)
             return 2
-    from fmrt_sfm.model.search import guide_options
+    from fmrt_sfm.inference.guided import guide_options
 
     guided = a.guided
     try:

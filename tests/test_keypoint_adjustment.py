@@ -148,7 +148,7 @@ def _pull_back(tk, t2, q2):
 
 
 def test_affine_at_keeps_its_fit_despite_an_outlying_neighbour():
-    from fmrt_sfm.model.subpixel import affine_at
+    from fmrt_sfm.inference.subpixel import affine_at
     import torch
 
     ys, xs = np.mgrid[0:100:10, 0:100:10]

@@ -254,7 +254,7 @@ def test_fmrt_fingerprint_follows_the_weights(tiny_weights, tmp_path):
 # -- rotation search ---------------------------------------------------------------------------
 def test_unturn_points_inverts_torch_rot90():
     """A point of the turned image maps back to the pixel of the unturned image it came from."""
-    from fmrt_sfm.matchers.fmrt import unturn_points
+    from fmrt_sfm.inference.search import unturn_points
 
     h, w = 24, 40
     a = torch.arange(h * w, dtype=torch.float32).reshape(h, w)
@@ -269,7 +269,7 @@ def test_unturn_points_inverts_torch_rot90():
 def test_rescaled_maps_points_back_through_the_preprocessed_scale():
     """A bright pixel of a shrunk image, taken back with the returned factor in the pixel-centre
     convention, lands where it was (within the antialiasing blur)."""
-    from fmrt_sfm.matchers.fmrt import rescaled
+    from fmrt_sfm.inference.search import rescaled
 
     img = torch.zeros(1, 1, 240, 320)
     img[..., 101:103, 201:203] = 1.0  # a 2×2 dot centred at (201.5, 101.5)
@@ -290,7 +290,7 @@ def test_fmrt_scale_search_matches_a_photo_zoomed_by_two(test_data):
     """Image 1 a 2× zoom of image 0's centre: fmrt-rs picks the 2× view (and no rescale for two
     same-scale frames), whichever side the zoom is on, and its matches follow the true
     homography; plain fmrt finds far fewer correct ones."""
-    from fmrt_sfm.matchers.fmrt import choose_view
+    from fmrt_sfm.inference.search import choose_view
 
     img0 = cv2.imread(str(test_data / "lund_320" / "01.jpg"), cv2.IMREAD_GRAYSCALE)
     zoom = cv2.resize(img0[60:180, 80:240], (320, 240), interpolation=cv2.INTER_CUBIC)
@@ -320,7 +320,7 @@ def test_fmrt_rotation_search_matches_a_photo_turned_by_a_quarter(test_data):
     """Turned image 1: the search picks the turn that undoes it, and the matches (in the turned
     image's pixels, as given) agree with the upright pair's geometry; without the search the
     upright model finds far fewer consistent matches."""
-    from fmrt_sfm.matchers.fmrt import choose_turns
+    from fmrt_sfm.inference.search import choose_turns
 
     root = test_data / "lund_320"
     img0 = cv2.imread(str(root / "01.jpg"), cv2.IMREAD_GRAYSCALE)
@@ -349,7 +349,7 @@ def test_fmrt_rotation_search_matches_a_photo_turned_by_a_quarter(test_data):
 def test_two_sided_turn_counts_are_the_scale_searchs_and_stricter(test_data):
     """turn_scores(both_ways=True) is the count behind view_scores' upright-size views (times its
     normalisation), and never above the one-sided count."""
-    from fmrt_sfm.matchers.fmrt import turn_scores, view_scores
+    from fmrt_sfm.inference.search import turn_scores, view_scores
 
     root = test_data / "lund_320"
     m = FMRTMatcher({"preprocessing": {"resize_max": 320}, "rotation_search": True, "scale_search": True})
@@ -365,7 +365,7 @@ def test_search_reuses_the_backbones_trunk_pass_on_the_upright_image(test_data):
     """The searches' upright descriptors come from extract's own backbone pass: per image the
     trunk runs once on the upright image, plus once per other turn and per shrunk copy, and the
     descriptors equal those of a separate trunk pass."""
-    from fmrt_sfm.matchers.fmrt import rotation_descriptors
+    from fmrt_sfm.inference.search import rotation_descriptors
 
     img = cv2.imread(str(test_data / "lund_320" / "01.jpg"), cv2.IMREAD_GRAYSCALE)
     for rot, want in ((False, 1 + 2), (True, 4 + 2 * 4)):  # upright (+3 turns), 2 shrinks (×4 turns)
@@ -538,22 +538,28 @@ def test_second_pass_reuses_the_first_passs_refinement_and_changes_nothing(test_
         pytest.skip(f"shipped FMRT weights {DEFAULT_WEIGHTS} not in this checkout yet")
     from fmrt_sfm.geometry import fundamental_matrix
 
+    from fmrt_sfm.inference.guided import fine_reusing
+    from fmrt_sfm.model.fmb import coarse_grid
+
     m = FMRTMatcher({"preprocessing": {"resize_max": 320}})
+    net = m.model
     img0, img1 = (cv2.imread(str(test_data / "lund_320" / f), cv2.IMREAD_GRAYSCALE) for f in ("01.jpg", "03.jpg"))
     f0, f1 = m.extract(m.prepare(img0)), m.extract(m.prepare(img1))
     with torch.inference_mode():
-        first = m.model.match_extracted(f0, f1, return_coarse_features=True)
-        coarse = first.pop("coarse_features")
+        first = net.match_extracted(f0, f1)
+        coarse = net.transform(f0, f1)  # the RTB's outputs, which the second pass reuses
         F, _ = fundamental_matrix(first["keypoints0"].double().numpy(), first["keypoints1"].double().numpy(), 1.0)
-        guide = {"F": torch.from_numpy(F)[None], "band": 12.0}
-        full = m.model.match_extracted(f0, f1, epipolar_guide=guide, coarse_features=coarse)
+        band = (torch.from_numpy(F)[None], coarse_grid(*f0["feat_c"].shape[-2:]), coarse_grid(*f1["feat_c"].shape[-2:]),
+                12.0)
+        cm = net.cmb(*coarse, f0["mask_c"], f1["mask_c"], band=band)
+        full = net.matches(f0, f1, cm, net.refine(f0, f1, coarse, cm))
         windows = []
-        fmb = m.model.fmb.forward
-        m.model.fmb.forward = lambda *a, **k: windows.append(len(a[2]["i_ids"])) or fmb(*a, **k)
+        fmb = net.fmb.forward
+        net.fmb.forward = lambda *a, **k: windows.append(len(a[2]["i_ids"])) or fmb(*a, **k)
         try:
-            reused = m.model.match_extracted(f0, f1, epipolar_guide=guide, coarse_features=coarse, reuse_fine=first)
+            reused = net.matches(f0, f1, cm, fine_reusing(net, f0, f1, coarse, cm, first))
         finally:
-            m.model.fmb.forward = fmb
+            net.fmb.forward = fmb
     cells = lambda o: set(zip(o["i_ids"].tolist(), o["j_ids"].tolist()))  # noqa: E731
     common = cells(first) & cells(full)
     assert len(common) > 50 and len(cells(full) - common) > 10

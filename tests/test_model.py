@@ -222,6 +222,10 @@ def test_paper_preset_single_forward_64px():
 
 
 # -- end to end through the public API -------------------------------------------------------------
+# the network's own points: no view search (it may rescale image 0 off its grid), no sub-pixel step
+NETWORK_ONLY = {"model": {"name": "fmrt", "scale_search": False, "subpixel": None}}
+
+
 @pytest.mark.parametrize("shape0, shape1, resize", [
     ((333, 517), (517, 333), None),
     ((517, 333), (333, 517), None),
@@ -235,7 +239,7 @@ def test_odd_sizes_end_to_end(shape0, shape1, resize):
     a = big[5:5 + shape0[0], 11:11 + shape0[1]]
     b = big[19:19 + shape1[0], 3:3 + shape1[1]]
     m = _tiny(match_threshold=0.0)
-    out = match_images(m, a, b, resize=resize)
+    out = match_images(m, a, b, resize=resize, conf=NETWORK_ONLY)
     k0, k1, conf = out["keypoints0"], out["keypoints1"], out["confidence"]
     assert len(conf) > 0 and k0.shape == k1.shape == (len(conf), 2)
     assert k0.dtype == k1.dtype == np.float32
@@ -637,7 +641,7 @@ _FULL_1600 = textwrap.dedent(r"""
     m = FMRT(get_config(sys.argv[1], match_threshold=0.0)).eval()  # random weights: MNN matches only
     before = hwm_mb()
     t = time.time()
-    out = match_images(m, a, b, resize=1600)
+    out = match_images(m, a, b, resize=1600, conf={"model": {"name": "fmrt", "scale_search": False, "subpixel": None}})
     print(json.dumps({"matches": int(len(out["confidence"])), "growth_mb": hwm_mb() - before,
                       "seconds": time.time() - t, "kp_max": out["keypoints1"].max(0).tolist()}))
 """)

@@ -1,10 +1,10 @@
 """pipelines/scale_views.py scores selection rules offline; its copy of the shipped rule must stay
-the matcher's (fmrt_sfm.model.search.candidate_views), or its table would describe another rule."""
+the matcher's (fmrt_sfm.inference.search.candidate_views), or its table would describe another rule."""
 import numpy as np
 import pytest
 import torch
 
-from fmrt_sfm.model.search import candidate_views, view_scores
+from fmrt_sfm.inference.search import candidate_views, view_scores
 from pipelines.scale_views import VIEWS, rules, shipped_candidates, table
 
 

@@ -1,4 +1,4 @@
-"""Photometric sub-pixel refinement (fmrt_sfm/model/subpixel.py) and its use by the fmrt matcher."""
+"""Photometric sub-pixel refinement (fmrt_sfm/inference/subpixel.py) and its use by the fmrt matcher."""
 from __future__ import annotations
 
 import cv2
@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from fmrt_sfm.matchers.fmrt import FMRTMatcher
 from fmrt_sfm.matchers.registry import conf_for, load_matcher
-from fmrt_sfm.model.subpixel import local_affine, refine_photometric
+from fmrt_sfm.inference.subpixel import local_affine, refine_photometric
 
 
 def _photo(test_data, name="berlin__01.jpg"):

@@ -139,8 +139,8 @@ def _sample_pairs(k: int, n0: int, n1: int, sel0=None, sel1=None):
 
 
 class _ForceFMRT:
-    """K fixed coarse pairs for FMRT's fine stage, passed as ``forced_matches`` (the real coarse
-    matching still runs and is timed)."""
+    """K fixed coarse pairs for FMRT's fine stage: a forward hook on its CMB replaces the coarse
+    matches after the real coarse matching ran (and was timed), as :class:`_ForceLoFTR` does."""
 
     def __init__(self, model, k: int, size: Tuple[int, int]):
         import torch
@@ -151,14 +151,15 @@ class _ForceFMRT:
         mask = torch.ones(1, h // 8, w // 8, dtype=torch.bool)
         sel = border_mask(mask, model.config.border_rm)[0]
         i, j = _sample_pairs(k, sel.numel(), sel.numel(), sel, sel)
-        self.kwargs = {"forced_matches": {"b_ids": torch.zeros(k, dtype=torch.long), "i_ids": i, "j_ids": j,
-                                          "mconf": torch.ones(k)}}
+        self.model = model
+        self.forced = {"b_ids": torch.zeros(k, dtype=torch.long), "i_ids": i, "j_ids": j, "mconf": torch.ones(k)}
 
     def __enter__(self):
+        self._h = self.model.cmb.register_forward_hook(lambda mod, args, out: dict(self.forced))
         return self
 
     def __exit__(self, *exc):
-        return None
+        self._h.remove()
 
 
 class _ForceLoFTR:
@@ -236,11 +237,11 @@ def _worker(spec: Dict[str, Any]) -> Dict[str, Any]:
     rss_ready = _rss_mb("VmRSS")
     res: Dict[str, Any] = {"model": spec["model"], "size": [w, h], "params": n_params, "tuned_malloc": res_alloc}
 
-    def timed(n, kwargs=None):
+    def timed(n):
         ts, counts = [], []
         for _ in range(n):
             t = time.perf_counter()
-            out = model(data, **(kwargs or {}))
+            out = model(data)
             ts.append(time.perf_counter() - t)
             counts.append(int(out["keypoints0"].shape[0]))
         return ts, counts
@@ -251,11 +252,10 @@ def _worker(spec: Dict[str, Any]) -> Dict[str, Any]:
         res["natural"] = {"seconds": ts, "median_s": statistics.median(ts), "matches": counts[-1]}
         res["peak_natural_mb"] = _rss_mb("VmHWM")
         timer = _StageTimer(stages)
-        with force(spec["fine_matches"], (w, h)) as forced:
-            kw = getattr(forced, "kwargs", None)
-            timed(1, kw)
+        with force(spec["fine_matches"], (w, h)):
+            timed(1)
             timer.reset()
-            ts, counts = timed(spec["repeats"], kw)
+            ts, counts = timed(spec["repeats"])
             n = spec["repeats"]
             st = {k: v / n for k, v in timer.acc.items()}
             st["matching"] = statistics.mean(ts) - sum(st.values())
@@ -265,7 +265,7 @@ def _worker(spec: Dict[str, Any]) -> Dict[str, Any]:
                 from torch.profiler import ProfilerActivity, profile
 
                 with profile(activities=[ProfilerActivity.CPU]) as prof:
-                    model(data, **(kw or {}))
+                    model(data)
                 rows = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)
                 total = sum(e.self_cpu_time_total for e in rows) or 1
                 res["profile_top_ops"] = [

@@ -1,8 +1,10 @@
-"""``fmrt``: the detector-free FMRT matcher as a plugin.
+"""``fmrt``: the detector-free FMRT matcher as a plugin, a front end of the one inference path
+(:class:`fmrt_sfm.inference.FMRTInference`).
 
-The per-image stage (:meth:`FMRT.extract`: backbone + positional encoding) is exposed as
-:meth:`FMRTMatcher.extract` so that the pipeline stage runs it once per image; the pair stage
-(:meth:`FMRT.match_extracted`: RecFormer, coarse matching, fine refinement) is
+The per-image stage (:meth:`FMRTInference.extract`: backbone + positional encoding, and the
+searches' trunk descriptors) is exposed as :meth:`FMRTMatcher.extract` so that the pipeline stage
+runs it once per image; the pair stage (:meth:`FMRTInference.match`: view choice, RecFormer,
+coarse matching, fine refinement, the guided pass, the sub-pixel step, finalisation) is
 :meth:`FMRTMatcher.match`.
 
 Which side moves: FMRT's fine stage refines the points of **image 1** only; image-0 points stay on
@@ -13,53 +15,35 @@ does not need to: quantization handles either side.)
 """
 from __future__ import annotations
 
-import copy
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional
+from typing import Any, Dict, Mapping, Optional, Union
 
 import numpy as np
 import torch
 
-from ..image import Preprocessed, preprocess, read_image
-from ..model.fmrt import FMRT, finalize_matches, to_original
-from ..model.search import (SEARCH_SCALES, candidate_views, choose_turns, choose_view, guide_options, match_views,  # noqa: F401
-                            pick_turn, rescaled, rotation_descriptors, scale_descriptors, search_descriptors,
-                            search_views, turn_scores, unturn_points, view_scores)
+from ..image import Preprocessed, read_image
+from ..inference import FMRTInference, InferenceOptions
+from ..model.fmrt import FMRT
 from .base import BaseMatcher, empty_pair, file_sha256, state_dict_sha256
 
 
-def cpu_has_native_bf16() -> Optional[bool]:
-    """Whether this CPU runs bfloat16 products natively (x86 AVX512-BF16 or AMX-BF16, Arm BF16),
-    read from /proc/cpuinfo; None where that cannot be told (not Linux)."""
-    try:
-        flags = set(Path("/proc/cpuinfo").read_text().split())
-    except OSError:
-        return None
-    return bool(flags & {"avx512_bf16", "amx_bf16", "bf16"})
+def load_fmrt(weights: Union[str, Path, None], match_threshold: Optional[float] = None) -> FMRT:
+    """The FMRT network of a weight file (None: the shipped ``fmrt_sfm/weights/fmrt_cpu.pt``), with
+    ``match_threshold`` overriding the coarse confidence threshold ρ stored with the weights; in
+    eval mode. What the matcher plugin and the hloc adapter build from their conf."""
+    from ..weights import DEFAULT_WEIGHTS, load_model, read_weights
 
-
-def bf16_transformers(model: FMRT) -> FMRT:
-    """``model`` with the weights of its RecFormer stacks (the RTB's and the FMB's) in bfloat16,
-    converted in place: those layers then run their branches in bf16 while the residual stream
-    keeps its dtype (:meth:`RecFormer.forward`), with one cast per layer instead of autocast's
-    one per product. Backbone, AWPE, CMB and the FMB's projections and read-out keep float32
-    weights (under the matcher's autocast)."""
-    model.coarse_transformer.to(torch.bfloat16)
-    if model.fmb is not None:
-        model.fmb.recformer.to(torch.bfloat16)
-    return model
-
-
-def _valid(feats: Dict[str, Any]) -> tuple:
-    """(W, H) of an :meth:`FMRTMatcher.extract` image's valid region at network size (the rest is
-    the padding to multiples of 8)."""
-    w, h = feats["image_size"]
-    sx, sy = (float(v) for v in feats["scale"].reshape(-1)[:2])
-    return (w / sx, h / sy)
+    path = Path(weights) if weights else DEFAULT_WEIGHTS
+    cfg = None
+    if match_threshold is not None:
+        stored, _, _ = read_weights(path)
+        cfg = stored.replace(match_threshold=float(match_threshold))
+    return load_model(path, config=cfg).eval()
 
 
 class FMRTMatcher(BaseMatcher):
-    """FMRT on one image pair. Conf:
+    """FMRT on one image pair. Conf (``weights``, ``match_threshold`` and ``preprocessing`` are the
+    plugin's; the others are the inference path's :class:`~fmrt_sfm.inference.InferenceOptions`):
 
     * ``weights``: FMRT weight file (None: the shipped ``fmrt_sfm/weights/fmrt_cpu.pt``);
     * ``match_threshold``: override the coarse confidence threshold ρ stored with the weights;
@@ -77,20 +61,20 @@ class FMRTMatcher(BaseMatcher):
       image per rescaled pair. Presets without a pretrained trunk (``paper``) search with their
       backbone's coarse map instead.
     * ``precision``: ``"fp32"`` (default) or ``"bf16"``: the backbone runs under bfloat16 autocast
-      and the RecFormer layers with bfloat16 weights (:func:`bf16_transformers`); coarse matching
+      and the RecFormer layers with bfloat16 weights (:func:`fmrt_sfm.inference.bf16_transformers`); coarse matching
       (dual softmax, mutual NN, ρ) and the fine stage's window correlation and expectation stay
       float32. An opt-in for CPUs with native bf16 (AMX / AVX512-BF16: faster there; elsewhere
       emulated, expect it slower); the matches are close to, not equal to, float32's
       (docs/design.md "bfloat16").
     * ``subpixel``: ``"photometric"`` refines each image-1 point against image 0's pixels after the
-      fine stage (:func:`~fmrt_sfm.model.subpixel.refine_photometric`: an 11×11 patch pre-warped
+      fine stage (:func:`~fmrt_sfm.inference.subpixel.refine_photometric`: an 11×11 patch pre-warped
       by the match field's local affine map, normalised cross-correlation, Gauss–Newton; image 0's
       cell centres never move), ``None`` keeps the fine stage's expectation (eq. 12) as it is. On
       in the ``fmrt`` confs, off in the class default (docs/design.md "Sub-pixel refinement").
     * ``guided_matching``: ``"epipolar"`` matches each pair twice: the fundamental matrix of the
       first pass's matches (pycolmap LO-RANSAC) restricts the second coarse matching to cells
       within 12 network pixels of each other's epipolar lines, so both softmaxes choose among
-      geometrically possible candidates (:func:`~fmrt_sfm.model.search.epipolar_guided_pass`;
+      geometrically possible candidates (:func:`~fmrt_sfm.inference.guided.epipolar_guided_pass`;
       the RTB runs once). A dict overrides ``band``, ``max_error`` (RANSAC, network pixels) and
       ``min_inliers`` (fewer: the first pass is kept). None: one pass (class default)
       (docs/design.md "Epipolar-guided second pass")."""
@@ -121,52 +105,24 @@ class FMRTMatcher(BaseMatcher):
         return cls(conf, model=model)
 
     def _init(self, conf):
-        from ..weights import load_model, read_weights
-
+        options = InferenceOptions.from_conf(conf)  # a bad option is one error before any weights load
         model = self.__dict__.pop("_given_model", None)
         given = model is not None
         if model is None:
-            cfg = None
-            if conf["match_threshold"] is not None:
-                stored, _, _ = read_weights(self._weights_path())
-                cfg = stored.replace(match_threshold=float(conf["match_threshold"]))
-            model = load_model(self._weights_path(), config=cfg)
+            model = load_fmrt(self._weights_path(), conf["match_threshold"])
             self._weights_sha = file_sha256(self._weights_path())
         else:
             if conf["match_threshold"] is not None:
                 raise ValueError("match_threshold cannot be changed on a model passed in memory; "
                                  "build it with the desired config instead")
             self._weights_sha = state_dict_sha256(model)
-        from .registry import PRECISIONS
-
-        from ..model.subpixel import check_step
-
-        check_step(conf["subpixel"])
-        self._guide = guide_options(conf["guided_matching"])
-        if conf["precision"] not in PRECISIONS:
-            raise ValueError(f"fmrt conf precision must be 'fp32' or 'bf16', got {conf['precision']!r}")
-        if conf["precision"] == "bf16":  # a model passed in is copied, never converted in place
-            model = bf16_transformers(copy.deepcopy(model) if given else model)
-        self.model = model.eval()
-        self._bf16_checked = False
+        # a model passed in is copied for bf16, never converted in place
+        self.inference = FMRTInference(model, options, convert_in_place=not given)
+        self.model = self.inference.model.eval()
 
     def _autocast(self):
-        """bfloat16 autocast for ``precision: bf16``, else nothing (warns once where a CPU run would
-        emulate bf16)."""
-        bf16, dev = self.conf["precision"] == "bf16", self.device.type
-        if bf16 and not self._bf16_checked:
-            self._bf16_checked = True
-            if dev == "cuda" and not torch.cuda.is_bf16_supported():
-                from ..errors import UserError
-
-                raise UserError(f"fmrt precision bf16: {torch.cuda.get_device_name(self.device)} has no "
-                                "bfloat16; use --precision fp32")
-            if dev == "cpu" and cpu_has_native_bf16() is False:
-                from ..log import logger
-
-                logger.warning("fmrt precision bf16: this CPU has no native bfloat16 (AVX512-BF16 / AMX); "
-                               "expect it to be slower than fp32")
-        return torch.autocast(device_type=dev, dtype=torch.bfloat16, enabled=bf16)
+        """The inference path's autocast (bfloat16 for ``precision: bf16``, else nothing)."""
+        return self.inference.autocast()
 
     def _weights_path(self) -> Path:
         from ..weights import DEFAULT_WEIGHTS
@@ -187,58 +143,26 @@ class FMRTMatcher(BaseMatcher):
         return fp
 
     # -- per image ---------------------------------------------------------------------------
-    # measured peak of one pair on CPU, per network pixel and fine channel (≈ 800 B/px for the
-    # cpu preset, 1500 for the paper preset): feature maps at 1/2 dominate
-    BYTES_PER_PIXEL_PER_FINE_CHANNEL = 13
+    BYTES_PER_PIXEL_PER_FINE_CHANNEL = FMRTInference.BYTES_PER_PIXEL_PER_FINE_CHANNEL
 
     def network_size(self, size) -> tuple:
-        from ..image import resized_size
-
-        w, h = size
-        r = self.conf["preprocessing"]["resize_max"] or None
-        if r is not None and max(w, h) <= r:
-            r = None
-        return resized_size(int(w), int(h), r)
+        return self.inference.network_size(size, self.conf["preprocessing"]["resize_max"])
 
     def memory_estimate(self, size) -> int:
-        nw, nh = self.network_size(size)
-        return int(self.BYTES_PER_PIXEL_PER_FINE_CHANNEL * self.model.config.d_fine * nw * nh)
+        return self.inference.memory_estimate(size, self.conf["preprocessing"]["resize_max"])
 
     def load_image(self, path: Path) -> Preprocessed:
         return self.prepare(read_image(path, grayscale=True))
 
     def prepare(self, image) -> Preprocessed:
         """Gray, longer side down to ``resize_max`` (never up, as hloc's resize_max), pad to /8."""
-        r = self.conf["preprocessing"]["resize_max"] or None
-        h, w = (image.shape[:2] if hasattr(image, "shape") and getattr(image, "ndim", 0) in (2, 3)
-                and not hasattr(image, "dim") else (None, None))
-        if r is not None and h is not None and max(h, w) <= r:
-            r = None
-        if h is not None:
-            from ..image import check_memory
-
-            at = "its full size" if r is None else f"{r} px"
-            check_memory(self.memory_estimate((w, h)), f"FMRT on a {w}×{h} image at {at}",
-                         "pass a smaller --resize (e.g. 1600), or match on a machine with more memory")
-        return preprocess(image, r)
+        return self.inference.prepare(image, self.conf["preprocessing"]["resize_max"])
 
     @torch.inference_mode()
     def extract(self, image_data: Preprocessed) -> Dict[str, Any]:
-        """Backbone + AWPE on one image. Returns tensors (batch of 1) plus the rescaling info."""
-        dev = self.device
-        rot, scl = self.conf["rotation_search"], self.conf["scale_search"]
-        img, mask = image_data.image.to(dev), image_data.mask.to(dev)
-        with self._autocast():
-            x = self.model.extract(img, mask, search_map=rot or scl)
-            if rot or scl:  # the search's upright map comes from the backbone pass above
-                x.update(search_descriptors(self.model, img, mask, rot, scl, upright=x.pop("search_c")))
-        if self.conf["precision"] != "fp32":  # cached, spilled and sent features are float32 whatever the precision
-            x = {k: v.float() if torch.is_tensor(v) and v.is_floating_point() else v for k, v in x.items()}
-        if rot or scl or self.conf["subpixel"]:  # the searches and the sub-pixel step read the image
-            x["image"], x["mask"] = img, mask
-        x["scale"] = image_data.scale.to(dev)
-        x["image_size"] = image_data.original_size  # (W, H) of the stored image, as every extract()
-        return x
+        """Backbone + AWPE on one image (and the searches' trunk descriptors). Returns tensors
+        (batch of 1) plus the rescaling info."""
+        return self.inference.extract_prepared(image_data)
 
     # -- per pair ----------------------------------------------------------------------------
     @torch.inference_mode()
@@ -246,36 +170,9 @@ class FMRTMatcher(BaseMatcher):
         """Pair stage on two :meth:`extract` outputs → unified schema (original pixels).
 
         ``keypoints0`` are coarse-cell centres of image 0 (unrefined); ``keypoints1`` are refined.
-        With a search on, the trunk proposes views and the network decides (:func:`match_views`).
+        With a search on, the trunk proposes views and the network decides.
         """
-        rot, scl = self.conf["rotation_search"], self.conf["scale_search"]
-        views = search_views(feats0, feats1, rot, scl) if rot or scl else [(0, 0, 0)]
-        # the pair stage reads only the network's keys (and computes seq_c where features spilled
-        # by an older release lack it)
-        with self._autocast():
-            out, f0 = match_views(self.model, feats0, feats1, (feats0.get("image"), feats0.get("mask")),
-                                  (feats1.get("image"), feats1.get("mask")), views, self.conf["max_num_matches"],
-                                  guide=self._guide)
-        return self.pair_output(out, f0, feats0, feats1)
-
-    def pair_output(self, out: Optional[Dict[str, torch.Tensor]], f0, feats0: Dict[str, Any],
-                    feats1: Dict[str, Any]) -> Dict[str, np.ndarray]:
-        """:func:`match_views`' (matches, f0) of two :meth:`extract` outputs → the unified schema
-        (original pixels; see :meth:`match`)."""
-        if out is None:
+        r = self.inference.match(feats0, feats1)
+        if r is None:
             return empty_pair()
-        if self.conf["subpixel"] == "photometric":
-            from ..model.subpixel import refine_photometric
-
-            k0 = out["keypoints0"] if f0 is None else to_original(out["keypoints0"], f0)  # image 0 as given
-            out = dict(out, keypoints1=refine_photometric(feats0["image"], feats1["image"], k0.float(),
-                                                          out["keypoints1"].float(), valid0=_valid(feats0),
-                                                          valid1=_valid(feats1))[0])
-        scale0 = feats0["scale"] if f0 is None else feats0["scale"] * f0
-        k0, k1, sc = finalize_matches(to_original(out["keypoints0"], scale0).float(),
-                                      to_original(out["keypoints1"], feats1["scale"]).float(),
-                                      out["confidence"].float(), feats1["image_size"],
-                                      self.conf["max_num_matches"])
-        k0, k1, sc = k0.cpu().numpy(), k1.cpu().numpy(), sc.cpu().numpy()
-        return {"keypoints0": k0.astype(np.float32), "keypoints1": k1.astype(np.float32),
-                "scores": sc.astype(np.float32)}
+        return {k: r[k].cpu().numpy().astype(np.float32) for k in ("keypoints0", "keypoints1", "scores")}

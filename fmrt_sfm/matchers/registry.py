@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Type, Union
 
 from ..errors import UserError
+from ..inference import PRECISIONS  # noqa: F401 (FMRT compute precisions, FMRTMatcher conf "precision")
 from .base import BaseMatcher, ConfError, to_plain
 
 ENTRY_POINT_GROUP = "fmrt_sfm.matchers"
@@ -42,7 +43,6 @@ _REGISTERED: Dict[str, Type[BaseMatcher]] = {}
 # one keypoint per cell, matches farther than 2 px from their cell's keypoint dropped.
 DEFAULT_CELL_SIZE = 4.0
 DEFAULT_MAX_ERROR = 2.0
-PRECISIONS = ("fp32", "bf16")  # FMRT compute precisions (FMRTMatcher conf "precision")
 ADJUSTMENTS = ("photometric", "none")  # --keypoint-adjustment (conf "keypoint_adjustment": the method or None)
 
 

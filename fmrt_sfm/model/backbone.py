@@ -218,7 +218,7 @@ class XFeatFPN(nn.Module):
 
     def forward(self, x: torch.Tensor, with_search_map: bool = False):
         """→ (C̄ @1/8, C̃ @1/2); ``with_search_map``: also the trunk's own 1/8 descriptors, which
-        the rotation / scale search compares (model/search.py), from the same trunk pass."""
+        the rotation / scale search compares (fmrt_sfm/inference/search.py), from the same trunk pass."""
         if self.freeze:
             with torch.no_grad():
                 h2, x4, x8 = self.trunk(x)

@@ -19,6 +19,9 @@ import math
 from typing import Dict, Optional
 
 import torch
+from torch import nn
+
+from ..config import FMRTConfig
 
 NEG = -1e4  # finite "minus infinity" for logits: safe in fp16, still exp() → 0
 BIG = -1e9  # additive penalty for excluded rows/columns in the fp32 chunked matcher
@@ -222,3 +225,23 @@ def _chunked_coarse_matches(fa, fb, mask_a, mask_b, sel_a, sel_b, temperature: f
             js = cols[c0:c0 + per]
             col_arg[b, js] = banded(a2[b] @ b2[b][:, js], b, slice(0, l), js).argmax(0)
     return _mutual(row_max.exp(), row_arg, col_arg, threshold)
+
+
+class CMB(nn.Module):
+    """The Coarse Matches Block at inference (eqs. 10–11; no parameters): dual-softmax confidence of
+    the RTB's outputs, mutual nearest neighbours with G > ρ, cells within ``border_rm`` of the valid
+    region's border and padding cells excluded, computed in chunks (:func:`chunked_coarse_matches`).
+    A module, so that the network's blocks are its children (a benchmark can hook this one)."""
+
+    def __init__(self, config: FMRTConfig):
+        super().__init__()
+        self.config = config
+
+    def forward(self, fa: torch.Tensor, fb: torch.Tensor, mask0_c: torch.Tensor, mask1_c: torch.Tensor,
+                band: Optional[tuple] = None) -> Dict[str, torch.Tensor]:
+        """fa: B×N0×C̄, fb: B×N1×C̄ (the RTB's outputs); mask*_c: B×h×w validity of the coarse cells;
+        ``band``: as :func:`chunked_coarse_matches`'. Returns ``b_ids``, ``i_ids``, ``j_ids``, ``mconf``."""
+        cfg = self.config
+        sel_a, sel_b = border_mask(mask0_c, cfg.border_rm), border_mask(mask1_c, cfg.border_rm)
+        return chunked_coarse_matches(fa, fb, mask0_c.flatten(1), mask1_c.flatten(1), sel_a, sel_b, cfg.temperature,
+                                      cfg.match_threshold, cfg.chunk_size, band=band)

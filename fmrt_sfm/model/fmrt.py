@@ -6,7 +6,12 @@
 4. FMB: w×w windows, RecFormer ×L2, heatmap expectation refines P_B        (§III-E)
 
 ``extract`` runs everything that depends on one image only (steps 1 and AWPE), so a pipeline can
-compute it once per image and reuse it across all pairs; ``match_extracted`` runs the rest.
+compute it once per image and reuse it across all pairs; ``match_extracted`` runs the rest, one
+method per block: ``transform`` (2), ``cmb`` (3), ``refine`` (4), ``matches`` (the keypoints).
+
+Only the paper's network lives here. What runs around it at inference (view search, the
+epipolar-guided second pass, the sub-pixel step, finalisation to original pixels) is
+:mod:`fmrt_sfm.inference`, the one path every front end calls.
 """
 from __future__ import annotations
 
@@ -18,7 +23,7 @@ from torch import nn
 from ..config import FMRTConfig
 from .awpe import build_pos_encoding
 from .backbone import build_backbone
-from .cmb import border_mask, chunked_coarse_matches, log_dual_softmax, mutual_nn_matches, score_matrix
+from .cmb import CMB, border_mask, log_dual_softmax, mutual_nn_matches, score_matrix
 from .fmb import FMB, coarse_grid
 from .recformer import RecFormerStack, i2s
 
@@ -32,6 +37,7 @@ class FMRT(nn.Module):
         self.backbone = build_backbone(config)
         self.pos_encoding = build_pos_encoding(config.pos_encoding, config.d_coarse, config.awpe_hidden)
         self.coarse_transformer = RecFormerStack(config.d_coarse, config.coarse, config.l1)
+        self.cmb = CMB(config)
         self.fmb = FMB(config) if config.use_fmb else None
 
     # -- per-image stage ------------------------------------------------------------------
@@ -43,7 +49,7 @@ class FMRT(nn.Module):
         after the RTB's first self-attention step, which depends on this image only and so is
         computed here once per image instead of once per pair), ``feat_f`` (B×C̃×H/2×W/2),
         ``mask_c`` (B×H/8×W/8 bool); with ``search_map`` also ``search_c``, the 1/8 map the
-        rotation / scale search compares (model/search.py), from the same backbone pass.
+        rotation / scale search compares (fmrt_sfm/inference/search.py), from the same backbone pass.
         """
         b, _, h, w = image.shape
         if h % 8 or w % 8:
@@ -76,30 +82,10 @@ class FMRT(nn.Module):
             return ({k: v[:b] for k, v in x.items()}, {k: v[b:] for k, v in x.items()})
         return self.extract(img0, m0), self.extract(img1, m1)
 
-    # -- pair stage -----------------------------------------------------------------------
-    def match_extracted(self, x0: Dict[str, torch.Tensor], x1: Dict[str, torch.Tensor],
-                        supervision: Optional[Dict[str, torch.Tensor]] = None, *, return_heatmaps: bool = False,
-                        forced_matches: Optional[Dict[str, torch.Tensor]] = None,
-                        epipolar_guide: Optional[Dict[str, Any]] = None,
-                        coarse_features: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
-                        return_coarse_features: bool = False,
-                        reuse_fine: Optional[Dict[str, torch.Tensor]] = None) -> Dict[str, Any]:
-        """RTB + CMB + FMB on two outputs of :meth:`extract`. Keypoints are in network pixels.
-
-        ``return_heatmaps``: also return FMB's window distributions (``heatmap``, M×w²).
-        ``forced_matches`` (``b_ids``, ``i_ids``, ``j_ids``, ``mconf``): replace the coarse matches
-        after coarse matching ran (benchmarks time the fine stage on a fixed number of matches).
-        ``epipolar_guide`` (inference only; ``F``: B×3×3 fundamental matrices image 0 → image 1 in
-        network pixels, ``band``: pixels): coarse matching only between cells whose centres are
-        within ``band`` of each other's epipolar line (cmb.py; docs/design.md "Epipolar-guided
-        second pass"). ``return_coarse_features``: also return the RTB's outputs
-        (``coarse_features``: (B×N0×C̄, B×N1×C̄)), which a later call on the same pair can pass as
-        ``coarse_features`` instead of running the RTB again. ``reuse_fine``: the output of such an
-        earlier call (same pair, same ``coarse_features``): matches of the same cells take its
-        refined points instead of running the FMB again (a window's refinement depends only on
-        its two cells and the features, so the result is the same).
-        """
-        cfg = self.config
+    # -- pair stage: RTB → CMB → FMB ------------------------------------------------------
+    def transform(self, x0: Dict[str, torch.Tensor], x1: Dict[str, torch.Tensor]) -> Tuple[torch.Tensor, torch.Tensor]:
+        """2. RTB on two outputs of :meth:`extract`: RecFormer × L1 (eq. 9's four steps per
+        repetition) → the coarse sequences (B×N0×C̄, B×N1×C̄) that CMB and FMB read."""
         h0, w0 = x0["feat_c"].shape[-2:]
         h1, w1 = x1["feat_c"].shape[-2:]
         # per-image part of the RTB (its first self-attention step): from extract, or computed here
@@ -107,86 +93,68 @@ class FMRT(nn.Module):
         fa = x0["seq_c"] if "seq_c" in x0 else self._first_self(x0["feat_c"], x0["mask_c"])
         fb = x1["seq_c"] if "seq_c" in x1 else self._first_self(x1["feat_c"], x1["mask_c"])
         ma, mb = x0["mask_c"].flatten(1), x1["mask_c"].flatten(1)
-        # 2. RTB: RecFormer × L1 (eq. 9's four steps per repetition)
-        if coarse_features is not None:
-            fa, fb = coarse_features
-        else:
-            fa, fb = self.coarse_transformer(fa, fb, (h0, w0), (h1, w1), ma, mb, first_self_done=True)
-        # 3. CMB
-        sel_a = border_mask(x0["mask_c"], cfg.border_rm)
-        sel_b = border_mask(x1["mask_c"], cfg.border_rm)
-        out: Dict[str, Any] = {"coarse_features": (fa, fb)} if return_coarse_features else {}
-        grid0 = coarse_grid(h0, w0, fa.device)
-        grid1 = coarse_grid(h1, w1, fa.device)
-        if epipolar_guide is not None and supervision is not None:
-            raise ValueError("epipolar_guide is an inference option; training supervises every cell")
-        if supervision is not None:
-            log_g = log_dual_softmax(score_matrix(fa, fb, cfg.temperature), ma, mb)  # eq. 10
-            g = log_g.exp()
-            out["conf_matrix"] = g
-            out["log_conf_matrix"] = log_g
-            with torch.no_grad():
-                m = mutual_nn_matches(g.detach(), cfg.match_threshold, sel_a, sel_b)  # eq. 11
-            out["num_pred_coarse"] = torch.tensor(m["b_ids"].numel())
-            m = self._training_fine_samples(m, supervision, ma, mb)
-        else:
-            band = None
-            if epipolar_guide is not None:
-                band = (epipolar_guide["F"], grid0, grid1, float(epipolar_guide["band"]))
-            m = chunked_coarse_matches(fa, fb, ma, mb, sel_a, sel_b, cfg.temperature, cfg.match_threshold,
-                                       cfg.chunk_size, band=band)
-            if forced_matches is not None:
-                m = dict(forced_matches)
+        return self.coarse_transformer(fa, fb, (h0, w0), (h1, w1), ma, mb, first_self_done=True)
+
+    def refine(self, x0: Dict[str, torch.Tensor], x1: Dict[str, torch.Tensor], coarse: Tuple[torch.Tensor, torch.Tensor],
+               m: Dict[str, torch.Tensor], *, return_heatmaps: bool = False) -> Optional[Dict[str, torch.Tensor]]:
+        """4. FMB on coarse matches ``m`` (``b_ids``, ``i_ids``, ``j_ids``): the image-1 ``offset``
+        (network px), ``expec_f``, ``std`` (and ``heatmap``) of each; None for a network without
+        FMB."""
+        if self.fmb is None:
+            return None
+        w0, w1 = x0["feat_c"].shape[-1], x1["feat_c"].shape[-1]
+        return self.fmb((x0["feat_f"], x1["feat_f"]), coarse, {"b_ids": m["b_ids"], "i_ids": m["i_ids"],
+                                                               "j_ids": m["j_ids"]}, (w0, w1),
+                        return_heatmap=return_heatmaps)
+
+    @staticmethod
+    def matches(x0: Dict[str, torch.Tensor], x1: Dict[str, torch.Tensor], m: Dict[str, torch.Tensor],
+                fine: Optional[Dict[str, torch.Tensor]]) -> Dict[str, torch.Tensor]:
+        """Coarse matches ``m`` and :meth:`refine`'s ``fine`` → the pair's matches in network pixels:
+        ``keypoints0`` (image-0 cell centres), ``keypoints1`` (image-1 cell centres moved by the
+        fine offset; only image-1 points move), ``keypoints1_coarse``, ``confidence``,
+        ``batch_indexes``, ``i_ids``, ``j_ids`` and (with an FMB) ``expec_f``, ``std``."""
+        dev = x0["feat_c"].device
         b_ids, i_ids, j_ids = m["b_ids"], m["i_ids"], m["j_ids"]
-        kpts0 = grid0[i_ids]
-        kpts1_c = grid1[j_ids]
-        # 4. FMB: only image-1 points move
-        if self.fmb is not None and reuse_fine is not None and "std" in reuse_fine:
-            if return_heatmaps or supervision is not None:
-                raise ValueError("reuse_fine is an inference option without heatmaps")
-            f = self._fine_reusing(x0, x1, fa, fb, b_ids, i_ids, j_ids, (w0, w1), reuse_fine,
-                                   (grid0.shape[0], grid1.shape[0]))
-            kpts1 = kpts1_c + f["offset"]
-            out.update(expec_f=f["expec_f"], std=f["std"])
-        elif self.fmb is not None:
-            f = self.fmb((x0["feat_f"], x1["feat_f"]), (fa, fb), {"b_ids": b_ids, "i_ids": i_ids, "j_ids": j_ids},
-                         (w0, w1), return_heatmap=return_heatmaps)
-            kpts1 = kpts1_c + f["offset"]
-            out.update(expec_f=f["expec_f"], std=f["std"])
-            if "heatmap" in f:
-                out["heatmap"] = f["heatmap"]
+        kpts0 = coarse_grid(*x0["feat_c"].shape[-2:], dev)[i_ids]
+        kpts1_c = coarse_grid(*x1["feat_c"].shape[-2:], dev)[j_ids]
+        out: Dict[str, Any] = {}
+        if fine is not None:
+            kpts1 = kpts1_c + fine["offset"]
+            out.update(expec_f=fine["expec_f"], std=fine["std"])
+            if "heatmap" in fine:
+                out["heatmap"] = fine["heatmap"]
         else:
             kpts1 = kpts1_c
         out.update(keypoints0=kpts0, keypoints1=kpts1, keypoints1_coarse=kpts1_c, confidence=m["mconf"],
                    batch_indexes=b_ids, i_ids=i_ids, j_ids=j_ids)
         return out
 
-    def _fine_reusing(self, x0, x1, fa, fb, b_ids, i_ids, j_ids, widths, prev, sizes):
-        """The FMB's outputs for matches (b, i, j): taken from ``prev`` (an earlier output) where it
-        holds the same cells, computed for the others only."""
-        n0, n1 = sizes
-        key = lambda b, i, j: (b.long() * n0 + i.long()) * n1 + j.long()  # noqa: E731
-        pk = key(prev["batch_indexes"], prev["i_ids"], prev["j_ids"])
-        order = torch.argsort(pk)
-        pk_sorted = pk[order]
-        k = key(b_ids, i_ids, j_ids)
-        if len(pk_sorted):
-            pos = torch.searchsorted(pk_sorted, k).clamp(max=len(pk_sorted) - 1)
-            known, src = pk_sorted[pos] == k, order[pos]
-        else:  # nothing to reuse
-            known, src = torch.zeros_like(k, dtype=torch.bool), torch.zeros_like(k)
-        offset = torch.empty(len(k), 2, dtype=prev["keypoints1"].dtype, device=k.device)
-        expec = torch.empty(len(k), 2, dtype=prev["expec_f"].dtype, device=k.device)
-        std = torch.empty(len(k), dtype=prev["std"].dtype, device=k.device)
-        offset[known] = (prev["keypoints1"] - prev["keypoints1_coarse"])[src[known]]
-        expec[known], std[known] = prev["expec_f"][src[known]], prev["std"][src[known]]
-        new = ~known
-        if new.any():
-            f = self.fmb((x0["feat_f"], x1["feat_f"]), (fa, fb),
-                         {"b_ids": b_ids[new], "i_ids": i_ids[new], "j_ids": j_ids[new]}, widths)
-            offset[new] = f["offset"].to(offset.dtype)
-            expec[new], std[new] = f["expec_f"].to(expec.dtype), f["std"].to(std.dtype)
-        return {"offset": offset, "expec_f": expec, "std": std}
+    def match_extracted(self, x0: Dict[str, torch.Tensor], x1: Dict[str, torch.Tensor],
+                        supervision: Optional[Dict[str, torch.Tensor]] = None, *,
+                        return_heatmaps: bool = False) -> Dict[str, Any]:
+        """RTB + CMB + FMB on two outputs of :meth:`extract`. Keypoints are in network pixels
+        (:meth:`matches`). ``supervision`` (training: GT coarse matches ``spv_*``): the dense
+        confidence matrix for the loss, and the FMB on LoFTR's sample of predicted and GT matches.
+        ``return_heatmaps``: also return FMB's window distributions (``heatmap``, M×w²)."""
+        fa, fb = self.transform(x0, x1)
+        out: Dict[str, Any] = {}
+        if supervision is not None:
+            cfg = self.config
+            ma, mb = x0["mask_c"].flatten(1), x1["mask_c"].flatten(1)
+            log_g = log_dual_softmax(score_matrix(fa, fb, cfg.temperature), ma, mb)  # eq. 10
+            g = log_g.exp()
+            out["conf_matrix"] = g
+            out["log_conf_matrix"] = log_g
+            with torch.no_grad():
+                m = mutual_nn_matches(g.detach(), cfg.match_threshold, border_mask(x0["mask_c"], cfg.border_rm),
+                                      border_mask(x1["mask_c"], cfg.border_rm))  # eq. 11
+            out["num_pred_coarse"] = torch.tensor(m["b_ids"].numel())
+            m = self._training_fine_samples(m, supervision, ma, mb)
+        else:
+            m = self.cmb(fa, fb, x0["mask_c"], x1["mask_c"])  # 3. CMB
+        out.update(self.matches(x0, x1, m, self.refine(x0, x1, (fa, fb), m, return_heatmaps=return_heatmaps)))
+        return out
 
     def _training_fine_samples(self, m, spv, ma, mb):
         """LoFTR's recipe: a random subset of predicted coarse matches, padded with GT matches."""
@@ -210,10 +178,8 @@ class FMRT(nn.Module):
             "mconf": cat(m["mconf"], torch.zeros(n_gt, device=dev)),
         }
 
-    def forward(self, data: Dict[str, torch.Tensor], *, return_heatmaps: bool = False,
-                forced_matches: Optional[Dict[str, torch.Tensor]] = None) -> Dict[str, torch.Tensor]:
-        """Match a batch of image pairs (``return_heatmaps``, ``forced_matches``: see
-        :meth:`match_extracted`).
+    def forward(self, data: Dict[str, torch.Tensor], *, return_heatmaps: bool = False) -> Dict[str, torch.Tensor]:
+        """Match a batch of image pairs (``return_heatmaps``: see :meth:`match_extracted`).
 
         Args:
             data: ``image0``, ``image1``: B×1×H×W grayscale in [0, 1], sides multiples of 8
@@ -235,7 +201,7 @@ class FMRT(nn.Module):
         spv = None
         if self.training and "spv_b_ids" in data:
             spv = {k: data[k] for k in ("spv_b_ids", "spv_i_ids", "spv_j_ids")}
-        out = self.match_extracted(x0, x1, spv, return_heatmaps=return_heatmaps, forced_matches=forced_matches)
+        out = self.match_extracted(x0, x1, spv, return_heatmaps=return_heatmaps)
         for i in (0, 1):
             s = data.get(f"scale{i}")
             if s is not None:
@@ -243,20 +209,6 @@ class FMRT(nn.Module):
                 out[f"{k}_network"] = out[k]
                 out[k] = to_original(out[k], s[out["batch_indexes"]])
         return out
-
-
-def finalize_matches(kpts0: torch.Tensor, kpts1: torch.Tensor, scores: torch.Tensor, size1: Tuple[int, int],
-                     max_num_matches: Optional[int] = None) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The one post-processing of FMRT's matches (the matcher plugin, ``match_images`` and the hloc
-    adapter all use it): refined image-1 points may leave the image by a fraction of the fine
-    window, so they are clipped to image 1 of size ``size1`` = (W, H) (pixel-centre convention:
-    [−0.5, W − 0.5]); with ``max_num_matches`` only the most confident are kept, in their order."""
-    w1, h1 = size1
-    kpts1 = torch.stack([kpts1[:, 0].clamp(-0.5, w1 - 0.5), kpts1[:, 1].clamp(-0.5, h1 - 0.5)], -1)
-    if max_num_matches is not None and len(scores) > max_num_matches:
-        keep = torch.sort(torch.argsort(-scores, stable=True)[:max_num_matches]).values
-        kpts0, kpts1, scores = kpts0[keep], kpts1[keep], scores[keep]
-    return kpts0, kpts1, scores
 
 
 def to_original(kpts: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 from typing import Optional, Tuple
 
-import kornia
 import torch
 import torch.nn.functional as F
 
@@ -121,6 +120,8 @@ def _fit_affine(d0: torch.Tensor, d1: torch.Tensor, reweight: int, dist: Optiona
 def gradient(image: torch.Tensor) -> torch.Tensor:
     """1×2×H×W Sobel gradient (d/dx, d/dy) of an H×W / 1×H×W / 1×1×H×W gray image, as
     :func:`refine_photometric` uses it."""
+    import kornia  # lazily: only the inference path needs it, never the training one
+
     im = image.detach().float().reshape(1, 1, *image.shape[-2:])
     return kornia.filters.spatial_gradient(im, mode="sobel", normalized=True)[:, 0]
 

@@ -1,17 +1,17 @@
-"""Rotation and scale search for FMRT (the ``rotation_search`` / ``scale_search`` confs of the
-``fmrt`` matcher, and the hloc adapter's ``fmrt_rot``): the pretrained trunk's coarse
+"""Rotation and scale search for FMRT (options ``rotation_search`` / ``scale_search`` of the
+inference path, :mod:`fmrt_sfm.inference`; not in the paper): the pretrained trunk's coarse
 descriptors propose a quarter turn of image 1 and a rescale of one image; docs/design.md,
-"Rotation search" and "Scale search". Pure functions of an :class:`FMRT` and tensors, so that
-every matcher front end (fmrt_sfm.matchers, fmrt_sfm.hloc_adapter) shares one rule.
+"Rotation search" and "Scale search". Pure functions of an :class:`FMRT` and tensors; the network
+then decides between the proposed views (:func:`fmrt_sfm.inference.core.match_views`).
 """
 from __future__ import annotations
 
-from typing import Any, Dict, Mapping, Optional
+from typing import Any, Dict, Optional
 
 import numpy as np
 import torch
 
-from .fmrt import FMRT
+from ..model.fmrt import FMRT
 
 
 # -- rotation search (conf ``rotation_search``) ------------------------------------------------
@@ -82,103 +82,6 @@ def search_views(feats0: Dict[str, Any], feats1: Dict[str, Any], rotation: bool,
     if scale:
         return candidate_views(feats0, feats1)
     return [(choose_turns(feats0, feats1) if rotation else 0, 0, 0)]
-
-
-def match_views(model: FMRT, x0: Dict[str, torch.Tensor], x1: Dict[str, torch.Tensor],
-                view0: tuple, view1: tuple, views: list, max_num_matches=None,
-                guide: Optional[Dict[str, float]] = None):
-    """Run the network on each of ``views`` and keep the one where the larger share of the coarse
-    cells that could match does (matches / the smaller image's valid cell count): the trunk only
-    proposes a view, the network decides (docs/design.md "Scale search").
-
-    ``x0`` / ``x1``: :meth:`FMRT.extract` outputs of the two images as given; ``view0`` /
-    ``view1``: (image, 1/8 mask) of each, network size, to rescale or turn. ``guide`` (``band``,
-    ``max_error``, ``min_inliers``): run :func:`epipolar_guided_pass` on the kept view. Returns
-    (matches, f0): ``keypoints0`` in the pixels of image 0 rescaled by f0 = (x, y) factor (old /
-    new valid size; multiply a Preprocessed ``scale`` by it), ``keypoints1`` in image 1's own
-    network pixels, ``confidence``, ``std`` — or (None, f0) when the kept view has no match.
-    """
-    best, best_share, turned, kept = None, -1.0, {}, None
-    for turns, shrink0, shrink1 in views:
-        xa, f0 = x0, None
-        # a shrink of image 1 is done as the inverse enlargement of image 0: image 1 carries the
-        # refined points, and shrinking it would coarsen them
-        f = SEARCH_SCALES[shrink0] if shrink0 else 1.0 / SEARCH_SCALES[shrink1] if shrink1 else 1.0
-        if f != 1.0:
-            img0, mask0, f0 = rescaled(view0[0], view0[1], f)
-            xa = model.extract(img0, mask0)
-        xb = x1
-        if turns:  # image 1 turned by turns·90° counter-clockwise, through the whole network
-            if turns not in turned:
-                turned[turns] = model.extract(torch.rot90(view1[0], turns, (-2, -1)),
-                                              torch.rot90(view1[1], turns, (-2, -1)))
-            xb = turned[turns]
-        cells = min(int(xa["mask_c"].sum()), int(xb["mask_c"].sum()))
-        out = model.match_extracted(xa, xb, return_coarse_features=guide is not None)
-        coarse = out.pop("coarse_features", None)
-        n = out["keypoints0"].shape[0]
-        share = min(n, max_num_matches if max_num_matches is not None else n) / max(cells, 1)
-        if share > best_share:
-            if guide is not None and n:
-                kept = (xa, xb, coarse, dict(out), turns)  # keypoints1 still in xb's pixels
-            if n and turns:
-                out["keypoints1"] = unturn_points(out["keypoints1"], turns, tuple(view1[0].shape[-2:]))
-            best, best_share = ((out if n else None), f0), share
-    if guide is not None and best[0] is not None:
-        xa, xb, coarse, first, turns = kept
-        second = epipolar_guided_pass(model, xa, xb, coarse, first, **guide)
-        if second is not None:
-            if turns:
-                second["keypoints1"] = unturn_points(second["keypoints1"], turns, tuple(view1[0].shape[-2:]))
-            best = (second, best[1])
-    return best
-
-
-# -- epipolar-guided second pass (conf ``guided_matching``) -------------------------------------
-GUIDE_DEFAULTS = {"band": 12.0, "max_error": 1.0, "min_inliers": 15}
-
-
-def guide_options(value) -> Optional[Dict[str, float]]:
-    """The matcher conf's ``guided_matching`` → :func:`match_views`' ``guide``: None (off),
-    ``"epipolar"`` (:data:`GUIDE_DEFAULTS`) or a dict overriding some of them."""
-    if value is None:
-        return None
-    if value == "epipolar":
-        return dict(GUIDE_DEFAULTS)
-    if isinstance(value, Mapping) and set(value) <= set(GUIDE_DEFAULTS):
-        out = dict(GUIDE_DEFAULTS, **value)
-        num = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)  # noqa: E731
-        if (all(num(v) for v in out.values()) and out["band"] > 0 and out["max_error"] > 0
-                and float(out["min_inliers"]).is_integer() and out["min_inliers"] >= 8):
-            return {"band": float(out["band"]), "max_error": float(out["max_error"]),
-                    "min_inliers": int(out["min_inliers"])}
-    raise ValueError(f"fmrt conf guided_matching must be None, 'epipolar' or a dict of {sorted(GUIDE_DEFAULTS)} "
-                     f"(numbers: band > 0, max_error > 0, an integer min_inliers ≥ 8), got {value!r}")
-
-
-def epipolar_guided_pass(model: FMRT, xa: Dict[str, torch.Tensor], xb: Dict[str, torch.Tensor],
-                         coarse: tuple, first: Dict[str, torch.Tensor], band: float = 12.0,
-                         max_error: float = 1.0, min_inliers: int = 15) -> Optional[Dict[str, torch.Tensor]]:
-    """Coarse and fine matching again, only between cells within ``band`` network pixels of the
-    epipolar lines of the fundamental matrix that ``first``'s matches give (pycolmap LO-RANSAC at
-    ``max_error`` network pixels): docs/design.md "Epipolar-guided second pass". ``coarse``: the
-    RTB outputs of the first pass (they do not depend on the guide, so the RTB does not run
-    again), and matches the first pass already holds keep its refined points (the FMB runs on the
-    new ones only). None (keep ``first``) when the matches give no F with ``min_inliers`` inliers.
-
-    Note: ``first["keypoints1"]`` must still be in ``xb``'s own (possibly turned) pixels.
-    """
-    from ..geometry import fundamental_matrix
-
-    k0 = first["keypoints0"].detach().double().cpu().numpy()
-    k1 = first["keypoints1"].detach().double().cpu().numpy()
-    est = fundamental_matrix(k0, k1, max_error)
-    if est is None or est[1] < min_inliers:
-        return None
-    F = torch.as_tensor(est[0], dtype=torch.float64, device=xa["feat_c"].device)[None]
-    out = model.match_extracted(xa, xb, epipolar_guide={"F": F, "band": band}, coarse_features=coarse,
-                                reuse_fine=first)
-    return out if out["keypoints0"].shape[0] else None
 
 
 def _descs(feats: Dict[str, Any], shrink: int):
