@@ -22,9 +22,12 @@ does the same: it feeds hloc's image1 to FMRT as image 0 and hloc's image0 as im
 the outputs back, so ``keypoints0`` are refined and ``keypoints1`` lie on image 1's grid (or on
 the grid of image 1 rescaled, where the scale search rescales it).
 
-One inference path: the model runs FMRT through :class:`fmrt_sfm.inference.FMRTInference`, as
-fmrt-sfm's matcher plugin and ``match_images`` do, so a conf searches, refines and finalises
-exactly as the matcher conf with the same options.
+One inference path, one conf table: the model runs FMRT through
+:class:`fmrt_sfm.inference.FMRTInference`, as fmrt-sfm's matcher plugin and ``match_images`` do,
+and the confs are fmrt-sfm's named ``fmrt`` confs (fmrt_sfm.matchers.registry) under hloc's names
+(:data:`HLOC_ALIASES`), so a conf searches, refines and finalises exactly as its fmrt-sfm namesake.
+hloc resizes and quantizes itself: ``preprocessing.resize_max`` is the namesake's, and
+``max_error`` / ``cell_size`` are those of hloc's LoFTR confs (hloc's aggregation, not fmrt-sfm's).
 """
 from __future__ import annotations
 
@@ -39,45 +42,39 @@ import torch.nn.functional as F
 
 from .errors import UserError
 from .inference import FMRTInference, InferenceOptions
-from .matchers.fmrt import load_fmrt
+from .matchers.fmrt import FMRTMatcher, load_fmrt
+from .matchers.registry import get_conf
 
-# Mirrors hloc.match_dense.confs["loftr"] / ["loftr_aachen"] (same keys, FMRT's resolution 840),
-# with fmrt-sfm's `fmrt` conf's scale search and sub-pixel step (docs/design.md "Scale search");
-# model conf "guided_matching": "epipolar" adds fmrt-guided's second pass
-HLOC_CONFS: Dict[str, Dict[str, Any]] = {
-    "fmrt": {
-        "output": "matches-fmrt",
-        "model": {"name": "fmrt", "weights": None, "match_threshold": None, "max_num_matches": None,
-                  "scale_search": True, "subpixel": "photometric"},
-        "preprocessing": {"grayscale": True, "resize_max": 840, "dfactor": 8},
-        "max_error": 1,  # max error for assigned keypoints (in px)
-        "cell_size": 1,  # size of quantization patch (max 1 kp/patch)
-    },
-    "fmrt_aachen": {
-        "output": "matches-fmrt_aachen",
-        "model": {"name": "fmrt", "weights": None, "match_threshold": None, "max_num_matches": None,
-                  "scale_search": True, "subpixel": "photometric"},
-        "preprocessing": {"grayscale": True, "resize_max": 840, "dfactor": 8},
-        "max_error": 2,
-        "cell_size": 8,
-    },
-    # fmrt-sfm's `fmrt-rot`: also tries the query turned by 90°, 180° and 270° (docs/design.md)
-    "fmrt_rot": {
-        "output": "matches-fmrt_rot",
-        "model": {"name": "fmrt", "weights": None, "match_threshold": None, "max_num_matches": None,
-                  "rotation_search": True, "scale_search": True, "subpixel": "photometric"},
-        "preprocessing": {"grayscale": True, "resize_max": 840, "dfactor": 8},
-        "max_error": 1,
-        "cell_size": 1,
-    },
+# hloc conf name → (fmrt-sfm conf it is, hloc's quantization: LoFTR's `loftr` / `loftr_aachen`)
+HLOC_ALIASES: Dict[str, tuple] = {
+    "fmrt": ("fmrt", {"max_error": 1, "cell_size": 1}),
+    "fmrt_aachen": ("fmrt", {"max_error": 2, "cell_size": 8}),
+    "fmrt_fast": ("fmrt-fast", {"max_error": 1, "cell_size": 1}),
+    "fmrt_rot": ("fmrt-rot", {"max_error": 1, "cell_size": 1}),
+    "fmrt_guided": ("fmrt-guided", {"max_error": 1, "cell_size": 1}),
 }
+
+# the plugin's model conf without its own preprocessing (hloc preprocesses)
+MODEL_DEFAULTS: Dict[str, Any] = {k: v for k, v in FMRTMatcher.default_conf.items() if k != "preprocessing"}
+
+
+def hloc_conf(name: str) -> Dict[str, Any]:
+    """hloc's conf ``name`` (a key of :data:`HLOC_ALIASES`), in hloc.match_dense's layout, from
+    fmrt-sfm's conf of the same meaning."""
+    if name not in HLOC_ALIASES:
+        raise UserError(f"unknown hloc conf {name!r}; available: {', '.join(HLOC_ALIASES)}")
+    ours, quantization = HLOC_ALIASES[name]
+    conf = get_conf(ours)
+    return {"output": f"matches-{name}",
+            "model": dict(MODEL_DEFAULTS, **{k: v for k, v in conf["model"].items() if k in MODEL_DEFAULTS}),
+            "preprocessing": {"grayscale": True, "resize_max": conf["preprocessing"]["resize_max"], "dfactor": 8},
+            **quantization}
 
 
 class FMRTHlocMixin:
     """The hloc model body (combined with hloc's BaseModel by :func:`make_hloc_model_class`)."""
 
-    default_conf = {"name": "fmrt", "weights": None, "match_threshold": None, "max_num_matches": None,
-                    "rotation_search": False, "scale_search": False, "subpixel": None, "guided_matching": None}
+    default_conf = MODEL_DEFAULTS
     required_inputs = ["image0", "image1"]
 
     def _init(self, conf):
@@ -122,7 +119,8 @@ def make_hloc_model_class(base_model: type, module_name: str = "hloc.matchers.fm
 
 def register(hloc_package: str = "hloc", weights: Optional[str] = None) -> Dict[str, Dict[str, Any]]:
     """Make ``<hloc_package>.matchers.fmrt`` importable (one call per process) and return the
-    hloc confs (``fmrt``, ``fmrt_aachen``, ``fmrt_rot``), also added to ``<hloc_package>.match_dense.confs``
+    hloc confs (:data:`HLOC_ALIASES`: ``fmrt``, ``fmrt_aachen``, ``fmrt_fast``, ``fmrt_rot``,
+    ``fmrt_guided``), also added to ``<hloc_package>.match_dense.confs``
     when that imports. ``weights`` sets the FMRT weight file in the returned confs."""
     try:
         matchers = importlib.import_module(f"{hloc_package}.matchers")
@@ -135,7 +133,7 @@ def register(hloc_package: str = "hloc", weights: Optional[str] = None) -> Dict[
     module.FMRT = make_hloc_model_class(base_model.BaseModel, module_name)
     sys.modules[module_name] = module
     setattr(matchers, "fmrt", module)
-    confs = copy.deepcopy(HLOC_CONFS)
+    confs = {name: hloc_conf(name) for name in HLOC_ALIASES}
     if weights is not None:
         for c in confs.values():
             c["model"]["weights"] = str(weights)

@@ -58,6 +58,8 @@ def unset_adjustment_dropped(conf: Mapping[str, Any]) -> Dict[str, Any]:
     return {k: v for k, v in conf.items() if not (k == "keypoint_adjustment" and v is None)}
 
 
+# The one table of named confs: the hloc adapter derives its confs from the fmrt ones
+# (fmrt_sfm.hloc_adapter.HLOC_ALIASES: hloc's names with underscores)
 _CONFS: Dict[str, Dict[str, Any]] = {
     "fmrt": {  # with the scale search (one image shrunk by 1/√2 or 1/2 where the trunk agrees best)
         "output": "matches-fmrt",
