@@ -1,6 +1,7 @@
 """Shared fixtures. Tests that need ../shared/data skip with a stated reason when it is absent."""
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import pytest
@@ -41,3 +42,73 @@ def tiny_model():
 
     torch.manual_seed(0)
     return FMRT(get_config("tiny")).eval()
+
+
+# hloc is not on PyPI: the two pieces of hloc its dense matchers meet, ``hloc/utils/base_model.py``
+# (``BaseModel`` and ``dynamic_load``, copied verbatim from cvg/Hierarchical-Localization,
+# Apache-2.0) and an empty ``hloc.matchers`` package, for the hloc adapter's tests
+HLOC_BASE_MODEL = '''
+import inspect
+import sys
+from abc import ABCMeta, abstractmethod
+from copy import copy
+
+from torch import nn
+
+
+class BaseModel(nn.Module, metaclass=ABCMeta):
+    default_conf = {}
+    required_inputs = []
+
+    def __init__(self, conf):
+        """Perform some logic and call the _init method of the child model."""
+        super().__init__()
+        self.conf = conf = {**self.default_conf, **conf}
+        self.required_inputs = copy(self.required_inputs)
+        self._init(conf)
+        sys.stdout.flush()
+
+    def forward(self, data):
+        """Check the data and call the _forward method of the child model."""
+        for key in self.required_inputs:
+            assert key in data, "Missing key {} in data".format(key)
+        return self._forward(data)
+
+    @abstractmethod
+    def _init(self, conf):
+        """To be implemented by the child class."""
+        raise NotImplementedError
+
+    @abstractmethod
+    def _forward(self, data):
+        """To be implemented by the child class."""
+        raise NotImplementedError
+
+
+def dynamic_load(root, model):
+    module_path = f"{root.__name__}.{model}"
+    module = __import__(module_path, fromlist=[""])
+    classes = inspect.getmembers(module, inspect.isclass)
+    # Filter classes defined in the module
+    classes = [c for c in classes if c[1].__module__ == module_path]
+    # Filter classes inherited from BaseModel
+    classes = [c for c in classes if issubclass(c[1], BaseModel)]
+    assert len(classes) == 1, classes
+    return classes[0][1]
+'''
+
+
+@pytest.fixture()
+def hloc_pkg(tmp_path, monkeypatch):
+    """The name of an importable package with hloc's ``utils.base_model`` and ``matchers``."""
+    root = tmp_path / "hloc_contract"
+    (root / "matchers").mkdir(parents=True)
+    (root / "utils").mkdir()
+    (root / "__init__.py").write_text("")
+    (root / "matchers" / "__init__.py").write_text("")
+    (root / "utils" / "__init__.py").write_text("")
+    (root / "utils" / "base_model.py").write_text(HLOC_BASE_MODEL)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield "hloc_contract"
+    for m in [m for m in sys.modules if m.startswith("hloc_contract")]:
+        del sys.modules[m]

@@ -1,14 +1,11 @@
 """The hloc adapter against hloc's documented contract (docs/conventions.md §4).
 
-hloc is not on PyPI, so the package below reproduces the two pieces of hloc the adapter meets:
-``hloc/utils/base_model.py`` (``BaseModel`` and ``dynamic_load``, copied verbatim from
-cvg/Hierarchical-Localization, Apache-2.0) and an empty ``hloc.matchers`` package — exactly what
-``hloc.match_dense`` uses to load a dense matcher: ``dynamic_load(matchers, conf["model"]["name"])``
-then ``Model(conf["model"]).eval()`` and ``model({"image0": ..., "image1": ...})``.
+hloc is not on PyPI, so the ``hloc_pkg`` fixture (tests/conftest.py) reproduces the two pieces of
+hloc the adapter meets — exactly what ``hloc.match_dense`` uses to load a dense matcher:
+``dynamic_load(matchers, conf["model"]["name"])`` then ``Model(conf["model"]).eval()`` and
+``model({"image0": ..., "image1": ...})``.
 """
 from __future__ import annotations
-
-import sys
 
 import numpy as np
 import pytest
@@ -17,72 +14,6 @@ import torch
 from fmrt_sfm import FMRT, get_config, save_weights
 from fmrt_sfm.errors import UserError
 from fmrt_sfm.model.fmb import CELL_OFFSET, COARSE_STRIDE
-
-HLOC_BASE_MODEL = '''
-import inspect
-import sys
-from abc import ABCMeta, abstractmethod
-from copy import copy
-
-from torch import nn
-
-
-class BaseModel(nn.Module, metaclass=ABCMeta):
-    default_conf = {}
-    required_inputs = []
-
-    def __init__(self, conf):
-        """Perform some logic and call the _init method of the child model."""
-        super().__init__()
-        self.conf = conf = {**self.default_conf, **conf}
-        self.required_inputs = copy(self.required_inputs)
-        self._init(conf)
-        sys.stdout.flush()
-
-    def forward(self, data):
-        """Check the data and call the _forward method of the child model."""
-        for key in self.required_inputs:
-            assert key in data, "Missing key {} in data".format(key)
-        return self._forward(data)
-
-    @abstractmethod
-    def _init(self, conf):
-        """To be implemented by the child class."""
-        raise NotImplementedError
-
-    @abstractmethod
-    def _forward(self, data):
-        """To be implemented by the child class."""
-        raise NotImplementedError
-
-
-def dynamic_load(root, model):
-    module_path = f"{root.__name__}.{model}"
-    module = __import__(module_path, fromlist=[""])
-    classes = inspect.getmembers(module, inspect.isclass)
-    # Filter classes defined in the module
-    classes = [c for c in classes if c[1].__module__ == module_path]
-    # Filter classes inherited from BaseModel
-    classes = [c for c in classes if issubclass(c[1], BaseModel)]
-    assert len(classes) == 1, classes
-    return classes[0][1]
-'''
-
-
-@pytest.fixture()
-def hloc_pkg(tmp_path, monkeypatch):
-    root = tmp_path / "hloc_contract"
-    (root / "matchers").mkdir(parents=True)
-    (root / "utils").mkdir()
-    (root / "__init__.py").write_text("")
-    (root / "matchers" / "__init__.py").write_text("")
-    (root / "utils" / "__init__.py").write_text("")
-    (root / "utils" / "base_model.py").write_text(HLOC_BASE_MODEL)
-    monkeypatch.syspath_prepend(str(tmp_path))
-    yield "hloc_contract"
-    for m in [m for m in sys.modules if m.startswith("hloc_contract")]:
-        del sys.modules[m]
-
 
 @pytest.fixture()
 def tiny_weights(tmp_path):
