@@ -153,6 +153,27 @@ def test_numpy_cameras_agree_with_pycolmap_on_every_committed_label_camera():
 
 
 # -- compact label files --------------------------------------------------------------------------
+def _as_written_before_compaction(src: Path, dst: Path) -> None:
+    """A label file in the layout the writer used before compaction: uncompressed datasets,
+    3D points in float64 and each image's reprojections stored."""
+    from fmrt_sfm.datasets.sfm_labels import SceneLabels
+
+    lab = SceneLabels(src)
+    with h5py.File(src, "r") as f, h5py.File(dst, "w") as g:
+        def copy(a, b):
+            b.attrs.update(dict(a.attrs))
+            for k, v in a.items():
+                if isinstance(v, h5py.Group):
+                    copy(v, b.create_group(k))
+                else:
+                    data = v[()]
+                    b.create_dataset(k, data=data.astype(np.float64) if data.dtype == np.float32 else data)
+        copy(f, g)
+        for k, im in enumerate(lab.images):
+            if "reprojection" not in g["images"][str(k)]:
+                g["images"][str(k)].create_dataset("reprojection", data=np.asarray(im.reprojection, np.float64))
+
+
 def test_compact_labels_keep_what_readers_see_and_the_index_in_step(tmp_path):
     from fmrt_sfm.datasets.sfm_labels import SceneLabels, compact_label_set, read_index
     from fmrt_sfm.io.atomic import file_sha256
@@ -163,16 +184,18 @@ def test_compact_labels_keep_what_readers_see_and_the_index_in_step(tmp_path):
     index["scenes"] = {s: index["scenes"][s] for s in scenes}
     d = tmp_path / "set"
     d.mkdir()
-    for s in scenes:
-        shutil.copy2(src / f"{s}.h5", d / f"{s}.h5")
+    for s in scenes:  # the committed sets are compact already: write them out as the old writer did
+        _as_written_before_compaction(src / f"{s}.h5", d / f"{s}.h5")
+        index["scenes"][s]["sha256"] = file_sha256(d / f"{s}.h5")
     (d / "index.json").write_text(json.dumps(index, indent=1, sort_keys=True) + "\n")
     before = {s: SceneLabels(d / f"{s}.h5") for s in scenes}
+    before_size = {s: (d / f"{s}.h5").stat().st_size for s in scenes}
     r = _cli(["datasets", "compact-labels", str(d)], cwd=REPO, pythonpath=REPO)
     assert r.returncode == 0, r.stderr
     sizes = {s: (d / f"{s}.h5").stat().st_size for s in scenes}
     for s in scenes:
         a, b = before[s], SceneLabels(d / f"{s}.h5")
-        assert sizes[s] < 0.6 * (src / f"{s}.h5").stat().st_size
+        assert sizes[s] < 0.6 * before_size[s]
         assert read_index(d)["scenes"][s]["sha256"] == file_sha256(d / f"{s}.h5")
         np.testing.assert_array_equal(a.pairs, b.pairs)
         np.testing.assert_array_equal(a.overlap, b.overlap)

@@ -120,7 +120,7 @@ def _fit_affine(d0: torch.Tensor, d1: torch.Tensor, reweight: int, dist: Optiona
 def gradient(image: torch.Tensor) -> torch.Tensor:
     """1×2×H×W Sobel gradient (d/dx, d/dy) of an H×W / 1×H×W / 1×1×H×W gray image, as
     :func:`refine_photometric` uses it."""
-    import kornia  # here, not at import: the training path runs where kornia is not installed
+    import kornia  # lazily: only the inference path needs it, never the training one
 
     im = image.detach().float().reshape(1, 1, *image.shape[-2:])
     return kornia.filters.spatial_gradient(im, mode="sobel", normalized=True)[:, 0]
