@@ -12,10 +12,12 @@ import pytest
 
 import fmrt_sfm
 from fmrt_sfm.match import match_images_dir
+from fmrt_sfm.matchers.registry import available_confs
 from fmrt_sfm.sfm.reconstruct import ReconstructOptions, StageFailed, reconstruct
 
 LUND = Path(__file__).resolve().parents[1] / "tests" / "data" / "lund_320"
-MATCHERS = ["fmrt", "fmrt-fast", "fmrt-rot", "sift", "sift-opencv", "trunk-mnn", "disk+lightglue"]
+# every built-in conf, from the registry itself (a new conf is covered without editing this list)
+MATCHERS = sorted(available_confs())
 
 
 def _skip_absent(name):

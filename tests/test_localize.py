@@ -90,7 +90,8 @@ def test_sift_localizes_the_rendered_duc1_duc2_queries(sift_run, inloc):
             assert pc["points3D"] <= pc["matches"] and (pc["points3D"] == 0 or not pc["skipped"])
         if e["status"] == OK:
             assert e["inliers"] >= 12 and e["inliers"] <= e["num_2d3d"]
-            assert e["floor"] == rep.per_query[name]["split"] or rep.per_query[name]["position_error"] > 0.25
+            if rep.per_query[name]["position_error"] <= 0.25:  # a pose within the first threshold ...
+                assert e["floor"] == rep.per_query[name]["split"]  # ... was found on the query's own floor
     # poses file: only localized queries, under their basenames, in the 8-column benchmark format
     lines = res.poses_path.read_text().splitlines()
     assert len(lines) == log["summary"]["ok"] and all(len(ln.split()) == 8 for ln in lines)

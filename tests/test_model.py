@@ -677,8 +677,11 @@ def test_benchmark_model_command_runs(tmp_path, capsys):
     r = json.loads(out.read_text())["results"][0]
     assert r["model"] == "tiny" and r["size"] == [64, 48] and r["params"] == n_params(FMRT(get_config("tiny")))
     assert r["forced"]["matches"] == 7  # exactly K matches went through the fine stage
-    assert r["forced"]["median_s"] > 0 and r["peak_mb"] > 0 and r["work_mb"] >= 0
-    assert set(r["forced"]["stages_s"]) == {"backbone", "coarse_tf", "matching", "fine"}
+    stages = r["forced"]["stages_s"]
+    assert set(stages) == {"backbone", "coarse_tf", "matching", "fine"}
+    # the stage times are parts of the pair's time, and the peak holds the working memory
+    assert all(v > 0 for v in stages.values()) and sum(stages.values()) <= 2 * r["forced"]["median_s"]
+    assert r["peak_mb"] >= r["work_mb"] >= 0 and r["peak_mb"] > 4 * r["params"] / 2 ** 20
     assert main(["benchmark", "model", "--sizes", "65x48"]) == 2  # sides must be multiples of 8
 
 
