@@ -37,7 +37,7 @@ from ..io.atomic import write_json_atomic
 from ..log import logger
 
 FALLBACK_LINE = "Registering image with structure-less fallback"
-SEES_LINE = re.compile(r"=> Image sees (\d+) / (\d+) correspondences")
+SEES_LINE = re.compile(r"=> Image sees (\d+) / (\d+) (?:points|correspondences)")
 WALK_FRAMES = 100
 # the child: the CLI, then its own peak resident memory (and its children's) into argv[1]
 _WRAP = ("import json, resource, sys\nfrom fmrt_sfm.cli import main\nrc = 1\ntry:\n    rc = main(sys.argv[2:])\n"
