@@ -47,14 +47,17 @@ class PairsError(UserError, ValueError):
 _natural_key = natural_key
 
 
-def list_images(image_dir: PathLike, follow_links: bool = False) -> List[str]:
-    """All image files under ``image_dir`` (recursive, :func:`fmrt_sfm.image.walk_images`: hidden
-    files skipped, symlink loops cut, links leading outside ``image_dir`` skipped unless
-    ``follow_links``), as relative POSIX names in natural order."""
+def list_images(image_dir: PathLike, follow_links: bool = False, recursive: bool = True,
+                allow_empty: bool = False) -> List[str]:
+    """All image files under ``image_dir`` (:func:`fmrt_sfm.image.walk_images`: hidden files
+    skipped, symlink loops cut, links leading outside ``image_dir`` skipped unless
+    ``follow_links``; sub-folders too unless not ``recursive``), as relative POSIX names in natural
+    order — the project's one image listing (callers that need paths join them to ``image_dir``).
+    A missing folder is an error, and so is one without images unless ``allow_empty``."""
     root = Path(image_dir)
     if not root.is_dir():
         raise PairsError(f"{root}: image folder not found; pass the folder that holds the images")
-    names, skipped = walk_images(root, follow_links=follow_links)
+    names, skipped = walk_images(root, recursive=recursive, follow_links=follow_links)
     loops = [n for n, why in skipped if why == "loop"]
     outside = [n for n, why in skipped if why == "outside"]
     if loops:
@@ -63,9 +66,10 @@ def list_images(image_dir: PathLike, follow_links: bool = False) -> List[str]:
     if outside:
         logger.warning("%s: skipped %d symbolic link(s) that lead outside the image folder: %s (pass "
                        "--follow-links to follow them)", root, len(outside), _some(outside))
-    if not names:
-        raise PairsError(f"{root}: no images found (looked for {', '.join(IMAGE_EXTENSIONS)} in it and its "
-                         f"sub-folders{'; links leading outside it were skipped' if outside else ''}); point "
+    if not names and not allow_empty:
+        raise PairsError(f"{root}: no images found (looked for {', '.join(IMAGE_EXTENSIONS)} in it"
+                         f"{' and its sub-folders' if recursive else ''}"
+                         f"{'; links leading outside it were skipped' if outside else ''}); point "
                          f"--images at the image root")
     return names
 

@@ -264,7 +264,7 @@ def _check_result(call, r, n0, n1, fp):
         elif call == "read_matches_as_reconstruct":
             k0, k1 = len(h5io.read_keypoints(fp, "a.jpg")), len(h5io.read_keypoints(fp, "b.jpg"))
             assert np.all(m[:, 0] < k0) and np.all(m[:, 1] < k1)
-    elif call == "list_images":
+    elif call == "feature_images":
         assert all(isinstance(n, str) for n in r)
     elif call == "list_pairs":
         assert all(isinstance(a, str) and isinstance(b, str) for a, b in r)
@@ -293,7 +293,7 @@ def test_h5_layouts_give_results_within_bounds_or_one_clear_error(elsewhere, fil
         watch.events()  # writing the files may touch nothing there either, but reading is what counts
         calls = {"read_keypoints": lambda: h5io.read_keypoints(fp, "a.jpg"),
                  "read_features": lambda: h5io.read_features(fp, "b.jpg"),
-                 "list_images": lambda: h5io.list_images(fp),
+                 "feature_images": lambda: h5io.feature_images(fp),
                  "read_matches": lambda: h5io.read_matches(mp, "a.jpg", "b.jpg"),
                  "read_matches_bounded": lambda: h5io.read_matches(mp, "b.jpg", "a.jpg", n0, n1),
                  "read_matches_as_reconstruct": lambda: h5io.read_matches(  # bounds from the features file

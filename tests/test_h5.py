@@ -30,7 +30,7 @@ def test_features_round_trip_nested_names_and_many_keypoints(tmp_path):
              "db/floor2/deeper/img.png": _features(rng, 0)}
     path = h5io.write_features(tmp_path / "features.h5", feats)
     assert h5io.format_version(path) == h5io.FORMAT_VERSION
-    assert set(h5io.list_images(path)) == set(feats)
+    assert set(h5io.feature_images(path)) == set(feats)
     for name, f in feats.items():
         got = h5io.read_features(path, name)
         np.testing.assert_array_equal(got["keypoints"], f["keypoints"])
@@ -171,7 +171,7 @@ def test_features_that_would_read_another_file_are_refused_naming_the_dataset(tm
     if how != "external-storage-scores":  # read_keypoints opens no other dataset
         readers.append(lambda: h5io.read_keypoints(path, name))
     if name == "a.jpg" and how != "external-storage-scores":  # the listing opens each group's keypoints
-        readers.append(lambda: h5io.list_images(path))
+        readers.append(lambda: h5io.feature_images(path))
     for read in readers:
         with pytest.raises(h5io.H5UnsafeError) as e:
             read()

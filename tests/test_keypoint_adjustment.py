@@ -218,7 +218,7 @@ def test_match_stage_moves_keypoints_within_max_error_and_keeps_the_matches(lund
     on, off = runs["photometric"], runs["none"]
     assert on.stats["keypoints_moved"] > 0 and "keypoints_moved" not in off.stats
     moved = 0
-    for n in h5io.list_images(off.features_path):
+    for n in h5io.feature_images(off.features_path):
         k_on, k_off = h5io.read_keypoints(on.features_path, n), h5io.read_keypoints(off.features_path, n)
         assert k_on.shape == k_off.shape
         d = np.linalg.norm(k_on - k_off, axis=1)

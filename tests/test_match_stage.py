@@ -57,7 +57,7 @@ def test_files_are_hloc_readable_and_match_the_raw_matches(images, tiny_weights,
     names = ["01.jpg", "02.jpg", "03.jpg", "sub/04.jpg", "sub/05.jpg", "sub/06.jpg"]
     assert r.num_pairs == 15 and r.num_images == 6
     assert h5io.format_version(r.features_path) == h5io.FORMAT_VERSION
-    assert sorted(h5io.list_images(r.features_path)) == names
+    assert sorted(h5io.feature_images(r.features_path)) == names
     assert (tmp_path / "out" / "pairs.txt").read_text().count("\n") == 15
     with h5py.File(r.features_path, "r") as ff, h5py.File(r.matches_path, "r") as mf:  # as hloc reads them
         assert tuple(ff["sub"]["04.jpg"]["image_size"][()]) == (320, 240)
@@ -323,7 +323,7 @@ def test_the_documented_call_works_with_a_detector_based_conf_name(images, tmp_p
     """README's `match_images_dir(DIR, "sequential:5", NAME, OUT)` for a detector-based matcher
     (its conf has no quantization keys: the defaults are filled in one place, get_conf)."""
     f, m = match_images_dir(images, "sequential:1", name, tmp_path / "out", progress=False)
-    assert len(h5io.list_pairs(m)) == 5 and len(h5io.list_images(f)) == 6
+    assert len(h5io.list_pairs(m)) == 5 and len(h5io.feature_images(f)) == 6
 
 
 def test_rotation_search_through_the_stage(tmp_path):

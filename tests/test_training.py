@@ -12,13 +12,15 @@ import torch
 
 from fmrt_sfm import FMRT, get_config
 from fmrt_sfm.errors import UserError
-from fmrt_sfm.training.homographic import HomographicPairs, list_images
+from fmrt_sfm.pairs import list_images
+from fmrt_sfm.training.homographic import HomographicPairs
 from fmrt_sfm.training.losses import fmrt_loss
 from fmrt_sfm.training.supervision import coarse_supervision
 from fmrt_sfm.training.train import TrainConfig, collate, lr_at, train
 from fmrt_sfm.weights import read_weights
 
 PHOTOS = Path(__file__).parent / "data" / "photos"
+PHOTO_FILES = [PHOTOS / n for n in list_images(PHOTOS)]
 
 
 def _cfg(out: Path, **kw) -> TrainConfig:
@@ -30,7 +32,7 @@ def _cfg(out: Path, **kw) -> TrainConfig:
 
 
 def test_homographic_pairs_are_deterministic_and_consistent():
-    ds = HomographicPairs(list_images(PHOTOS), size=(96, 64), length=4, seed=3)
+    ds = HomographicPairs(PHOTO_FILES, size=(96, 64), length=4, seed=3)
     a, b = ds[1], ds[1]
     assert torch.equal(a["image1"], b["image1"]) and torch.equal(a["H_0to1"], b["H_0to1"])
     spv = coarse_supervision({k: v[None] for k, v in a.items() if torch.is_tensor(v)})
@@ -46,7 +48,7 @@ def test_loss_decreases_when_fitting_one_batch():
     torch.manual_seed(0)
     cfg = get_config("tiny")
     model = FMRT(cfg).train()
-    ds = HomographicPairs(list_images(PHOTOS), size=(96, 64), length=2, seed=0, photometric_strength=0.0)
+    ds = HomographicPairs(PHOTO_FILES, size=(96, 64), length=2, seed=0, photometric_strength=0.0)
     batch = collate([ds[0], ds[1]])
     batch.update(coarse_supervision(batch))
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)

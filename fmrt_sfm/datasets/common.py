@@ -156,14 +156,6 @@ def validate_depth(depth: np.ndarray, where: str, invalid: Optional[float] = Non
     return d
 
 
-def list_images(root: PathLike, recursive: bool = True) -> List[Path]:
-    """Image files under ``root`` by the project's one listing rule (fmrt_sfm.image.walk_images)."""
-    from ..image import walk_images
-
-    root = Path(root)
-    return [root / n for n in walk_images(root, recursive)[0]]
-
-
 def resize_sample(sample: PairSample, max_side: Optional[int]) -> PairSample:
     """Downscale both images so the longer side is ≤ ``max_side`` (aspect kept), adapting K, H,
     depth and valid masks; records ``scale0/1`` = original / stored size per axis (x, y)."""

@@ -9,13 +9,14 @@ import zlib
 from pathlib import Path
 from typing import List, Optional, Tuple
 
-from .common import DatasetError, PairDataset, PathLike, Problem, list_images, load_image, pair_indices, read_pairs_file
+from ..pairs import list_images
+from .common import DatasetError, PairDataset, PathLike, Problem, load_image, pair_indices, read_pairs_file
 
 
 def split_photos(root: PathLike, val_fraction: float = 0.1) -> Tuple[List[Path], List[Path]]:
     """Deterministic (train, validation) split of a photo pool by a hash of the file name (the
     homographic and rendered training sources share it, so validation photos stay unseen)."""
-    photos = list_images(root)
+    photos = [Path(root) / n for n in list_images(root, allow_empty=True)]
     if not photos:
         raise DatasetError(f"{root}: no photos found for the training sources")
     val = [p for p in photos if zlib.crc32(p.name.encode()) % 1000 < val_fraction * 1000]
@@ -30,7 +31,7 @@ class FolderDataset(PairDataset):
                  grayscale: bool = False, resize_max: Optional[int] = None):
         super().__init__(root, resize_max)
         self.grayscale = grayscale
-        self.images = [p.relative_to(self.root).as_posix() for p in list_images(self.root, recursive)]
+        self.images = list_images(self.root, recursive=recursive, allow_empty=True)
         if not self.images:
             raise DatasetError(f"{self.root}: no images (.jpg, .png, .ppm, …) found")
         if pairs in ("all", "sequential"):

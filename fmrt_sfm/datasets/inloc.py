@@ -31,7 +31,8 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from .common import (DatasetError, PairDataset, PathLike, Problem, check_rigid, list_images, load_image, problem_of,
+from ..pairs import list_images
+from .common import (DatasetError, PairDataset, PathLike, Problem, check_rigid, load_image, problem_of,
                      read_pairs_file, text_lines)
 from .matfile import loadmat
 
@@ -74,7 +75,7 @@ def list_queries(root: PathLike) -> List[str]:
     d = root / QUERY_DIR
     if not d.is_dir():
         raise DatasetError(f"{d}: InLoc query folder not found")
-    out = sorted(p.relative_to(root).as_posix() for p in list_images(d, recursive=False))
+    out = sorted(f"{QUERY_DIR}/{n}" for n in list_images(d, recursive=False, allow_empty=True))
     if not out:
         raise DatasetError(f"{d}: no query images")
     return out

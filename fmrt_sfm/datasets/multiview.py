@@ -18,7 +18,8 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from .common import (DatasetError, PairDataset, PathLike, Problem, check_K, list_images, load_image, pair_indices,
+from ..pairs import list_images
+from .common import (DatasetError, PairDataset, PathLike, Problem, check_K, load_image, pair_indices,
                      problem_of, read_matrix_text, read_pairs_file, text_lines)
 
 POSES_FILE = "poses_openmvg.txt"
@@ -65,7 +66,7 @@ def read_openmvg_poses(path: PathLike) -> Tuple[Optional[np.ndarray], Dict[str, 
 
 def resolve_names(root: Path, names: List[str]) -> Dict[str, Path]:
     """Map pose-file names to image files (see module doc); error naming the unresolved one."""
-    images = list_images(root, recursive=False)
+    images = [root / n for n in list_images(root, recursive=False, allow_empty=True)]
     out = {}
     for name in names:
         for cand in (root / name, root / Path(name).name):

@@ -602,10 +602,10 @@ def _rule_scenes(root: Path, rep, max_decode=None, scenes: Optional[str] = None,
         names = [s.strip() for s in scenes.split(",")] if scenes else list_scenes(root)
     except UserError as e:
         return [Problem(str(root), str(e).split(": ", 1)[-1])]
-    from ..image import walk_images
+    from ..pairs import list_images
 
     return [Problem(str(root / s / "images"), "fewer than 2 images") for s in names
-            if len(walk_images(root / s / "images")[0]) < 2]
+            if not (root / s / "images").is_dir() or len(list_images(root / s / "images", allow_empty=True)) < 2]
 
 
 def _rule_labels(root: Path, rep, max_decode=None, **opts) -> List[Problem]:

@@ -356,7 +356,7 @@ def check_keypoints(keypoints: np.ndarray, width: int, height: int, path: PathLi
     return keypoints
 
 
-def list_images(path: PathLike) -> List[str]:
+def feature_images(path: PathLike) -> List[str]:
     """Names of all images in a features file (groups holding ``keypoints``), in key order."""
     names: List[str] = []
     with open_file(path) as f:

@@ -60,10 +60,10 @@ def choose_camera_mode(scene: Path) -> str:
     around: turntables, video, the Strecha and Middlebury sets), else COLMAP's ``auto``."""
     import cv2
 
-    from ..image import walk_images
+    from ..pairs import list_images
 
     sizes, exif = set(), False
-    for n in walk_images(scene / "images")[0]:
+    for n in list_images(scene / "images", allow_empty=True):
         data = (scene / "images" / n).read_bytes()
         exif |= b"Exif\x00\x00" in data[:65536]
         im = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8)

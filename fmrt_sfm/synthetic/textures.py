@@ -21,7 +21,8 @@ import cv2
 import numpy as np
 
 from ..errors import UserError
-from ..image import IMAGE_EXTENSIONS as IMAGE_EXTS, walk_images  # the one listing rule
+from ..image import IMAGE_EXTENSIONS as IMAGE_EXTS
+from ..pairs import list_images
 
 MIP_LEVELS = 6
 
@@ -81,7 +82,7 @@ def check_photo_root(root: Path) -> Path:
 
 def list_photos(root: Path) -> List[Path]:
     root = check_photo_root(root)
-    paths = sorted(root / n for n in walk_images(root)[0])
+    paths = sorted(root / n for n in list_images(root, allow_empty=True))
     if not paths:
         raise UserError(f"{root}: no images ({', '.join(sorted(IMAGE_EXTS))}) found to cut textures from")
     return paths

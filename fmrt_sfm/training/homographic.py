@@ -16,12 +16,6 @@ import cv2
 import numpy as np
 import torch
 
-from ..image import walk_images  # the one listing rule
-
-
-def list_images(root: Path) -> List[Path]:
-    return sorted(Path(root) / n for n in walk_images(root)[0])
-
 
 def load_pool(paths: Sequence[Path], max_side: int = 800) -> List[np.ndarray]:
     """Read photos as gray uint8, longer side capped at ``max_side``."""

@@ -278,7 +278,7 @@ def build_pack(out: Path, labels: Path = REPO / "data" / "labels" / "train_multi
     homographic/rendered pool (default ../shared/data/photos). Refuses, writing nothing, when
     the pack and the rest of the tree exceed ``budget_mib`` at every step of :data:`LADDER`."""
     from ..datasets.sfm_labels import DOWNSCALED_FILE, DOWNSCALED_FORMAT, read_index, split_scenes
-    from .homographic import list_images
+    from ..pairs import list_images
 
     repo, out, labels = Path(repo).resolve(), Path(out), Path(labels)
     images = Path(images) if images is not None else SHARED_DATA / "train_multiview"
@@ -307,7 +307,7 @@ def build_pack(out: Path, labels: Path = REPO / "data" / "labels" / "train_multi
 
     todo: List[_Photo] = [_Photo(images / rel, f"train_multiview/{rel}", True, wh)
                           for rel, wh in _label_photos(labels, scenes)]
-    pool = list_images(photos)
+    pool = sorted(photos / n for n in list_images(photos, allow_empty=True))
     if not pool:
         raise UserError(f"{photos}: no photos for the homographic and rendered sources")
     todo += [_Photo(p, f"photos/{p.relative_to(photos).as_posix()}", False) for p in pool]
