@@ -35,6 +35,7 @@ from ..log import logger
 from ..datasets import inloc as D
 from ..errors import UserError
 from ..io import h5 as h5io
+from ..io.stage import file_signature
 from . import run as R
 from .pnp import absolute_pose, camera_from_dict, camera_to_dict
 
@@ -159,7 +160,7 @@ def localize_inloc(root: R.PathLike, out: R.PathLike, opts: Optional[R.LocalizeO
         "query_cameras": {n: camera_to_dict(c) for n, c in qs.cameras.items()},
         "options": {k: v for k, v in default_precision_dropped(vars(opts)).items() if k != "device"},
         "matcher_conf": unset_adjustment_dropped(conf),
-        "pairs_file": R.file_signature(pairs_path) if pairs_path else None,
+        "pairs_file": [str(pairs_path.resolve()), *file_signature(pairs_path)] if pairs_path else None,
     }
     # every check that reads only the inputs runs before anything is written
     sizes, unreadable = R.readable_sizes(qs.root, qs.names, progress)

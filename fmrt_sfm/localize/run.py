@@ -151,12 +151,6 @@ def sha(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=_json_default).encode()).hexdigest()[:16]
 
 
-def file_signature(p: Path) -> List[Any]:
-    from ..io.stage import file_signature as signature
-
-    return [str(p.resolve()), *signature(p)]
-
-
 def matcher_conf(opts: LocalizeOptions) -> Dict[str, Any]:
     from ..matchers.registry import conf_for
 

@@ -33,6 +33,7 @@ from ..log import logger
 from ..errors import UserError
 from ..io import h5 as h5io
 from ..io.colmap_model import read_model
+from ..io.stage import file_signature
 from . import run as R
 from .pnp import absolute_pose, camera_from_exif, camera_to_dict
 
@@ -217,13 +218,13 @@ def localize_sfm_model(queries: R.PathLike, reference: R.PathLike, images: R.Pat
 
     conf = R.matcher_conf(opts)
     fingerprint = {
-        "mode": "sfm-model", "reference": [R.file_signature(p) for p in sorted(model_dir.iterdir())
-                                           if p.stem in MODEL_FILES],
+        "mode": "sfm-model",
+        "reference": [[str(p.resolve()), *file_signature(p)] for p in sorted(model_dir.iterdir()) if p.stem in MODEL_FILES],
         "images": str(images.resolve()), "query_root": str(qs.root.resolve()), "queries": qs.names,
         "query_cameras": {n: camera_to_dict(c) for n, c in qs.cameras.items()},
         "options": {kk: v for kk, v in default_precision_dropped(vars(opts)).items() if kk != "device"},
         "matcher_conf": unset_adjustment_dropped(conf),
-        "pairs_file": R.file_signature(Path(opts.pairs)) if opts.pairs else None,
+        "pairs_file": [str(Path(opts.pairs).resolve()), *file_signature(opts.pairs)] if opts.pairs else None,
     }
     # every check that reads only the inputs runs before anything is written
     sizes, unreadable = R.readable_sizes(qs.root, qs.names, progress)

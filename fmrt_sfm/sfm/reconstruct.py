@@ -119,12 +119,6 @@ def _sha(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def _file_sig(p: Path) -> List[Any]:
-    from ..io.stage import file_signature
-
-    return [p.name, *file_signature(p)]
-
-
 def matcher_conf(opts: ReconstructOptions) -> Dict[str, Any]:
     from ..matchers.registry import conf_for
 
@@ -268,7 +262,7 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
     the reason) when the scene does not reconstruct. ``client``: a ``dask.distributed.Client`` to
     match on (fmrt_sfm.cluster); everything else runs here.
     """
-    from ..io.stage import open_stage
+    from ..io.stage import file_signature, open_stage
     from ..match import run_match_stage
 
     opts = (opts or ReconstructOptions()).validate()
@@ -324,7 +318,7 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
 
         # 3. database + verification
         t = time.time()
-        db_fp = _sha([options_fp, _file_sig(feats), _file_sig(matches)])
+        db_fp = _sha([options_fp, [feats.name, *file_signature(feats)], [matches.name, *file_signature(matches)]])
         db_path = out / "database.db"
         if _database_reusable(stages.get("database"), db_fp, db_path, feats):
             ids = stages["database"]["ids"]
