@@ -32,6 +32,7 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from ..pairs import list_images
+from ..poses import PosesFileError, read_poses
 from .common import (DatasetError, PairDataset, PathLike, Problem, check_rigid, load_image, problem_of,
                      read_pairs_file, text_lines)
 from .matfile import loadmat
@@ -190,27 +191,12 @@ def read_gt_poses(root: PathLike) -> Dict[str, Dict]:
     path = Path(root) / "query" / "gt_poses.txt"
     if not path.is_file():
         return {}
-    out = {}
-    for n, line in enumerate(text_lines(path, "list file"), 1):
-        tok = line.split()
-        if not tok or tok[0].startswith("#"):
-            continue
-        if len(tok) not in (8, 9):
-            raise DatasetError(f"{path}:{n}: expected 'name qw qx qy qz tx ty tz [floor]', found {len(tok)} fields")
-        try:
-            q, t = np.array(tok[1:5], float), np.array(tok[5:8], float)
-        except ValueError as e:
-            raise DatasetError(f"{path}:{n}: non-numeric pose field ({e})") from e
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(t))) or abs(np.linalg.norm(q) - 1) > 1e-3:
-            raise DatasetError(f"{path}:{n}: quaternion must be finite and unit-norm")
-        w, x, y, z = q
-        R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                      [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = R, t
-        out[tok[0]] = {"qvec": q, "tvec": t, "cam_from_world": T, "floor": tok[8] if len(tok) == 9 else None}
-    return out
+    try:  # the one pose-file reader (fmrt_sfm.poses)
+        poses, floors = read_poses(path, with_labels=True)
+    except PosesFileError as e:
+        raise DatasetError(str(e)) from None
+    return {n: {"qvec": p.qvec, "tvec": p.t, "cam_from_world": p.matrix, "floor": floors.get(n)}
+            for n, p in poses.items()}
 
 
 def gt_pose_of(gt: Dict[str, Dict], query: str) -> Optional[Dict]:

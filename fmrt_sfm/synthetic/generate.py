@@ -36,7 +36,8 @@ from .scene import Camera, Scene, build_scene, intrinsics, look_at, plane_scene,
 from ..io.paths import SHARED_DATA
 from .textures import PhotoPool, TextureFactory, list_photos
 from .writers import (atomic_dir, write_colmap_model, write_hpatches_sequence, write_inloc_alignment,
-                      write_depth_h5, write_image, write_inloc_cutout, write_megadepth_scene, write_poses)
+                      write_depth_h5, write_image, write_inloc_cutout, write_megadepth_scene)
+from ..poses import Pose, write_poses
 
 # the project's photo pool: $FMRT_SHARED_DATA/photos, else ../shared/data/photos next to the repo
 DEFAULT_PHOTOS = SHARED_DATA / "photos"
@@ -356,7 +357,7 @@ def generate_inloc(out, seed: int = 0, scans: int = 2, yaw_step: int = 60, pitch
     qnums = np.sort(rng_names.choice(np.arange(1, 10000), n_q_total, replace=False))
     order = rng_names.permutation(n_q_total)  # interleave floors and kinds in the numbering
     qnames = [f"IMG_{qnums[order[k]]:04d}.JPG" for k in range(n_q_total)]
-    poses, qrows, pairs_lines = [], [], []
+    poses, floors, qrows, pairs_lines = {}, {}, [], []
     with atomic_dir(Path(out), overwrite) as tmp:
         qk = 0
         for fi, floor in enumerate(INLOC_FLOORS):
@@ -407,7 +408,7 @@ def generate_inloc(out, seed: int = 0, scans: int = 2, yaw_step: int = 60, pitch
                 rgb = photometric_rgb(rgb, rng, 0.8)
                 write_image(tmp / "query" / "iphone7" / name, rgb, quality=92)
                 write_depth_h5(tmp / "query" / "depth" / (Path(name).stem + ".h5"), v.depth)
-                poses.append((name, cam.R, cam.t, floor))
+                poses[name], floors[name] = Pose(cam.R, cam.t), floor
                 if kind == "unmatchable":
                     qrows.append(name)
                 shares = [(covisible_share(v, cv, 8), rel) for rel, cv in cut_views]
@@ -416,7 +417,7 @@ def generate_inloc(out, seed: int = 0, scans: int = 2, yaw_step: int = 60, pitch
                 info["queries"].append({"name": name, "floor": floor, "kind": kind, "retrieved": len(ranked)})
             info["floors"][floor] = floor_info
             logger.info("inloc %s: %d scans, %d cutouts", floor, len(scan_ids), floor_info["cutouts"])
-        write_poses(tmp / "query" / "gt_poses.txt", poses)
+        write_poses(tmp / "query" / "gt_poses.txt", poses, labels=floors)
         (tmp / "query" / "unmatchable.txt").write_text("".join(f"{n}\n" for n in qrows))
         (tmp / f"pairs-query-covis{topk}.txt").write_text("\n".join(pairs_lines) + "\n")
         _summary(tmp, info)

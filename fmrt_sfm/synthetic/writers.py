@@ -10,7 +10,7 @@ Formats (details in datasets_spec/<format>.json and docs/conventions.md):
   ((i, j), overlap, central_matches)). Only numpy arrays and plain containers are pickled.
 - **HPatches** (:func:`write_hpatches_sequence`): ``<seq>/1.ppm … N.ppm`` and ``H_1_k`` (3×3
   text, image-1 pixels → image-k pixels, pixel-centre convention).
-- **InLoc** (:func:`write_inloc_cutout`, :func:`write_inloc_alignment`, :func:`write_poses`):
+- **InLoc** (:func:`write_inloc_cutout`, :func:`write_inloc_alignment`, :func:`fmrt_sfm.poses.write_poses`):
   cutouts ``database/cutouts/<floor>/<scan>/DUC_cutout_<scan>_<yaw>_<pitch>.jpg`` with a sibling
   ``.jpg.mat`` holding ``XYZcut`` (H×W×3, scan frame, NaN where no surface) and
   ``database/alignments/<floor>/transformations/DUC_trans_<scan>.txt`` whose lines 7–10
@@ -35,7 +35,7 @@ import time
 import uuid
 import zlib
 from pathlib import Path
-from typing import Dict, Iterable, Iterator, List, Sequence, Tuple
+from typing import Dict, Iterator, List, Sequence, Tuple
 
 import cv2
 import numpy as np
@@ -107,17 +107,6 @@ def write_matrix_text(path: Path, M: np.ndarray) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(format_matrix(M))
-
-
-def write_poses(path: Path, entries: Iterable[Tuple]) -> None:
-    """hloc poses file: ``name qw qx qy qz tx ty tz`` (cam_from_world) per line; entries are
-    (name, R, t) or (name, R, t, extra) — ``extra`` (e.g. the InLoc floor) is appended."""
-    lines = []
-    for name, R, t, *extra in entries:
-        q = rotmat_to_qvec(R)
-        lines.append(" ".join([name] + [f"{v:.17g}" for v in (*q, *np.asarray(t, np.float64))] + [str(e) for e in extra]))
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text("\n".join(lines) + "\n")
 
 
 # ---------------------------------------------------------------------------------------------
