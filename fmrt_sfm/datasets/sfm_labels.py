@@ -48,7 +48,7 @@ import numpy as np
 
 from ..log import __version__
 from ..errors import UserError
-from ..geometry import colmap_camera
+from ..geometry import angle_error_mat, angle_error_vec, colmap_camera
 from ..io.atomic import atomic_path, file_sha256, write_json_atomic
 
 LABEL_FORMAT = "fmrt-sfm-sfm-labels/2"
@@ -175,10 +175,6 @@ def roll_gt_to_images(poses: Dict[str, np.ndarray], gt: Dict[str, np.ndarray]) -
     return best[2], best[1]
 
 
-def _rot_err(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
-
-
 def model_poses(model: Any) -> Dict[str, np.ndarray]:
     """Image name → 4×4 cam_from_world of every posed image (a COLMAP model folder, a
     ``pycolmap.Reconstruction``, or such a dict already)."""
@@ -201,10 +197,9 @@ def relative_pose_errors(poses: Dict[str, np.ndarray], gt: Dict[str, np.ndarray]
         for b in names[i + 1:]:
             Ts = poses[b] @ np.linalg.inv(poses[a])
             Tg = gt[b] @ np.linalg.inv(gt[a])
-            er = _rot_err(Ts[:3, :3].T @ Tg[:3, :3])
-            ts, tg = Ts[:3, 3], Tg[:3, 3]
-            cos = float(np.dot(ts, tg) / max(np.linalg.norm(ts) * np.linalg.norm(tg), 1e-12))
-            et = float(np.degrees(np.arccos(np.clip(abs(cos), -1, 1))))  # sign-free, as LoFTR's metric
+            er = angle_error_mat(Ts[:3, :3], Tg[:3, :3])
+            et = angle_error_vec(Ts[:3, 3], Tg[:3, 3])
+            et = min(et, 180.0 - et) if np.isfinite(et) else 90.0  # sign-free, as LoFTR's metric; no baseline: 90°
             out[(a, b)] = out[(b, a)] = max(er, et)
     return out
 
