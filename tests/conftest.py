@@ -1,15 +1,23 @@
-"""Shared fixtures. Tests that need ../shared/data skip with a stated reason when it is absent."""
+"""Shared fixtures. Tests that need the shared real data skip with a stated reason when it is absent.
+
+The library takes the data folder from --data or $FMRT_SHARED_DATA only (fmrt_sfm.io.paths); the
+tests default it to ../shared/data next to the clone where that folder exists, so that they and
+the commands they start (which inherit the environment) find it.
+"""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 import torch
 
-from fmrt_sfm.io.paths import SHARED_DATA  # $FMRT_SHARED_DATA, else ../shared/data
-
 REPO = Path(__file__).resolve().parents[1]
 TEST_DATA = REPO / "tests" / "data"
+BESIDE_THE_CLONE = REPO.parent / "shared" / "data"
+if BESIDE_THE_CLONE.is_dir():
+    os.environ.setdefault("FMRT_SHARED_DATA", str(BESIDE_THE_CLONE))
+SHARED_DATA = Path(os.environ.get("FMRT_SHARED_DATA", BESIDE_THE_CLONE))
 
 torch.set_num_threads(1)  # oversubscribed OpenMP threads on a shared 2-core box are ~30x slower
 

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Tuple
 
 from ..errors import UserError
-from ..io.paths import SHARED_DATA
+from ..io.paths import DATA_ENV, data_dir
 from . import _options as O
 
 DEFAULT_PAIR = ("eval/scannet/images/scene0711_00_frame-001680.jpg", "eval/scannet/images/scene0711_00_frame-001995.jpg")
@@ -32,7 +32,7 @@ Time per pair and peak memory of FMRT presets and kornia's LoFTR, side by side, 
 All models use random (untrained) weights (kornia: LoFTR(pretrained=None)), seeded, eval mode,
 torch.inference_mode. Each (model, size) runs in a fresh subprocess: one warm-up forward, then
 --repeats timed forwards; the median is reported. Input: a real photo pair (ScanNet, from
-../shared/data; --images to choose another), converted to gray and resized to exactly W×H, so all
+$FMRT_SHARED_DATA; --images to choose another), converted to gray and resized to exactly W×H, so all
 models see the same pixels at the same resolution (sides must be multiples of 8).
 
 Why two timings. With random weights the number of coarse matches that reach the fine stage is
@@ -302,7 +302,7 @@ def _add_model_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=O.positive_int, default=None,
                    help="torch threads per worker (default: all cores; use 1 on a busy machine)")
     p.add_argument("--images", nargs=2, type=Path, metavar=("IMAGE0", "IMAGE1"),
-                   help="image pair to use (default: a ScanNet pair from ../shared/data, else a synthetic texture)")
+                   help="image pair to use (default: a ScanNet pair from $FMRT_SHARED_DATA, else a synthetic texture)")
     p.add_argument("--json", type=Path, metavar="OUT", help="also write all measurements to this JSON file")
     p.add_argument("--profile", action="store_true", help="record the top operators of each model (torch.profiler)")
     p.add_argument("--timeout", type=O.positive_int, default=1800, help="seconds allowed per worker (default: %(default)s)")
@@ -370,11 +370,12 @@ def _run_model(args) -> int:
         for p in args.images:
             if not p.is_file():
                 raise UserError(f"{p}: image not found")
-    elif all((SHARED_DATA / p).is_file() for p in DEFAULT_PAIR):
-        images = [str(SHARED_DATA / p) for p in DEFAULT_PAIR]
+    elif data_dir() is not None and all((data_dir() / p).is_file() for p in DEFAULT_PAIR):
+        images = [str(data_dir() / p) for p in DEFAULT_PAIR]
     else:
         images = []
-        logger.warning("shared data not found at %s: using a synthetic texture pair", SHARED_DATA)
+        logger.warning("no ScanNet pair in the shared data (%s): using a synthetic texture pair (pass --images)",
+                       data_dir() or f"{DATA_ENV} unset")
     threads = args.threads or (os.cpu_count() or 1)
     import torch
 
@@ -407,7 +408,7 @@ def _run_model(args) -> int:
 MATCH_HELP = """\
 Pairs per second of the match stage in one process and on local Dask clusters of 1 and 2 worker
 processes (one thread each), for each matcher, on the bundled demo (12 frames, sequential:4) and
-on a 40+-image set (../shared/data/photos, sequential:2; --images-dir for another). Every run
+on a 40+-image set ($FMRT_SHARED_DATA/photos, sequential:2; --images-dir for another). Every run
 starts from an empty output folder. Reports pairs/s, the scaling efficiency of 2 workers
 (pairs/s(2) / (2 · pairs/s(1))), the per-task overhead of the cluster path ((t(1 worker) −
 t(one process)) / tasks) and the result bytes received. Wall-clock: only comparable within a run.
@@ -416,7 +417,7 @@ t(one process)) / tasks) and the result bytes received. Wall-clock: only compara
 
 def _add_match_args(p) -> None:
     p.add_argument("--matchers", default="sift,fmrt", help="comma-separated matcher confs (default sift,fmrt)")
-    p.add_argument("--images-dir", type=Path, help="the 40+-image set (default ../shared/data/photos, 48 images)")
+    p.add_argument("--images-dir", type=Path, help="the 40+-image set (default $FMRT_SHARED_DATA/photos, 48 images; left out when absent)")
     p.add_argument("--max-images", type=O.positive_int, default=48)
     p.add_argument("--resize", type=O.image_side, default=640, help="longer side for every matcher (default 640)")
     p.add_argument("--json", type=Path, help="also write the table as JSON")
@@ -434,9 +435,9 @@ def _run_match(args) -> int:
     from ..pairs import list_images
     from ..sfm.demo import DEMO_DIR, DEMO_PAIRS
 
-    big = args.images_dir or SHARED_DATA / "photos"
+    big = args.images_dir or (data_dir() / "photos" if data_dir() is not None else None)
     sets = [("demo", DEMO_DIR / "images", DEMO_PAIRS, None)]
-    if big.is_dir():
+    if big is not None and big.is_dir():
         sets.append((f"{big.name} ({args.max_images} images)", big, "sequential:2", args.max_images))
     rows = []
     tmp = Path(tempfile.mkdtemp(prefix="fmrt-bench-match-"))

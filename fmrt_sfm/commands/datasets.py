@@ -111,7 +111,7 @@ def _add_label(dsub) -> None:
                                     "then write OUT/<scene>.h5 (cameras, 3D points, observations, co-visible pairs "
                                     "with overlap and correspondences) and OUT/index.json (teacher, versions, and "
                                     "the check against ground-truth cameras where a scene has them). Resumable.")
-    p.add_argument("--root", type=Path, required=True, help="multi-view folder (e.g. ../shared/data/train_multiview)")
+    p.add_argument("--root", type=Path, required=True, help="multi-view folder (e.g. DATA/train_multiview)")
     p.add_argument("--out", type=Path, required=True, help="label set folder")
     p.add_argument("--work", type=Path, help="teacher matches and models (default OUT/work)")
     p.add_argument("--matcher", default="disk+lightglue", help="teacher matcher (default disk+lightglue)")

@@ -1,11 +1,11 @@
 """``fmrt-sfm evaluate {pose,homography}``: every matcher on the same pairs, one table.
 
-Examples::
+Examples (DATA: the shared data folder, e.g. ``$FMRT_SHARED_DATA``)::
 
-    fmrt-sfm evaluate pose --dataset scannet:../shared/data/eval/scannet \\
+    fmrt-sfm evaluate pose --dataset scannet:DATA/eval/scannet \\
         --matchers fmrt,sift,disk+lightglue --resize 640 --out outputs/eval
-    fmrt-sfm evaluate homography --dataset oxford:../shared/data/eval/homography/graffiti \\
-        --dataset evd:../shared/data/eval/homography/evd --dataset hpatches-synth:../shared/data
+    fmrt-sfm evaluate homography --dataset oxford:DATA/eval/homography/graffiti \\
+        --dataset evd:DATA/eval/homography/evd --dataset hpatches-synth:DATA
 
 Per dataset it prints one table (rows = matchers) and writes ``OUT/<task>-<format>.json`` (config,
 environment, summaries, per-pair records), ``OUT/<task>-<format>.png`` (curves + match
@@ -33,8 +33,8 @@ def add_parser(sub):
     p.add_argument("task", choices=["pose", "homography"])
     p.add_argument("--dataset", action="append", required=True, metavar="FORMAT:ROOT",
                    help="dataset reader and root, e.g. scannet:ROOT, megadepth:ROOT, hpatches:ROOT, oxford:ROOT, "
-                        f"evd:ROOT, or {SYNTH}:SHARED_DATA_ROOT (the fixed-seed warped set built from eval/ "
-                        f"photos) or {SYNTH_RS}:SHARED_DATA_ROOT (its rotation-scale variant: up to ±90°, "
+                        f"evd:ROOT, or {SYNTH}:DATA (DATA: the shared data folder; the fixed-seed warped set built "
+                        f"from its eval/ photos) or {SYNTH_RS}:DATA (its rotation-scale variant: up to ±90°, "
                         "0.5–2×); repeat to evaluate several datasets, each reported separately")
     p.add_argument("--reader-opt", action="append", default=[], metavar="KEY=VALUE",
                    help="option for the dataset reader(s), value parsed as JSON when it can be; KEY=VALUE applies "

@@ -22,6 +22,9 @@ def add_parser(sub):
     p.add_argument("--overwrite", action="store_true",
                    help="start over in --out: remove the run's checkpoint, log and exported weights "
                         "(default: resume from OUT/last.pt)")
+    p.add_argument("--data", type=Path, default=None, metavar="DATA",
+                   help="the shared data folder: a homographic source without a root trains on DATA/photos "
+                        "(default $FMRT_SHARED_DATA)")
     p.set_defaults(func=run)
     tsub = p.add_subparsers(dest="train_command", metavar="SUBCOMMAND")
     s = tsub.add_parser("score", help="score trained weights against the shipped ones on the validation split",
@@ -37,7 +40,9 @@ def add_parser(sub):
     s.add_argument("--labels", type=Path, default=Path("data/labels/train_multiview"),
                    help="label set holding the validation scenes (default data/labels/train_multiview)")
     s.add_argument("--images", type=Path, default=None,
-                   help="their photos at full size (default ../shared/data/train_multiview)")
+                   help="their photos at full size (default DATA/train_multiview)")
+    s.add_argument("--data", type=Path, default=None, metavar="DATA",
+                   help="the shared data folder holding train_multiview/ (default $FMRT_SHARED_DATA)")
     s.add_argument("--no-fresh", action="store_true", help="score the 48 pairs only (half the time; cannot --ship)")
     s.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     s.add_argument("--json", type=Path, help="also write the scores to this JSON file")
@@ -90,6 +95,11 @@ def run(args) -> int:
         cfg = TrainConfig.from_dict(d)
     except (KeyError, TypeError) as e:
         raise UserError(f"training config: {e}") from e
+    h = cfg.sources.get("homographic")
+    if isinstance(h, dict) and h.get("root") is None:  # the shared photos, written into the run's config
+        from ..training.sources import photo_root
+
+        h["root"] = str(photo_root(h, args.data))
     if args.overwrite:
         removed = clear_run(Path(cfg.out), cfg.export_name)
         if removed:
@@ -103,12 +113,12 @@ def run_score(args) -> int:
     import torch
 
     from ..io.atomic import file_sha256, write_json_atomic
-    from ..io.paths import SHARED_DATA
+    from ..io.paths import require_data_dir
     from ..training.validation import score_weights, wins
     from ..weights import DEFAULT_WEIGHTS, load_model, save_weights
 
     against = args.against or DEFAULT_WEIGHTS
-    images = args.images or SHARED_DATA / "train_multiview"
+    images = args.images or require_data_dir(args.data, "train score without --images") / "train_multiview"
     for w in [against, *args.weights]:
         if not Path(w).is_file():
             raise UserError(f"{w}: no such weight file")

@@ -17,9 +17,11 @@ def add_parser(sub):
     p.add_argument("--labels", type=Path, default=None,
                    help="label set inside the repository (default data/labels/train_multiview)")
     p.add_argument("--images", type=Path, default=None,
-                   help="photo root the labels were made from (default ../shared/data/train_multiview)")
+                   help="photo root the labels were made from (default DATA/train_multiview)")
     p.add_argument("--photos", type=Path, default=None,
-                   help="photo pool of the homographic and rendered sources (default ../shared/data/photos)")
+                   help="photo pool of the homographic and rendered sources (default DATA/photos)")
+    p.add_argument("--data", type=Path, default=None, metavar="DATA",
+                   help="the shared data folder holding train_multiview/ and photos/ (default $FMRT_SHARED_DATA)")
     p.add_argument("--budget-mib", type=float, default=None, help="pack + the rest of the tree, at most (default 60)")
     p.add_argument("--max-side", type=int, default=640, help="longest side of a packed photo, px (default 640)")
     p.add_argument("--quality", type=int, default=None,
@@ -34,7 +36,7 @@ def run(args) -> int:
     from ..training.pack import BUDGET_MIB, build_pack
 
     kw = {"labels": args.labels} if args.labels is not None else {}
-    m = build_pack(args.out, images=args.images, photos=args.photos,
+    m = build_pack(args.out, images=args.images, photos=args.photos, data=args.data,
                    budget_mib=args.budget_mib if args.budget_mib is not None else BUDGET_MIB,
                    max_side=args.max_side, quality=args.quality, resume=args.resume, **kw)
     b = m["bytes"]

@@ -1,4 +1,4 @@
-"""Microsoft 7-Scenes RGB-D reader (one scene per root, e.g. shared/data/eval/rgbd/7scenes_stairs).
+"""Microsoft 7-Scenes RGB-D reader (one scene per root, e.g. DATA/eval/rgbd/7scenes_stairs).
 
 Layout: ROOT/seq-XX/frame-NNNNNN.color.{png,jpg} (640×480), frame-NNNNNN.depth.png (uint16
 millimetres, 0 and 65535 = invalid), frame-NNNNNN.pose.txt (4×4 camera→world, metres);

@@ -483,7 +483,7 @@ def compact_label_set(labels: Path) -> Dict[str, Tuple[int, int]]:
     return out
 
 
-# The declared split of ../shared/data/train_multiview (docs/training.md). Same-place scenes stay
+# The declared split of the shared data's train_multiview/ (docs/training.md). Same-place scenes stay
 # together (the two Herz-Jesu captures; the two castle captures).
 VALIDATION_SCENES = ("strecha_herz_jesus_p8", "strecha_herz_jesus_p25", "alicevision_buddha",
                      "vggsfm_british_museum", "mast3r_nle_tower")

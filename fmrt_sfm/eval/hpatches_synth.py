@@ -1,4 +1,4 @@
-"""A fixed-seed, HPatches-style homography set made from the *evaluation* photos of ../shared/data.
+"""A fixed-seed, HPatches-style homography set made from the *evaluation* photos of the shared data.
 
 The real homography pairs we may use are few (Oxford graffiti) or extreme (EVD), so this builds a
 larger, reproducible set in the spirit of HPatches (Balntas et al. 2017): sequences of one
@@ -84,7 +84,7 @@ def find_sources(root: Path, sources: str = "eval") -> List[str]:
         out += sorted(str(p.relative_to(root).as_posix()) for p in root.glob(g))
     if not out:
         raise UserError(f"{root}: no {sources} photos found for hpatches-synth (expected e.g. "
-                        f"{root / globs[0]}); pass the shared data root (../shared/data)")
+                        f"{root / globs[0]}); pass the shared data folder (the one holding eval/)")
     if any(s.startswith("photos/") for s in out):  # never the training pool
         raise AssertionError("hpatches-synth must not use training photos")
     return out
@@ -259,7 +259,7 @@ class HPatchesSynthDataset:
         self.root = Path(root)
         if not self.root.is_dir():
             raise UserError(f"{self.root}: hpatches-synth root is not a directory; pass the shared data "
-                            "root that holds eval/ (e.g. ../shared/data)")
+                            "folder, the one that holds eval/ (e.g. $FMRT_SHARED_DATA)")
         self.seed = seed
         self.variant = variant
         self.sources = sources

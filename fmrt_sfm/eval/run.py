@@ -34,7 +34,7 @@ SYNTHS = {SYNTH: "hpatches", SYNTH_RS: "rotation-scale"}
 def parse_dataset(spec: str) -> Tuple[str, Path]:
     """``FORMAT:ROOT`` → (format, root), the root checked."""
     if ":" not in spec:
-        raise UserError(f"--dataset {spec!r}: expected FORMAT:ROOT, e.g. scannet:../shared/data/eval/scannet")
+        raise UserError(f"--dataset {spec!r}: expected FORMAT:ROOT, e.g. scannet:DATA/eval/scannet")
     fmt, root = spec.split(":", 1)
     fmt, root = fmt.strip().lower(), Path(root).expanduser()
     if not fmt or not str(root):

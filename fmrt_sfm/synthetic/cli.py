@@ -25,7 +25,7 @@ def _common(p, default_size=(640, 480)):
     p.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), default=list(default_size),
                    help=f"image size (default {default_size[0]} {default_size[1]})")
     p.add_argument("--photos", default=None,
-                   help="folder of real photos to cut textures from (default ../shared/data/photos when present; "
+                   help="folder of real photos to cut textures from (default $FMRT_SHARED_DATA/photos when set; "
                         "'none' for procedural textures only); evaluation folders are refused")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
     p.add_argument("--check", action="store_true", help="run `fmrt-sfm datasets check` on the result")

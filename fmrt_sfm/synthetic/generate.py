@@ -33,25 +33,32 @@ from ..log import logger
 from ..errors import UserError
 from .render import View, covisible, covisible_share, photometric_rgb, render, visibility
 from .scene import Camera, Scene, build_scene, intrinsics, look_at, plane_scene, room_scene, yaw_pitch_rotation
-from ..io.paths import SHARED_DATA
+from ..io.paths import DATA_ENV, data_dir
 from .textures import PhotoPool, TextureFactory, list_photos
 from .writers import (atomic_dir, write_colmap_model, write_hpatches_sequence, write_inloc_alignment,
                       write_depth_h5, write_image, write_inloc_cutout, write_megadepth_scene)
 from ..poses import Pose, write_poses
 
-# the project's photo pool: $FMRT_SHARED_DATA/photos, else ../shared/data/photos next to the repo
-DEFAULT_PHOTOS = SHARED_DATA / "photos"
+
+def default_photos() -> Optional[Path]:
+    """The project's photo pool, ``$FMRT_SHARED_DATA/photos``, where the variable is set."""
+    d = data_dir()
+    return None if d is None else d / "photos"
 
 
 def texture_factory(photos, max_side: int = 1024, size: int = 256) -> TextureFactory:
-    """``photos``: folder of real photos, None for the default pool if present, or "none"."""
+    """``photos``: folder of real photos, None for the default pool (:func:`default_photos`) if
+    present, or "none"."""
     if photos is not None and str(photos).lower() == "none":
         return TextureFactory(None, size=size)
     if photos is None:
-        if not DEFAULT_PHOTOS.is_dir():
-            logger.warning("no photo pool at %s: procedural textures only (pass --photos DIR)", DEFAULT_PHOTOS)
+        default = default_photos()
+        if default is None or not default.is_dir():
+            logger.warning("no photo pool (%s): procedural textures only (pass --photos DIR, or set %s to the "
+                           "folder holding photos/)", f"{DATA_ENV} unset" if default is None else f"no {default}",
+                           DATA_ENV)
             return TextureFactory(None, size=size)
-        photos = DEFAULT_PHOTOS
+        photos = default
     return TextureFactory(PhotoPool(list_photos(Path(photos)), max_side=max_side), size=size)
 
 

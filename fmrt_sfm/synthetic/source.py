@@ -1,6 +1,6 @@
 """The ``rendered`` training source: pairs rendered on the fly with exact depth and poses.
 
-``TrainConfig.sources["rendered"] = {"weight": 1.0, "photos": "../shared/data/photos", ...}``
+``TrainConfig.sources["rendered"] = {"weight": 1.0, "photos": "DATA/photos", ...}``
 yields, at the network size ``TrainConfig.size``, the same keys as the ``megadepth`` source:
 image0/1 (1×H×W float gray [0, 1]), mask0/1 (H/8×W/8 bool), valid0/1 (H×W bool, all True: every
 pixel is real content; pixels without a surface, e.g. sky, have depth 0), depth0/1 (H×W metres,

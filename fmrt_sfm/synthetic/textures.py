@@ -5,7 +5,7 @@ Every texture is a :class:`Texture` holding a uint8 RGB image (sides ideally mul
 uses to avoid aliasing on distant or slanted surfaces. Procedural textures are periodic, so they
 can be tiled (``tileable``); photo crops are not and are mapped once onto a surface.
 
-Photos come from a pool folder (the project's ``../shared/data/photos``). Folders that hold
+Photos come from a pool folder (the project's ``$FMRT_SHARED_DATA/photos``). Folders that hold
 evaluation images (any path component named ``eval``) are refused: evaluation photos must never
 leak into generated training or test data.
 """
@@ -72,11 +72,11 @@ def check_photo_root(root: Path) -> Path:
     root = Path(root)
     if not root.is_dir():
         raise UserError(f"{root}: texture photo folder not found; pass --photos DIR with real photos "
-                        f"(e.g. ../shared/data/photos) or --photos none for procedural textures only")
+                        f"(e.g. $FMRT_SHARED_DATA/photos) or --photos none for procedural textures only")
     parts = {p.lower() for p in root.resolve().parts}
     if "eval" in parts:
         raise UserError(f"{root}: this is an evaluation folder; evaluation images must never be used as "
-                        f"textures. Use the training photo pool (../shared/data/photos)")
+                        f"textures. Use the training photo pool (photos/ of the shared data)")
     return root
 
 

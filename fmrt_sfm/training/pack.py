@@ -36,7 +36,7 @@ import numpy as np
 
 from ..errors import UserError
 from ..io.atomic import file_sha256
-from ..io.paths import REPO, SHARED_DATA
+from ..io.paths import REPO, require_data_dir
 
 PACK_FORMAT = "fmrt-sfm-train-pack/1"
 BUDGET_MIB = 60.0  # the pack and the rest of the tree; the device takes 64 MiB (a margin for what changes)
@@ -256,7 +256,7 @@ shipped weights. Never leave a smoke run's resume.pt there.
     fmrt-sfm train score RETURNED/fmrt_cpu_gpu.pt
 
 scores the returned weights and the shipped ones on the declared validation split (the 48 pairs,
-840 px, 16 RANSAC runs per pair; ../shared/data/train_multiview at full size) and on the 96 fresh
+840 px, 16 RANSAC runs per pair; train_multiview/ of the shared data at full size) and on the 96 fresh
 validation pairs after them, and says whether they win: AUC@10 at least 1.0 above the shipped
 weights on the 48 pairs (twice the 16-run spread) and not below them on the 96. Add `--ship` to
 copy them over `fmrt_sfm/weights/fmrt_cpu.pt` (and its card, with the scores added) only then.
@@ -267,22 +267,26 @@ Record the result in docs/training.md either way.
 def build_pack(out: Path, labels: Path = REPO / "data" / "labels" / "train_multiview",
                images: Optional[Path] = None, photos: Optional[Path] = None, repo: Path = REPO,
                budget_mib: float = BUDGET_MIB, max_side: int = 640, quality: Optional[int] = None,
-               resume: Optional[Path] = None, log=print) -> Dict[str, Any]:
+               resume: Optional[Path] = None, data: Optional[Path] = None, log=print) -> Dict[str, Any]:
     """Write the pack into ``out`` (an ignored folder of ``repo``; module doc) and return its manifest.
 
     ``resume``: a returned ``resume.pt`` to continue from, packed as ``out/resume.pt`` (an
     existing ``out/resume.pt`` is kept when none is given); it travels too, so it counts.
 
     ``labels``: a label set inside the repository (it travels as tracked files); ``images``: the
-    photo root it was labelled from (default ../shared/data/train_multiview); ``photos``: the
-    homographic/rendered pool (default ../shared/data/photos). Refuses, writing nothing, when
+    photo root it was labelled from (default DATA/train_multiview); ``photos``: the
+    homographic/rendered pool (default DATA/photos), DATA being ``data`` (``--data``) or
+    ``$FMRT_SHARED_DATA`` (fmrt_sfm.io.paths). Refuses, writing nothing, when
     the pack and the rest of the tree exceed ``budget_mib`` at every step of :data:`LADDER`."""
     from ..datasets.sfm_labels import DOWNSCALED_FILE, DOWNSCALED_FORMAT, read_index, split_scenes
     from ..pairs import list_images
 
     repo, out, labels = Path(repo).resolve(), Path(out), Path(labels)
-    images = Path(images) if images is not None else SHARED_DATA / "train_multiview"
-    photos = Path(photos) if photos is not None else SHARED_DATA / "photos"
+    if images is None or photos is None:
+        root = require_data_dir(data, "train-pack without --images and --photos")
+        images = images if images is not None else root / "train_multiview"
+        photos = photos if photos is not None else root / "photos"
+    images, photos = Path(images), Path(photos)
     out_abs = out if out.is_absolute() else Path.cwd() / out
     pack_rel = _inside(out_abs, repo)
     if pack_rel is None or str(pack_rel) in ("", "."):
@@ -298,7 +302,7 @@ def build_pack(out: Path, labels: Path = REPO / "data" / "labels" / "train_multi
                         f"travels with the tree")
     for name, d in (("--images", images), ("--photos", photos)):
         if not d.is_dir():
-            raise UserError(f"{d}: no such folder (pass {name} DIR, or set FMRT_SHARED_DATA)")
+            raise UserError(f"{d}: no such folder (pass {name} DIR, or --data DIR holding it)")
     index = read_index(labels)
     scenes = split_scenes(index, "all")
     train, val = split_scenes(index, "train"), split_scenes(index, "val")

@@ -12,8 +12,18 @@ from ..datasets.folder import split_photos  # noqa: F401 (re-exported)
 from .homographic import HomographicPairs
 
 
+def photo_root(spec: Dict[str, Any], data=None) -> Path:
+    """The homographic source's photo folder: its ``root``, else DATA/photos with DATA the shared
+    data folder (``data``, the command's --data, else $FMRT_SHARED_DATA; fmrt_sfm.io.paths)."""
+    if spec.get("root") is not None:
+        return Path(spec["root"])
+    from ..io.paths import require_data_dir
+
+    return require_data_dir(data, "the homographic training source without a 'root'") / "photos"
+
+
 def _homographic(spec: Dict[str, Any], cfg, seed: int):
-    train, _ = split_photos(Path(spec["root"]))
+    train, _ = split_photos(photo_root(spec))
     return HomographicPairs(train, size=tuple(cfg.size), length=cfg.epoch_steps * cfg.batch_size, seed=seed,
                             max_angle=spec.get("max_angle", 45.0),
                             photometric_strength=spec.get("photometric", 1.0))
@@ -124,7 +134,7 @@ def validation_batches(cfg) -> List[Dict[str, Any]]:
     spec = cfg.sources.get("homographic")
     if spec is None:
         return []
-    _, val = split_photos(Path(spec["root"]))
+    _, val = split_photos(photo_root(spec))
     if not val:
         return []
     ds = HomographicPairs(val, size=tuple(cfg.size), length=cfg.val_pairs, seed=12345)

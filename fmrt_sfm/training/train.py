@@ -49,9 +49,9 @@ class TrainConfig:
     out: str = "runs/fmrt_cpu"
     preset: str = "cpu"
     model_overrides: Dict[str, Any] = field(default_factory=dict)
-    # data sources, mixed by weight: {"homographic": {"root": ..., "weight": 1.0}, "megadepth": {...}, ...}
-    sources: Dict[str, Dict[str, Any]] = field(default_factory=lambda: {
-        "homographic": {"root": "../shared/data/photos", "weight": 1.0}})
+    # data sources, mixed by weight: {"homographic": {"root": ..., "weight": 1.0}, "megadepth": {...}, ...};
+    # a homographic source without a root takes the shared data's photos/ (training.sources.photo_root)
+    sources: Dict[str, Dict[str, Any]] = field(default_factory=lambda: {"homographic": {"weight": 1.0}})
     size: List[int] = field(default_factory=lambda: [320, 240])  # W, H of training images
     batch_size: int = 2
     lr: Optional[float] = None  # None: CANONICAL_LR · batch / CANONICAL_BS (· world size)
@@ -656,7 +656,7 @@ def declared_split(cfg: TrainConfig) -> Dict[str, Any]:
             out["validation"] = split_scenes(read_index(Path(cfg.val_real["labels"])), "val")
         except Exception:  # noqa: BLE001
             pass
-    out["test"] = "../shared/data/eval (README tables only; no training or selection used it)"
+    out["test"] = "eval/ of the shared data (README tables only; no training or selection used it)"
     return out
 
 

@@ -1,6 +1,6 @@
 """Validation on real photos: relative pose of held-out scenes of an SfM label set.
 
-Checkpoints, schedules and designs are chosen on this, never on ../shared/data/eval (the test
+Checkpoints, schedules and designs are chosen on this, never on the shared data's eval/ (the test
 sets). For each validation pair (a fixed, seeded choice among the pairs of the ``val`` scenes of
 docs/training.md with overlap in [0.1, 0.7], ≥ 50 shared points and — where the scene has
 ground-truth cameras — an SfM pose within 5° of it, balanced across scenes) a matcher returns keypoints
