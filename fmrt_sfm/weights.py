@@ -51,9 +51,7 @@ def read_weights(path: Union[str, Path]) -> Tuple[FMRTConfig, Dict[str, torch.Te
     if not path.is_file():
         raise WeightsError(f"{path}: weights file not found (pass --weights PATH to an FMRT checkpoint)")
     try:
-        # TorchVersion (a str subclass) is allowed: cards written before it was stored as str hold one
-        with torch.serialization.safe_globals([torch.torch_version.TorchVersion]):
-            blob = torch.load(path, map_location="cpu", weights_only=True)
+        blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - report any unpickling failure the same way
         # one line, and never torch's advice to retry with weights_only=False (that runs code)
         first = str(e).strip().splitlines()[0] if str(e).strip() else ""
