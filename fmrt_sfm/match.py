@@ -56,7 +56,7 @@ from .image import read_image
 from .keypoint_adjustment import adjust_keypoints, check_method
 from .quantize import aggregate_pairs
 
-STATE_FORMAT = "fmrt-sfm-match/1"
+STATE_FORMAT = "fmrt-sfm-match/2"
 STATE_FILE = "match_state.json"
 FEATURES_FILE = "features.h5"
 MATCHES_FILE = "matches.h5"
@@ -279,9 +279,8 @@ def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf
         check_method(adjustment)
     except ValueError as e:
         raise UserError(f"matcher conf: {e}") from None
-    quantization = {"cell_size": cell_size, "max_error": max_error, "unquantized": unquantized}
-    if adjustment is not None:  # runs without it (non-fmrt confs, --keypoint-adjustment none) keep their state
-        quantization["keypoint_adjustment"] = adjustment
+    quantization = {"cell_size": cell_size, "max_error": max_error, "unquantized": unquantized,
+                    "keypoint_adjustment": adjustment}
     fingerprint = {
         "state_format": STATE_FORMAT, "h5_format": h5io.FORMAT_VERSION,
         "matcher": matcher.fingerprint(), "detector_free": matcher.detector_free,

@@ -296,6 +296,13 @@ def test_cli_resume_reuses_finished_pairs(shared_data, tmp_path, capsys):
     (out / "homography-hpatches-synth.png").unlink()
     assert _cli([a if a != "480" else "320" for a in args]) == 2
     assert "other inputs or options" in capsys.readouterr().err
+    # a state of the release before the shims went (state format 1) is not resumed: one line
+    state = out / "homography-hpatches-synth.state.json"
+    state.write_text(json.dumps({**json.loads(state.read_text()), "format": "fmrt-sfm-evaluate/1"}))
+    assert _cli(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert "unreadable or foreign evaluate-homography-hpatches-synth state" in err and "--overwrite" in err
+    assert len(err.splitlines()) == 1
 
 
 @pytest.mark.parametrize("argv,needle", [

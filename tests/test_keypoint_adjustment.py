@@ -210,7 +210,7 @@ def lund4(tmp_path_factory):
 
 def test_match_stage_moves_keypoints_within_max_error_and_keeps_the_matches(lund4, tmp_path):
     """The shipped fmrt conf with and without the adjustment on 4 real frames: same keypoint ids and
-    matches, keypoints within max_error of the cells', the state names the step only when on."""
+    matches, keypoints within max_error of the cells', the state names the step (photometric or None)."""
     runs = {}
     for ka in ("photometric", "none"):
         conf = conf_for("fmrt", keypoint_adjustment=ka)
@@ -228,8 +228,7 @@ def test_match_stage_moves_keypoints_within_max_error_and_keeps_the_matches(lund
     for a, b in h5io.list_pairs(off.matches_path):
         assert np.array_equal(h5io.read_matches(on.matches_path, a, b)[0], h5io.read_matches(off.matches_path, a, b)[0])
     state = {k: json.loads((tmp_path / k / "match_state.json").read_text()) for k in runs}
-    text = {k: json.dumps(s) for k, s in state.items()}
-    assert '"keypoint_adjustment": "photometric"' in text["photometric"] and "keypoint_adjustment" not in text["none"]
+    assert [state[k]["fingerprint"]["quantization"]["keypoint_adjustment"] for k in runs] == ["photometric", None]
 
 
 def test_wrong_links_between_tracks_do_not_steer_the_adjustment(three_views):

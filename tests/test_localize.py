@@ -18,7 +18,7 @@ from fmrt_sfm.localize import (LocalizeOptions, evaluate_files, format_accuracy_
                                localize_sfm_model, pose_errors, read_poses,
                                reference_model_from_poses)
 from fmrt_sfm.localize.inloc import MissingScanError
-from fmrt_sfm.localize.run import ERROR, OK, STATUSES
+from fmrt_sfm.localize.run import ERROR, LOG_FORMAT, OK, STATE_FILE, STATUSES
 from fmrt_sfm.localize.sfm_model import ReferenceError, covisibility_clusters
 from fmrt_sfm.weights import DEFAULT_WEIGHTS
 
@@ -154,6 +154,20 @@ def test_cli_resumes_the_same_run_and_prints_the_duc_table(sift_run, inloc):
     assert again.keys() == sift_run.poses.keys()
     for k in again:
         np.testing.assert_allclose(again[k].matrix, sift_run.poses[k].matrix, atol=1e-6)
+
+
+def test_a_state_of_an_earlier_release_is_refused(sift_run, inloc, tmp_path):
+    """A localize state of the release before the shims went (state format 2, or the log-format
+    state before fmrt_sfm.io.stage) is not resumed: one line, --overwrite to start again."""
+    out = tmp_path / "copy"
+    shutil.copytree(sift_run.out, out, symlinks=True)
+    state = json.loads((out / STATE_FILE).read_text())
+    for old in ({**state, "format": "fmrt-sfm-localize-state/2"},
+                {k: v for k, v in state.items() if k != "fingerprint_sha256"} | {"format": LOG_FORMAT}):
+        (out / STATE_FILE).write_text(json.dumps(old))
+        with pytest.raises(UserError, match=rf"{STATE_FILE}: unreadable or foreign localize state.*--overwrite"):
+            localize_inloc(inloc, out, LocalizeOptions(matcher="sift", pairs=str(inloc / PAIRS)), progress=False)
+    assert (out / "poses.txt").read_bytes() == sift_run.poses_path.read_bytes()
 
 
 def test_other_options_on_the_same_output_need_overwrite(sift_run, inloc, tmp_path):

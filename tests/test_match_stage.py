@@ -137,6 +137,10 @@ def test_rerun_is_a_no_op_and_different_inputs_need_overwrite(images, tiny_weigh
     match_images_dir(images, pairs, conf(tiny_weights), out, cell_size=8, overwrite=True, progress=False)
     state = json.loads((out / "match_state.json").read_text())
     assert state["status"] == "done" and state["fingerprint"]["quantization"]["cell_size"] == 8
+    # a state of the release before the shims went (state format 1) is not resumed
+    (out / "match_state.json").write_text(json.dumps({**state, "format": "fmrt-sfm-match/1"}))
+    with pytest.raises(OutputExistsError, match=r"match_state.json: unreadable or foreign match state.*--overwrite"):
+        match_images_dir(images, pairs, conf(tiny_weights), out, cell_size=8, progress=False)
     # hloc files that this stage did not write are never replaced silently
     foreign = tmp_path / "foreign"
     foreign.mkdir()
@@ -155,7 +159,7 @@ def test_a_new_matcher_revision_does_not_resume_into_the_old_ones_pairs(images, 
     f, m = match_images_dir(images, pairs, conf(tiny_weights), out, progress=False)
     before = (f.read_bytes(), m.read_bytes())
     state = json.loads((out / "match_state.json").read_text())
-    assert "revision" not in state["fingerprint"]["matcher"]  # revision 0: earlier runs' fingerprints hold
+    assert state["fingerprint"]["matcher"]["revision"] == 0
     monkeypatch.setattr(FMRTMatcher, "revision", 1)
     with pytest.raises(OutputExistsError, match="differs in matcher.*--overwrite"):
         match_images_dir(images, pairs, conf(tiny_weights), out, progress=False)

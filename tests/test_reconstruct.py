@@ -61,7 +61,7 @@ def test_rerun_reuses_finished_stages_and_other_options_need_overwrite(room, tmp
         reconstruct(room / "images", out, opts, progress=False)
     text = caplog.text
     assert "nothing to do" in text and "database: reusing" in text and "mapping: reusing" in text
-    caplog.clear()  # the default precision spelled out is the same run (and one made before the option existed)
+    caplog.clear()  # the default precision spelled out is the same run
     with caplog.at_level("INFO", logger="fmrt_sfm"):
         reconstruct(room / "images", out, ReconstructOptions(matcher="sift", pairs="sequential:3", precision="fp32"),
                     progress=False)
@@ -71,6 +71,14 @@ def test_rerun_reuses_finished_stages_and_other_options_need_overwrite(room, tmp
     s = reconstruct(room / "images", out, ReconstructOptions(matcher="sift", pairs="exhaustive"), overwrite=True,
                     progress=False)
     assert s["pairs"] == "exhaustive"
+    # states of earlier releases (format 1; the layout from before fmrt_sfm.io.stage) are not resumed
+    state = json.loads((out / "reconstruct_state.json").read_text())
+    for old in ({**state, "format": "fmrt-sfm-reconstruct/1"},
+                {"options": state["fingerprint"], "stages": state["stages"]}):
+        (out / "reconstruct_state.json").write_text(json.dumps(old))
+        with pytest.raises(UserError, match=r"reconstruct_state.json: unreadable or foreign reconstruct state.*"
+                                            r"--overwrite"):
+            reconstruct(room / "images", out, ReconstructOptions(matcher="sift", pairs="exhaustive"), progress=False)
 
 
 def test_known_pose_triangulation_keeps_the_cameras_and_fits_them(room, tmp_path):

@@ -25,7 +25,7 @@ from ..log import logger
 from . import report
 from .runner import EvalConfig, MatcherResult, evaluate
 
-STATE_FORMAT = "fmrt-sfm-evaluate/1"
+STATE_FORMAT = "fmrt-sfm-evaluate/2"
 SYNTH = "hpatches-synth"
 SYNTH_RS = "hpatches-rs"  # the rotation-scale variant (rotations up to ±90°, scale 0.5–2×)
 SYNTHS = {SYNTH: "hpatches", SYNTH_RS: "rotation-scale"}
@@ -85,12 +85,10 @@ def open_dataset(fmt: str, root: Path, synth_seed: int = 0, synth_sequences: Opt
 
 def matcher_conf(name: str, resize: Optional[int], weights: Optional[Path]) -> Dict[str, Any]:
     """Every matcher at the same resize (0: original size); ``weights`` only where it applies."""
-    from ..matchers.registry import conf_for, unset_adjustment_dropped
+    from ..matchers.registry import conf_for
 
-    # two-view evaluation never runs the match stage's keypoint adjustment: the key is left out, so
-    # the conf (and an evaluation's fingerprint) is what it was before the key existed
-    conf = conf_for(name, weights, resize or 0, weights_only_where_used=True, keypoint_adjustment="none")
-    return unset_adjustment_dropped(conf)
+    # two-view evaluation never runs the match stage's keypoint adjustment
+    return conf_for(name, weights, resize or 0, weights_only_where_used=True, keypoint_adjustment="none")
 
 
 def _factory(conf: Dict[str, Any], device: str, fingerprints: Dict[str, Any], name: str,

@@ -50,7 +50,7 @@ import stat
 import sys
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Union
+from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Union
 
 from ..log import logger
 from ..errors import UserError
@@ -253,14 +253,13 @@ def _read_lock_holder(fd: int) -> str:
 def open_stage(out: PathLike, stage: str, state_format: str, fingerprint: Dict[str, Any], *,
                outputs: Sequence[str], overwrite: bool = False, inputs: Sequence[PathLike] = (),
                state_file: Optional[str] = None, what: str = "--out",
-               upgrade: Optional[Callable[[Dict[str, Any]], Optional[Dict[str, Any]]]] = None,
                own_links: Sequence[str] = ()) -> Iterator[StageRun]:
     """Open ``out`` for one run of ``stage`` under the rules of the module doc.
 
     ``outputs``: names (relative to ``out``) of the files and folders this stage writes, the state
     file included; ``inputs``: folders the stage reads (never removed, ``out`` may not be inside
-    them); ``upgrade``: turns a state written by an older version into the current form (or None).
-    Raises :class:`StageBusyError`, :class:`OutputExistsError` or
+    them). A state of another ``state_format`` (an older release's) is not ours: it is refused
+    unless ``overwrite``. Raises :class:`StageBusyError`, :class:`OutputExistsError` or
     :class:`~fmrt_sfm.errors.UserError` with one line naming the folder and what to do.
     """
     out = Path(out)
@@ -294,7 +293,7 @@ def open_stage(out: PathLike, stage: str, state_format: str, fingerprint: Dict[s
         os.pwrite(lock, str(os.getpid()).encode(), 0)
         check_no_links(out, outputs, own_links)
         previous = _decide(out, stage, state_format, fingerprint, state_file, outputs, overwrite, inputs, what,
-                           upgrade, own_links)
+                           own_links)
         run = StageRun(out, stage, state_format, fingerprint, state_file, outputs, previous)
         yield run
     except BaseException:
@@ -358,13 +357,10 @@ def _cleanup(created: List[Path], lock_path: Optional[Path]) -> None:
 
 def _decide(out: Path, stage: str, state_format: str, fingerprint: Dict[str, Any], state_file: str,
             outputs: Sequence[str], overwrite: bool, inputs: Sequence[PathLike], what: str,
-            upgrade: Optional[Callable[[Dict[str, Any]], Optional[Dict[str, Any]]]] = None,
             own_links: Sequence[str] = ()) -> Optional[Dict[str, Any]]:
     """The previous state to resume from (same fingerprint), or None after clearing the way."""
     state_path = out / state_file
     state = read_json_or_none(state_path) if state_path.is_file() else None
-    if upgrade is not None and isinstance(state, dict) and state.get("format") != state_format:
-        state = upgrade(state) or state
     present = [n for n in outputs if os.path.lexists(out / n) and n != state_file]
     protected = [Path(i).resolve() for i in inputs]
     if state_path.is_file():

@@ -152,14 +152,11 @@ def localize_inloc(root: R.PathLike, out: R.PathLike, opts: Optional[R.LocalizeO
         pairs_path = Path(opts.pairs)
         if not pairs_path.is_file() and not pairs_path.is_absolute() and (root / pairs_path).is_file():
             pairs_path = root / pairs_path
-    from ..matchers.registry import default_precision_dropped, unset_adjustment_dropped
-
     conf = R.matcher_conf(opts)
     fingerprint = {
         "mode": "inloc", "root": str(root.resolve()), "query_root": str(qs.root.resolve()), "queries": qs.names,
         "query_cameras": {n: camera_to_dict(c) for n, c in qs.cameras.items()},
-        "options": {k: v for k, v in default_precision_dropped(vars(opts)).items() if k != "device"},
-        "matcher_conf": unset_adjustment_dropped(conf),
+        "options": R.options_fingerprint(opts), "matcher_conf": dict(conf),
         "pairs_file": [str(pairs_path.resolve()), *file_signature(pairs_path)] if pairs_path else None,
     }
     # every check that reads only the inputs runs before anything is written

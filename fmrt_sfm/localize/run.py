@@ -42,7 +42,7 @@ from .poses import Pose, write_poses
 
 PathLike = Union[str, Path]
 LOG_FORMAT = "fmrt-sfm-localize/1"
-STATE_FORMAT = "fmrt-sfm-localize-state/2"
+STATE_FORMAT = "fmrt-sfm-localize-state/3"
 STATE_FILE = "localize_state.json"
 LOG_FILE = "localize_log.json"
 POSES_FILE = "poses.txt"
@@ -149,6 +149,12 @@ def _json_default(o):
 
 def sha(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=_json_default).encode()).hexdigest()[:16]
+
+
+def options_fingerprint(opts: LocalizeOptions) -> Dict[str, Any]:
+    """The options a localization's results depend on (the device does not; the default
+    precision spelled out is the default)."""
+    return {**{k: v for k, v in vars(opts).items() if k != "device"}, "precision": opts.precision or "fp32"}
 
 
 def matcher_conf(opts: LocalizeOptions) -> Dict[str, Any]:
@@ -372,16 +378,6 @@ def retrieval_from_file(path: PathLike, queries: Sequence[str], space: ImageSpac
 OUTPUTS = (STATE_FILE, LOG_FILE, POSES_FILE, PAIRS_FILE, "accuracy.json", MATCH_DIR, LINK_DIR)
 
 
-def _legacy_state(state: Dict[str, Any]) -> Optional[Dict[str, Any]]:
-    """States written before fmrt_sfm.io.stage kept a short hash under "sha"."""
-    if (state.get("format") == LOG_FORMAT and "fingerprint_sha256" not in state
-            and isinstance(state.get("fingerprint"), dict)):
-        from ..io.stage import fingerprint_sha
-
-        return {**state, "format": STATE_FORMAT, "fingerprint_sha256": fingerprint_sha(state["fingerprint"])}
-    return None
-
-
 def open_output(out: Path, fingerprint: Dict[str, Any], overwrite: bool, inputs: Sequence[Path] = ()):
     """The output folder under fmrt_sfm.io.stage's protocol (lock, resume, --overwrite removes only
     this stage's outputs); the state is written once the caller's checks passed. Use as a
@@ -389,7 +385,7 @@ def open_output(out: Path, fingerprint: Dict[str, Any], overwrite: bool, inputs:
     from ..io.stage import open_stage
 
     return open_stage(out, "localize", STATE_FORMAT, fingerprint, outputs=OUTPUTS, inputs=inputs,
-                      overwrite=overwrite, state_file=STATE_FILE, upgrade=_legacy_state,
+                      overwrite=overwrite, state_file=STATE_FILE,
                       own_links=(f"{LINK_DIR}/db", f"{LINK_DIR}/query"))
 
 

@@ -214,16 +214,13 @@ def localize_sfm_model(queries: R.PathLike, reference: R.PathLike, images: R.Pat
     qs = R.read_queries(queries, query_images if query_images is not None else images)
     k = opts.num_retrieved or DEFAULT_NUM_RETRIEVED
     thresh = opts.ransac_thresh if opts.ransac_thresh is not None else DEFAULT_RANSAC_THRESH
-    from ..matchers.registry import default_precision_dropped, unset_adjustment_dropped
-
     conf = R.matcher_conf(opts)
     fingerprint = {
         "mode": "sfm-model",
         "reference": [[str(p.resolve()), *file_signature(p)] for p in sorted(model_dir.iterdir()) if p.stem in MODEL_FILES],
         "images": str(images.resolve()), "query_root": str(qs.root.resolve()), "queries": qs.names,
         "query_cameras": {n: camera_to_dict(c) for n, c in qs.cameras.items()},
-        "options": {kk: v for kk, v in default_precision_dropped(vars(opts)).items() if kk != "device"},
-        "matcher_conf": unset_adjustment_dropped(conf),
+        "options": R.options_fingerprint(opts), "matcher_conf": dict(conf),
         "pairs_file": [str(Path(opts.pairs).resolve()), *file_signature(opts.pairs)] if opts.pairs else None,
     }
     # every check that reads only the inputs runs before anything is written

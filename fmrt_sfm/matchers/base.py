@@ -114,8 +114,7 @@ class BaseMatcher(nn.Module):
     detector_free: bool = True
     #: Bump when this matcher's outputs change for the same conf and weights (an algorithm change
     #: or fix): a match stage started by the previous code then refuses to resume into a mix of
-    #: both releases' pairs (fmrt_sfm.match). 0 is left out of the fingerprint, so runs started
-    #: before the key existed still resume.
+    #: both releases' pairs (fmrt_sfm.match).
     revision: int = 0
     #: What a pair costs: ``"per-image"`` (detector-based: features once per image, a pair is
     #: nearly free) or ``"per-pair"`` (detector-free: the network runs on every pair), with the
@@ -172,10 +171,8 @@ class BaseMatcher(nn.Module):
     def fingerprint(self) -> Dict[str, Any]:
         """What the results depend on (the conf, the code's ``revision``, plus e.g. a weights hash);
         stored with outputs."""
-        fp = {"class": f"{type(self).__module__}.{type(self).__qualname__}", "conf": to_plain(self.conf)}
-        if self.revision:
-            fp["revision"] = int(self.revision)
-        return fp
+        return {"class": f"{type(self).__module__}.{type(self).__qualname__}", "conf": to_plain(self.conf),
+                "revision": int(self.revision)}
 
     @property
     def device(self) -> torch.device:

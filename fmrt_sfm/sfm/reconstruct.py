@@ -40,7 +40,7 @@ from ..io.colmap_model import DamagedModelError, read_model
 from . import colmap as C
 
 STATE_FILE = "reconstruct_state.json"
-STATE_FORMAT = "fmrt-sfm-reconstruct/1"
+STATE_FORMAT = "fmrt-sfm-reconstruct/2"
 # everything the pipeline writes into OUT (what --overwrite may remove; nothing else is touched)
 OUTPUTS = ("matches", "database.db", "database.db-wal", "database.db-shm", "database.db-journal", "sparse", "model",
            *(p.name for p in C.model_temp_names(Path("model"))), "plots", "summary.json", "colmap.log",
@@ -200,17 +200,6 @@ def list_reconstruct_images(image_dir: Path, follow_links: bool = False) -> List
     return names
 
 
-def _legacy_state(state: Dict[str, Any]) -> Optional[Dict[str, Any]]:
-    """A state written before fmrt_sfm.io.stage ({"options", "stages"}) in the current form."""
-    if "format" in state or not isinstance(state.get("options"), dict):
-        return None
-    from ..io.stage import fingerprint_sha
-
-    return {"format": STATE_FORMAT, "status": "running", "fingerprint": state["options"],
-            "fingerprint_sha256": fingerprint_sha(state["options"]), "stages": state.get("stages", {}),
-            "mapping_attempts": state.get("mapping_attempts", [])}
-
-
 def _database_reusable(done: Optional[Dict[str, Any]], db_fp: str, db_path: Path, feats: Path) -> bool:
     """The finished database stage's OUT/database.db may be reused: same inputs (``db_fp``) and the
     file is the one the stage wrote (images and ids, keypoints per image against the features file,
@@ -272,12 +261,10 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
     names = list_reconstruct_images(image_dir, opts.follow_links)
     if len(names) < 2:
         raise UserError(f"{image_dir}: found {len(names)} image; a reconstruction needs at least 2")
-    from ..matchers.registry import default_precision_dropped
-
     conf = matcher_conf(opts)
-    options_fp = {k: v for k, v in default_precision_dropped(asdict(opts)).items()
-                  if k not in ("plots", "verbose", "device", "mapping_threads", "follow_links")
-                  and not (k == "keypoint_adjustment" and v is None)}  # runs from before it existed resume
+    options_fp = {k: v for k, v in asdict(opts).items()
+                  if k not in ("plots", "verbose", "device", "mapping_threads", "follow_links")}
+    options_fp["precision"] = opts.precision or "fp32"  # the default spelled out is the same run
     options_fp.update(images=sorted(names), version=__version__, image_dir=str(image_dir.resolve()))
     inputs: List[Path] = [image_dir]
     ref = None
@@ -299,7 +286,7 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
     log_path = out / "colmap.log"
 
     with open_stage(out, "reconstruct", STATE_FORMAT, options_fp, outputs=OUTPUTS, inputs=inputs,
-                    overwrite=overwrite, state_file=STATE_FILE, upgrade=_legacy_state) as run:
+                    overwrite=overwrite, state_file=STATE_FILE) as run:
         # 1. pairs (a bad spec or pairs file is refused before the state is written)
         t = time.time()
         pair_spec, pairs = resolve_pairs(opts.pairs, image_dir, names, opts.auto_exhaustive_max)
