@@ -21,7 +21,7 @@ from typing import List
 from . import _options as O
 
 DEFAULT_MATCHERS = "fmrt,sift,disk+lightglue"
-SYNTH, SYNTH_RS = "hpatches-synth", "hpatches-rs"
+SYNTH, SYNTH_RS = "hpatches-synth", "hpatches-rs"  # as fmrt_sfm.eval.run (not imported for the parser)
 
 
 def add_parser(sub):
@@ -63,14 +63,9 @@ def add_parser(sub):
     p.set_defaults(func=run)
 
 
-# the logic lives in fmrt_sfm.eval.run (its Python API); names kept here for older imports
-from ..eval.run import (SYNTH, SYNTH_RS, SYNTHS, matcher_conf, open_dataset, parse_dataset,  # noqa: E402,F401
-                        parse_options)
-
-
 def run(args) -> int:
     from ..eval import report
-    from ..eval.run import evaluate_datasets
+    from ..eval.run import evaluate_datasets, parse_dataset  # the logic lives there (its Python API)
 
     datasets = [parse_dataset(s) for s in args.dataset]
     out = evaluate_datasets(args.task, datasets, args.matchers.split(","), args.out, resize=args.resize,
