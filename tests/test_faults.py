@@ -291,10 +291,10 @@ def test_an_out_that_is_a_file_is_one_line(tmp_path, capsys):
 
 
 def test_a_huge_image_at_full_size_is_refused_with_the_memory_figure(tiny_weights, tmp_path, monkeypatch):
-    import fmrt_sfm.image as image
+    import fmrt_sfm.memory as memory
 
     imgs = _images(tmp_path, 2)
-    monkeypatch.setattr(image, "available_memory", lambda: 8 * 2 ** 20)  # an 8 MiB machine
+    monkeypatch.setattr(memory, "available_memory", lambda: 8 * 2 ** 20)  # an 8 MiB machine
     with pytest.raises(UserError, match=r"01.jpg \(320×240 px\).*needs ≈ \d+ MiB of memory, 8 MiB are available; "
                                         r"pass a smaller --resize"):
         run_match_stage(imgs, "exhaustive", fmrt_conf(tiny_weights), tmp_path / "o", progress=False)
@@ -674,6 +674,6 @@ def test_a_colmap_log_that_is_a_link_is_never_written_through(demo, tmp_path):
     (out / "colmap.log").unlink()
     (out / "colmap.log").symlink_to(sentinel)
     (out / "database.db").write_bytes(b"")  # the database stage runs again and logs COLMAP's output
-    with pytest.raises(UserError, match=r"colmap.log: is a symbolic link; .* never through a link") as e:
+    with pytest.raises(UserError, match=r"colmap.log: is a symbolic link, which fmrt-sfm never writes") as e:
         reconstruct(imgs, out, ReconstructOptions(**DEMO_OPTS), progress=False)
     assert "\n" not in str(e.value) and sentinel.read_text() == "keep me\n"

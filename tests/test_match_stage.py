@@ -57,7 +57,7 @@ def test_files_are_hloc_readable_and_match_the_raw_matches(images, tiny_weights,
     names = ["01.jpg", "02.jpg", "03.jpg", "sub/04.jpg", "sub/05.jpg", "sub/06.jpg"]
     assert r.num_pairs == 15 and r.num_images == 6
     assert h5io.format_version(r.features_path) == h5io.FORMAT_VERSION
-    assert sorted(h5io.list_images(r.features_path)) == names
+    assert sorted(h5io.feature_images(r.features_path)) == names
     assert (tmp_path / "out" / "pairs.txt").read_text().count("\n") == 15
     with h5py.File(r.features_path, "r") as ff, h5py.File(r.matches_path, "r") as mf:  # as hloc reads them
         assert tuple(ff["sub"]["04.jpg"]["image_size"][()]) == (320, 240)
@@ -137,6 +137,10 @@ def test_rerun_is_a_no_op_and_different_inputs_need_overwrite(images, tiny_weigh
     match_images_dir(images, pairs, conf(tiny_weights), out, cell_size=8, overwrite=True, progress=False)
     state = json.loads((out / "match_state.json").read_text())
     assert state["status"] == "done" and state["fingerprint"]["quantization"]["cell_size"] == 8
+    # a state of the release before the shims went (state format 1) is not resumed
+    (out / "match_state.json").write_text(json.dumps({**state, "format": "fmrt-sfm-match/1"}))
+    with pytest.raises(OutputExistsError, match=r"match_state.json: unreadable or foreign match state.*--overwrite"):
+        match_images_dir(images, pairs, conf(tiny_weights), out, cell_size=8, progress=False)
     # hloc files that this stage did not write are never replaced silently
     foreign = tmp_path / "foreign"
     foreign.mkdir()
@@ -155,7 +159,7 @@ def test_a_new_matcher_revision_does_not_resume_into_the_old_ones_pairs(images, 
     f, m = match_images_dir(images, pairs, conf(tiny_weights), out, progress=False)
     before = (f.read_bytes(), m.read_bytes())
     state = json.loads((out / "match_state.json").read_text())
-    assert "revision" not in state["fingerprint"]["matcher"]  # revision 0: earlier runs' fingerprints hold
+    assert state["fingerprint"]["matcher"]["revision"] == 0
     monkeypatch.setattr(FMRTMatcher, "revision", 1)
     with pytest.raises(OutputExistsError, match="differs in matcher.*--overwrite"):
         match_images_dir(images, pairs, conf(tiny_weights), out, progress=False)
@@ -323,7 +327,7 @@ def test_the_documented_call_works_with_a_detector_based_conf_name(images, tmp_p
     """README's `match_images_dir(DIR, "sequential:5", NAME, OUT)` for a detector-based matcher
     (its conf has no quantization keys: the defaults are filled in one place, get_conf)."""
     f, m = match_images_dir(images, "sequential:1", name, tmp_path / "out", progress=False)
-    assert len(h5io.list_pairs(m)) == 5 and len(h5io.list_images(f)) == 6
+    assert len(h5io.list_pairs(m)) == 5 and len(h5io.feature_images(f)) == 6
 
 
 def test_rotation_search_through_the_stage(tmp_path):

@@ -48,7 +48,7 @@ import numpy as np
 
 from ..log import __version__
 from ..errors import UserError
-from ..geometry import colmap_camera
+from ..geometry import angle_error_mat, angle_error_vec, colmap_camera
 from ..io.atomic import atomic_path, file_sha256, write_json_atomic
 
 LABEL_FORMAT = "fmrt-sfm-sfm-labels/2"
@@ -175,10 +175,6 @@ def roll_gt_to_images(poses: Dict[str, np.ndarray], gt: Dict[str, np.ndarray]) -
     return best[2], best[1]
 
 
-def _rot_err(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
-
-
 def model_poses(model: Any) -> Dict[str, np.ndarray]:
     """Image name → 4×4 cam_from_world of every posed image (a COLMAP model folder, a
     ``pycolmap.Reconstruction``, or such a dict already)."""
@@ -201,10 +197,9 @@ def relative_pose_errors(poses: Dict[str, np.ndarray], gt: Dict[str, np.ndarray]
         for b in names[i + 1:]:
             Ts = poses[b] @ np.linalg.inv(poses[a])
             Tg = gt[b] @ np.linalg.inv(gt[a])
-            er = _rot_err(Ts[:3, :3].T @ Tg[:3, :3])
-            ts, tg = Ts[:3, 3], Tg[:3, 3]
-            cos = float(np.dot(ts, tg) / max(np.linalg.norm(ts) * np.linalg.norm(tg), 1e-12))
-            et = float(np.degrees(np.arccos(np.clip(abs(cos), -1, 1))))  # sign-free, as LoFTR's metric
+            er = angle_error_mat(Ts[:3, :3], Tg[:3, :3])
+            et = angle_error_vec(Ts[:3, 3], Tg[:3, 3])
+            et = min(et, 180.0 - et) if np.isfinite(et) else 90.0  # sign-free, as LoFTR's metric; no baseline: 90°
             out[(a, b)] = out[(b, a)] = max(er, et)
     return out
 
@@ -488,7 +483,7 @@ def compact_label_set(labels: Path) -> Dict[str, Tuple[int, int]]:
     return out
 
 
-# The declared split of ../shared/data/train_multiview (docs/training.md). Same-place scenes stay
+# The declared split of the shared data's train_multiview/ (docs/training.md). Same-place scenes stay
 # together (the two Herz-Jesu captures; the two castle captures).
 VALIDATION_SCENES = ("strecha_herz_jesus_p8", "strecha_herz_jesus_p25", "alicevision_buddha",
                      "vggsfm_british_museum", "mast3r_nle_tower")
@@ -602,10 +597,10 @@ def _rule_scenes(root: Path, rep, max_decode=None, scenes: Optional[str] = None,
         names = [s.strip() for s in scenes.split(",")] if scenes else list_scenes(root)
     except UserError as e:
         return [Problem(str(root), str(e).split(": ", 1)[-1])]
-    from ..image import walk_images
+    from ..pairs import list_images
 
     return [Problem(str(root / s / "images"), "fewer than 2 images") for s in names
-            if len(walk_images(root / s / "images")[0]) < 2]
+            if not (root / s / "images").is_dir() or len(list_images(root / s / "images", allow_empty=True)) < 2]
 
 
 def _rule_labels(root: Path, rep, max_decode=None, **opts) -> List[Problem]:

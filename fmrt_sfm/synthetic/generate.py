@@ -33,24 +33,32 @@ from ..log import logger
 from ..errors import UserError
 from .render import View, covisible, covisible_share, photometric_rgb, render, visibility
 from .scene import Camera, Scene, build_scene, intrinsics, look_at, plane_scene, room_scene, yaw_pitch_rotation
-from ..io.paths import SHARED_DATA
+from ..io.paths import DATA_ENV, data_dir
 from .textures import PhotoPool, TextureFactory, list_photos
 from .writers import (atomic_dir, write_colmap_model, write_hpatches_sequence, write_inloc_alignment,
-                      write_depth_h5, write_image, write_inloc_cutout, write_megadepth_scene, write_poses)
+                      write_depth_h5, write_image, write_inloc_cutout, write_megadepth_scene)
+from ..poses import Pose, write_poses
 
-# the project's photo pool: $FMRT_SHARED_DATA/photos, else ../shared/data/photos next to the repo
-DEFAULT_PHOTOS = SHARED_DATA / "photos"
+
+def default_photos() -> Optional[Path]:
+    """The project's photo pool, ``$FMRT_SHARED_DATA/photos``, where the variable is set."""
+    d = data_dir()
+    return None if d is None else d / "photos"
 
 
 def texture_factory(photos, max_side: int = 1024, size: int = 256) -> TextureFactory:
-    """``photos``: folder of real photos, None for the default pool if present, or "none"."""
+    """``photos``: folder of real photos, None for the default pool (:func:`default_photos`) if
+    present, or "none"."""
     if photos is not None and str(photos).lower() == "none":
         return TextureFactory(None, size=size)
     if photos is None:
-        if not DEFAULT_PHOTOS.is_dir():
-            logger.warning("no photo pool at %s: procedural textures only (pass --photos DIR)", DEFAULT_PHOTOS)
+        default = default_photos()
+        if default is None or not default.is_dir():
+            logger.warning("no photo pool (%s): procedural textures only (pass --photos DIR, or set %s to the "
+                           "folder holding photos/)", f"{DATA_ENV} unset" if default is None else f"no {default}",
+                           DATA_ENV)
             return TextureFactory(None, size=size)
-        photos = DEFAULT_PHOTOS
+        photos = default
     return TextureFactory(PhotoPool(list_photos(Path(photos)), max_side=max_side), size=size)
 
 
@@ -356,7 +364,7 @@ def generate_inloc(out, seed: int = 0, scans: int = 2, yaw_step: int = 60, pitch
     qnums = np.sort(rng_names.choice(np.arange(1, 10000), n_q_total, replace=False))
     order = rng_names.permutation(n_q_total)  # interleave floors and kinds in the numbering
     qnames = [f"IMG_{qnums[order[k]]:04d}.JPG" for k in range(n_q_total)]
-    poses, qrows, pairs_lines = [], [], []
+    poses, floors, qrows, pairs_lines = {}, {}, [], []
     with atomic_dir(Path(out), overwrite) as tmp:
         qk = 0
         for fi, floor in enumerate(INLOC_FLOORS):
@@ -407,7 +415,7 @@ def generate_inloc(out, seed: int = 0, scans: int = 2, yaw_step: int = 60, pitch
                 rgb = photometric_rgb(rgb, rng, 0.8)
                 write_image(tmp / "query" / "iphone7" / name, rgb, quality=92)
                 write_depth_h5(tmp / "query" / "depth" / (Path(name).stem + ".h5"), v.depth)
-                poses.append((name, cam.R, cam.t, floor))
+                poses[name], floors[name] = Pose(cam.R, cam.t), floor
                 if kind == "unmatchable":
                     qrows.append(name)
                 shares = [(covisible_share(v, cv, 8), rel) for rel, cv in cut_views]
@@ -416,7 +424,7 @@ def generate_inloc(out, seed: int = 0, scans: int = 2, yaw_step: int = 60, pitch
                 info["queries"].append({"name": name, "floor": floor, "kind": kind, "retrieved": len(ranked)})
             info["floors"][floor] = floor_info
             logger.info("inloc %s: %d scans, %d cutouts", floor, len(scan_ids), floor_info["cutouts"])
-        write_poses(tmp / "query" / "gt_poses.txt", poses)
+        write_poses(tmp / "query" / "gt_poses.txt", poses, labels=floors)
         (tmp / "query" / "unmatchable.txt").write_text("".join(f"{n}\n" for n in qrows))
         (tmp / f"pairs-query-covis{topk}.txt").write_text("\n".join(pairs_lines) + "\n")
         _summary(tmp, info)
