@@ -57,6 +57,7 @@ def test_chunks_keep_pairs_of_an_image_together():
     assert chunks[0] == [("a", "b"), ("a", "c")]
 
 
+@pytest.mark.slow
 def test_sift_on_a_local_cluster_writes_the_same_files(client, tmp_path):
     one = run_match_stage(LUND, "exhaustive", SIFT, tmp_path / "one", progress=False)
     two = run_match_stage(LUND, "exhaustive", SIFT, tmp_path / "two", progress=False, client=client)
@@ -65,6 +66,7 @@ def test_sift_on_a_local_cluster_writes_the_same_files(client, tmp_path):
     assert one.num_pairs == two.num_pairs == 28
 
 
+@pytest.mark.slow
 def test_fmrt_on_a_local_cluster_matches_within_float_tolerance(client, tiny_weights, tmp_path):
     conf = {"model": {"name": "fmrt", "weights": str(tiny_weights)}, "preprocessing": {"resize_max": 320}}
     run_match_stage(LUND, "sequential:2", conf, tmp_path / "one", progress=False)
@@ -93,6 +95,7 @@ def _cli(*args):
     return [sys.executable, "-m", "fmrt_sfm", "match", *map(str, args)]
 
 
+@pytest.mark.slow
 def test_killing_a_worker_mid_run_still_writes_every_pair_once(tmp_path):
     """A worker process killed while it holds tasks: the scheduler reruns them elsewhere."""
     import threading
@@ -133,6 +136,7 @@ def test_killing_a_worker_mid_run_still_writes_every_pair_once(tmp_path):
     assert len(keys) == len(set(keys)) == 66
 
 
+@pytest.mark.slow
 def test_a_killed_head_resumes_with_the_same_files(tiny_weights, tmp_path):
     imgs = tmp_path / "imgs"
     shutil.copytree(LUND, imgs)

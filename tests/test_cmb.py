@@ -385,6 +385,7 @@ def _run_memory_script(rows: int, chunk: int, c: int = 128, seed: int = 0, timeo
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_chunked_matcher_memory_at_1600px():
     """B = all 200×150 cells of a 1600×1200 image (C = 128); A = 3072 cells of another one.
 

@@ -34,6 +34,7 @@ def test_the_keypoints_matched_in_most_pairs_are_kept():
     assert get_m("b", "c").tolist() == [[1, 0]]
 
 
+@pytest.mark.slow
 def test_a_capped_reconstruction_holds_at_most_n_keypoints_per_image(tmp_path):
     out = tmp_path / "rec"
     s = reconstruct(LUND, out, ReconstructOptions(matcher="sift", pairs="exhaustive", max_keypoints=300),

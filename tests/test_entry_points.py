@@ -33,6 +33,7 @@ def images(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", MATCHERS)
 def test_match_images_takes_any_matcher_name_or_conf(name, images):
     _skip_absent(name)
@@ -46,6 +47,7 @@ def test_match_images_takes_any_matcher_name_or_conf(name, images):
     assert np.allclose(m2["keypoints0"], m["keypoints0"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", MATCHERS)
 def test_match_images_dir_and_reconstruct_take_any_matcher_name(name, images, tmp_path):
     _skip_absent(name)

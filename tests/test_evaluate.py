@@ -180,6 +180,7 @@ def _pose_oracle(samples):
     return match
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("frame", ["original", "resized"])
 def test_runner_pose_oracle_scores_perfectly(frame):
     samples = _pose_samples()
@@ -197,6 +198,7 @@ def test_runner_pose_oracle_scores_perfectly(frame):
     assert all(r["time_s"] >= 0 and r["peak_rss_mb"] > 0 for r in oracle.records)
 
 
+@pytest.mark.slow
 def test_runner_homography_oracle_and_splits(shared_data):
     ds = S.HPatchesSynthDataset(shared_data, max_sequences=2)
     samples = list(ds)
@@ -231,6 +233,7 @@ def _cli(argv):
     return main(argv)
 
 
+@pytest.mark.slow
 def test_cli_pose_scannet_sift_two_pairs(shared_data, tmp_path, capsys):
     root = shared_data / "eval" / "scannet"
     out = tmp_path / "ev"
@@ -267,6 +270,7 @@ def test_cli_pose_scannet_sift_two_pairs(shared_data, tmp_path, capsys):
     assert (out / "pose-scannet.json").read_bytes() == before
 
 
+@pytest.mark.slow
 def test_cli_homography_graffiti_sift_is_accurate(shared_data, tmp_path, capsys):
     root = shared_data / "eval" / "homography" / "graffiti"
     out = tmp_path / "ev"
@@ -279,6 +283,7 @@ def test_cli_homography_graffiti_sift_is_accurate(shared_data, tmp_path, capsys)
     assert rec["mma"][2] > 0.7
 
 
+@pytest.mark.slow
 def test_cli_resume_reuses_finished_pairs(shared_data, tmp_path, capsys):
     out = tmp_path / "ev"
     args = ["evaluate", "homography", "--dataset", f"hpatches-synth:{shared_data}", "--synth-sequences", "1",

@@ -165,6 +165,7 @@ def test_bad_files_and_arguments_are_one_clear_error(tmp_path):
     assert parse_thresholds(None) == ((0.25, 10.0), (0.5, 10.0), (1.0, 10.0))
 
 
+@pytest.mark.slow
 def test_cli_prints_the_table_and_reports_errors_in_one_line(tmp_path):
     gt = {k: v[0] for k, v in GT.items()}
     write_poses(tmp_path / "gt.txt", gt, labels={k: v[1] for k, v in GT.items()})

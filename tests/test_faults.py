@@ -64,6 +64,7 @@ ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 # -- --overwrite removes only what the stage wrote ------------------------------------------------
+@pytest.mark.slow
 def test_reconstruct_overwrite_into_the_images_parent_keeps_every_input(tmp_path):
     scene = tmp_path / "scene"
     imgs = _images(scene, 8)
@@ -99,6 +100,7 @@ def test_overwrite_never_removes_an_input_inside_an_output(tmp_path):
 
 
 # -- one writer per output folder ---------------------------------------------------------------
+@pytest.mark.slow
 def test_a_second_match_run_into_a_busy_folder_is_refused_and_the_first_result_stays(tiny_weights, tmp_path):
     imgs = _images(tmp_path, 8)
     out = tmp_path / "out"
@@ -310,6 +312,7 @@ def test_a_garbage_weights_file_is_one_short_line_without_torch_advice(tmp_path,
     assert len(line) < 400
 
 
+@pytest.mark.slow
 def test_sigterm_ends_cleanly_and_the_run_resumes(tiny_weights, tmp_path):
     imgs = _images(tmp_path, 8)
     out = tmp_path / "out"
@@ -326,6 +329,7 @@ def test_sigterm_ends_cleanly_and_the_run_resumes(tiny_weights, tmp_path):
     assert subprocess.run(cmd, env=ENV, capture_output=True, timeout=300).returncode == 0
 
 
+@pytest.mark.slow
 def test_disk_full_names_the_file_and_the_free_space(tmp_path):
     imgs = _images(tmp_path, 3)
     out = tmp_path / "out"
@@ -470,6 +474,7 @@ def _demo_cli(imgs, out, *extra):
 
 @pytest.mark.parametrize("name,how", [("points3D.bin", "empty"), ("images.bin", "mid"), ("cameras.bin", "last-byte"),
                                       ("frames.bin", "header"), ("points3D.bin", "last-byte")])
+@pytest.mark.slow
 def test_a_damaged_model_in_out_is_mapped_again(demo, tmp_path, name, how):
     imgs, out, s = _demo_copy(demo, tmp_path)
     good = _model_bytes(out / "model")
@@ -483,6 +488,7 @@ def test_a_damaged_model_in_out_is_mapped_again(demo, tmp_path, name, how):
     assert json.loads((out / "summary.json").read_text())["images_registered"] == s["images_registered"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", ["empty", "mid", "foreign"])
 def test_a_damaged_or_foreign_database_in_out_is_built_again(demo, tmp_path, how, caplog):
     from fmrt_sfm.sfm import colmap as C
@@ -590,6 +596,7 @@ def _free_mb(line: str) -> float:
     return float(m.group(1))
 
 
+@pytest.mark.slow
 def test_a_full_disk_before_the_database_stage_is_one_line_not_an_abort(demo, small_disk, tmp_path):
     imgs = demo[0]
     disk = small_disk("320k")  # COLMAP's image import aborted (SIGABRT, nothing printed) on this disk
@@ -614,6 +621,7 @@ def test_colmap_aborting_inside_the_log_redirect_still_reports_on_stderr(demo, s
     assert "Fatal Python error: Aborted" in r.stderr and "create_database" in r.stderr
 
 
+@pytest.mark.slow
 def test_a_full_disk_during_the_model_write_leaves_no_short_file(demo, small_disk, tmp_path):
     imgs = demo[0]
     disk = small_disk("8m")

@@ -88,6 +88,7 @@ def _one_line(e: Exception, folder: Path) -> None:
 @SETTINGS
 @given(which=st.sampled_from(["reconstruct", "rig"]), name=st.sampled_from(BIN),
        where=st.sampled_from(["header", "mid", "end"]), frac=st.floats(0, 1))
+@pytest.mark.slow
 def test_a_cut_binary_model_file_is_refused_before_pycolmap_reads_it(models, which, name, where, frac):
     with tempfile.TemporaryDirectory() as d:
         m = _copy(models[which], Path(d) / "m", ".bin")

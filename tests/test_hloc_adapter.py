@@ -100,6 +100,7 @@ def _load(hloc_pkg, name, **model_conf):
     return Model({**conf["model"], **model_conf}).eval()
 
 
+@pytest.mark.slow
 def test_fmrt_rot_conf_matches_a_query_turned_by_a_quarter(hloc_pkg, test_data):
     """hloc's `fmrt_rot` conf (shipped weights) on a query photo turned by 90°: its refined
     keypoints0, turned back, agree with the upright pair's epipolar geometry, and it finds many
@@ -139,6 +140,7 @@ def test_fmrt_rot_conf_matches_a_query_turned_by_a_quarter(hloc_pkg, test_data):
     assert consistent(bad) < 0.5 * consistent(out)
 
 
+@pytest.mark.slow
 def test_fmrt_conf_searches_scale_as_fmrt_sfms_fmrt_conf(hloc_pkg, test_data):
     """hloc's `fmrt` conf (shipped weights) on a query that is a 2× zoom of the reference: the
     scale search finds the zoom (refined keypoints0 in the query, grid keypoints1 in the

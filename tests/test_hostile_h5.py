@@ -122,6 +122,7 @@ BOUNDS = ["index-2^31-1", "matches0-longer-than-keypoints", "keypoints-cut-to-10
 
 # "agrees": the folder's state records the altered files (a folder copied as a whole, mtimes
 # kept); "stale": they changed since the state was written, so the match stage re-reads them in full
+@pytest.mark.slow
 @pytest.mark.parametrize("case, state", [(c, "agrees") for c in STORAGE + BOUNDS] + [(c, "stale") for c in STORAGE])
 def test_an_altered_matches_folder_is_refused_in_one_line(matched, sentinel, tmp_path, case, state):
     images, src = matched

@@ -39,6 +39,7 @@ def _pairs(test_data):
 
 @pytest.mark.parametrize("ours, hloc_name", [("fmrt", "fmrt"),
                                              pytest.param("fmrt-guided", "fmrt_guided", marks=pytest.mark.slow)])
+@pytest.mark.slow
 def test_plugin_hloc_adapter_and_api_give_identical_matches(hloc_pkg, test_data, ours, hloc_name):
     if not DEFAULT_WEIGHTS.is_file():
         pytest.skip(f"shipped FMRT weights {DEFAULT_WEIGHTS} not in this checkout")

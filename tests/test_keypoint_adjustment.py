@@ -208,6 +208,7 @@ def lund4(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow
 def test_match_stage_moves_keypoints_within_max_error_and_keeps_the_matches(lund4, tmp_path):
     """The shipped fmrt conf with and without the adjustment on 4 real frames: same keypoint ids and
     matches, keypoints within max_error of the cells', the state names the step (photometric or None)."""

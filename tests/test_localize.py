@@ -75,6 +75,7 @@ def _check_run(res, root, min_share):
     return rep
 
 
+@pytest.mark.slow
 def test_sift_localizes_the_rendered_duc1_duc2_queries(sift_run, inloc):
     res = sift_run
     rep = _check_run(res, inloc, SIFT_MIN_SHARE)
@@ -99,6 +100,7 @@ def test_sift_localizes_the_rendered_duc1_duc2_queries(sift_run, inloc):
     assert all(not ln.startswith("query/") for ln in lines)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason=f"shipped FMRT weights not present ({DEFAULT_WEIGHTS})")
 def test_fmrt_localizes_the_rendered_duc1_duc2_queries(inloc, tmp_path):
     # CPU budget: FMRT at 480 px on each query's 3 best-ranked cutouts (the file is ranked)
@@ -137,6 +139,7 @@ def test_pnp_inlier_ratio_rejects_chance_consensus():
     assert absolute_pose(x[:150], X[:150], cam, 4.0, min_inliers=12, min_inlier_ratio=0.15).success
 
 
+@pytest.mark.slow
 def test_cli_resumes_the_same_run_and_prints_the_duc_table(sift_run, inloc):
     r = subprocess.run([sys.executable, "-m", "fmrt_sfm", "localize", "--inloc", str(inloc), "--matcher", "sift",
                         "--pairs", str(inloc / PAIRS), "--out", str(sift_run.out), "--no-progress",
@@ -157,6 +160,7 @@ def test_cli_resumes_the_same_run_and_prints_the_duc_table(sift_run, inloc):
         np.testing.assert_allclose(again[k].matrix, sift_run.poses[k].matrix, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_a_state_of_an_earlier_release_is_refused(sift_run, inloc, tmp_path):
     """A localize state of the release before the shims went (state format 2, or the log-format
     state before fmrt_sfm.io.stage) is not resumed: one line, --overwrite to start again."""
@@ -217,6 +221,7 @@ def test_a_corrupt_query_and_a_broken_scan_do_not_stop_the_batch(sift_run, inloc
     assert dp < 0.01 and dr < 0.1
 
 
+@pytest.mark.slow
 def test_missing_scans_and_mismatched_names_are_clear_errors(inloc, tmp_path):
     root = tmp_path / "inloc"
     shutil.copytree(inloc, root)

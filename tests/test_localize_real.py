@@ -25,6 +25,7 @@ from fmrt_sfm.localize.run import OK, STATUSES
 LEFT_OUT = ("100_7103.JPG", "100_7107.JPG")
 
 
+@pytest.mark.slow
 @pytest.mark.shared
 def test_sceaux_views_left_out_of_the_model_localize_at_their_reference_poses(shared_data, tmp_path):
     from fmrt_sfm.datasets.multiview import MultiViewDataset
@@ -94,6 +95,7 @@ def test_exif_camera_of_a_real_photo(shared_data):
     assert abs(cam.params[0] - 2905.88) / 2905.88 < 0.03  # K.txt's focal length, from EXIF alone
 
 
+@pytest.mark.slow
 @pytest.mark.shared
 def test_7scenes_query_sequences_against_the_rgbd_mapping_sequences(shared_data, tmp_path):
     from fmrt_sfm.datasets import rgbd7scenes as S

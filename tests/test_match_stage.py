@@ -94,6 +94,7 @@ def test_kept_raw_pairs_survive_a_repeated_up_to_date_run(images, tiny_weights, 
     assert "raw pairs were not kept" in caplog.text
 
 
+@pytest.mark.slow
 def test_backbone_runs_once_per_image(images, tiny_weights, tmp_path):
     from fmrt_sfm.weights import load_model
 
@@ -216,6 +217,7 @@ def _cli(args):
     return [sys.executable, "-m", "fmrt_sfm", "match", *map(str, args)]
 
 
+@pytest.mark.slow
 def test_kill9_then_resume_gives_the_same_files(tiny_weights, tmp_path):
     imgs = tmp_path / "imgs"
     shutil.copytree(LUND, imgs)  # 8 images → 28 pairs
@@ -330,6 +332,7 @@ def test_the_documented_call_works_with_a_detector_based_conf_name(images, tmp_p
     assert len(h5io.list_pairs(m)) == 5 and len(h5io.feature_images(f)) == 6
 
 
+@pytest.mark.slow
 def test_rotation_search_through_the_stage(tmp_path):
     """fmrt-rot in the stage: a frame turned upside down is matched (refined points land in the
     turned image's own pixels), and spilling the per-image features to disk changes nothing."""
@@ -359,6 +362,7 @@ def test_rotation_search_through_the_stage(tmp_path):
             assert inl.mean() > 0.5, (a, b, inl.mean())
 
 
+@pytest.mark.slow
 def test_scale_search_through_the_stage(tmp_path):
     """fmrt-rs in the stage: a 2× zoom of a frame is matched at the right scale (its points land
     in its own pixels), and spilling the per-image features (with the shrunk-view descriptors)

@@ -286,6 +286,7 @@ def test_rescaled_maps_points_back_through_the_preprocessed_scale():
         assert torch.allclose(back, torch.tensor([201.5, 101.5]), atol=0.3), (f, back)
 
 
+@pytest.mark.slow
 def test_fmrt_scale_search_matches_a_photo_zoomed_by_two(test_data):
     """Image 1 a 2× zoom of image 0's centre: fmrt-rs picks the 2× view (and no rescale for two
     same-scale frames), whichever side the zoom is on, and its matches follow the true
@@ -383,6 +384,7 @@ def test_search_reuses_the_backbones_trunk_pass_on_the_upright_image(test_data):
         assert torch.equal(f["rot_desc"], alone["rot_desc"]) and torch.equal(f["rot_mask"], alone["rot_mask"])
 
 
+@pytest.mark.slow
 def test_fmrt_bf16_precision_stays_close_to_fp32_and_is_checked():
     """``precision: bf16`` (autocast on the backbone, bf16 weights in the RecFormer layers) gives nearly the float32
     matches: the same image-0 cells and refined points within a small fraction of a pixel, with

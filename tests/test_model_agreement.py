@@ -172,6 +172,7 @@ def _compare(capsys, *argv):
     return rc, out, err
 
 
+@pytest.mark.slow
 def test_compare_scores_a_sift_model_against_the_true_cameras(room, tmp_path, capsys):
     gt, rec, s = room
     # a reconstruct output folder stands for its model/; --json is strict JSON
@@ -195,6 +196,7 @@ def test_compare_scores_a_sift_model_against_the_true_cameras(room, tmp_path, ca
     assert rc == 0 and "pose AUC@5/10/20: 100.0 / 100.0 / 100.0" in text  # a model against itself
 
 
+@pytest.mark.slow
 def test_compare_names_the_turned_camera_and_the_missing_one(room, tmp_path, capsys):
     cams = _cameras(pycolmap.Reconstruction(str(room[0])))
     names = sorted(cams)
@@ -233,7 +235,7 @@ def test_compare_refuses_bad_input_in_one_line_before_writing(room, tmp_path, ca
     reference_model_from_poses(renamed, {f"other_{n}": c for n, c in cams.items()})
     cases = [([tmp_path / "nope", "--reference", model], f"{tmp_path / 'nope'}: model folder not found"),
              ([model, "--reference", tmp_path / "empty"], f"{tmp_path / 'empty'}: no COLMAP model"),
-             ([trunc, "--reference", model], f"{trunc}: COLMAP model does not load"),
+             ([trunc, "--reference", model], f"{trunc}/images.bin: damaged COLMAP model file"),
              ([model, "--reference", tmp_path / "one"], "the reference has 1 posed image(s); at least 2 are needed"),
              ([model, "--reference", renamed], f"is in {renamed}; compare models of the same photos"),
              ([model, "--reference", model, "--database", tmp_path / "no.db"],

@@ -34,6 +34,7 @@ def test_every_block_is_marked_or_runs():
     assert marks and all(m == "" or m.startswith(("skip (", "run")) for m in marks), marks
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("lang,code,mark", blocks())
 def test_readme_block(lang, code, mark, tmp_path):
     if mark.startswith("skip"):

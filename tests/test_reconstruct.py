@@ -36,6 +36,7 @@ def room(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_sift_reconstruction_of_a_rendered_room_matches_the_true_cameras(room, tmp_path):
     out = tmp_path / "rec"
     s = reconstruct(room / "images", out, ReconstructOptions(matcher="sift", pairs="exhaustive"), progress=False)
@@ -52,6 +53,7 @@ def test_sift_reconstruction_of_a_rendered_room_matches_the_true_cameras(room, t
     assert json.loads((out / "summary.json").read_text())["images_registered"] == 10
 
 
+@pytest.mark.slow
 def test_rerun_reuses_finished_stages_and_other_options_need_overwrite(room, tmp_path, caplog):
     out = tmp_path / "rec"
     opts = ReconstructOptions(matcher="sift", pairs="sequential:3")
@@ -81,6 +83,7 @@ def test_rerun_reuses_finished_stages_and_other_options_need_overwrite(room, tmp
             reconstruct(room / "images", out, ReconstructOptions(matcher="sift", pairs="exhaustive"), progress=False)
 
 
+@pytest.mark.slow
 def test_known_pose_triangulation_keeps_the_cameras_and_fits_them(room, tmp_path):
     ref_dir = room / "sparse" / "0"
     out = tmp_path / "tri"
@@ -127,6 +130,7 @@ def _limit_memory():
 
 @pytest.mark.parametrize("name,how", [("points3D.bin", "empty"), ("images.bin", "mid"), ("cameras.bin", "last-byte"),
                                       ("points3D.bin", "last-byte")])
+@pytest.mark.slow
 def test_a_damaged_reference_is_one_line_before_any_work(room, tmp_path, name, how):
     ref = tmp_path / "ref"
     shutil.copytree(room / "sparse" / "0", ref)
@@ -140,6 +144,7 @@ def test_a_damaged_reference_is_one_line_before_any_work(room, tmp_path, name, h
     assert not (tmp_path / "o").exists()  # refused before any stage started
 
 
+@pytest.mark.slow
 def test_unrelated_photos_fail_at_verification_with_a_message(tmp_path):
     imgs = tmp_path / "imgs"
     imgs.mkdir()
@@ -210,6 +215,7 @@ def _reference_centres(cams, names):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.shared
 def test_sift_reconstructs_sceaux_close_to_the_reference_poses(shared_data, tmp_path):
     imgs, poses = _sceaux(shared_data, tmp_path, 1000)
@@ -221,6 +227,7 @@ def test_sift_reconstructs_sceaux_close_to_the_reference_poses(shared_data, tmp_
     assert len(err) == 11 and max(err.values()) < 0.02 * _extent(ref)
 
 
+@pytest.mark.slow
 @pytest.mark.shared
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="shipped FMRT weights not present")
 def test_fmrt_reconstructs_sceaux_close_to_the_reference_poses(shared_data, tmp_path):
@@ -237,6 +244,7 @@ def test_fmrt_reconstructs_sceaux_close_to_the_reference_poses(shared_data, tmp_
     assert np.median(list(err.values())) < 0.03 * _extent(ref) and max(err.values()) < 0.08 * _extent(ref)
 
 
+@pytest.mark.slow
 def test_reconstruct_decodes_each_image_once_in_full(room, tmp_path, monkeypatch):
     """Our code decodes each photo once at full size (feature extraction) plus once at 1/8 size (the
     up-front readability check); COLMAP's own reads (database import, point colours) are separate."""
@@ -265,6 +273,7 @@ def test_reconstruct_decodes_each_image_once_in_full(room, tmp_path, monkeypatch
     assert calls == {"full": 10, "reduced": 10}
 
 
+@pytest.mark.slow
 def test_geometric_verification_is_reproducible(tmp_path):
     """Two verifications of the same matches keep the same inliers on every pair (COLMAP's RANSAC
     draws afresh by default; with FMRT's matches on these frames two runs differed on most pairs)."""
@@ -294,6 +303,7 @@ def test_geometric_verification_is_reproducible(tmp_path):
     assert inliers[0] == inliers[1]
 
 
+@pytest.mark.slow
 def test_single_threaded_mapping_is_bit_reproducible(tmp_path):
     """`--mapping-threads 1`: two reconstructions of the same matches give the same model."""
     lund = Path(__file__).parent / "data" / "lund_320"

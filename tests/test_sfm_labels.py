@@ -109,6 +109,7 @@ def test_compare_with_gt_is_zero_for_a_similar_copy_and_sees_a_wrong_camera():
     assert compare_with_gt(bad, gt)["rel_pose_auc"][0] < 70
 
 
+@pytest.mark.slow
 def test_label_command_writes_a_checked_label_set(labels, mv_root):
     out, index = labels
     root, true = mv_root
@@ -141,6 +142,7 @@ def test_label_command_refuses_a_root_without_scenes(tmp_path):
         label_scenes(tmp_path, tmp_path / "out", matcher="sift", progress=False)
 
 
+@pytest.mark.slow
 def test_real_pairs_carry_label_warps_that_agree_with_the_true_geometry(labels, mv_root):
     from fmrt_sfm.training.real_pairs import SfMLabelPairs
     from fmrt_sfm.training.supervision import coarse_supervision

@@ -174,6 +174,7 @@ def _as_written_before_compaction(src: Path, dst: Path) -> None:
                 g["images"][str(k)].create_dataset("reprojection", data=np.asarray(im.reprojection, np.float64))
 
 
+@pytest.mark.slow
 def test_compact_labels_keep_what_readers_see_and_the_index_in_step(tmp_path):
     from fmrt_sfm.datasets.sfm_labels import SceneLabels, compact_label_set, read_index
     from fmrt_sfm.io.atomic import file_sha256
@@ -234,6 +235,7 @@ def tree(room, tmp_path_factory):
     return repo, root, r.stdout
 
 
+@pytest.mark.slow
 def test_pack_holds_downscaled_photos_a_config_inside_the_tree_and_states_its_sizes(tree):
     repo, root, stdout = tree
     pack = repo / "pack"
@@ -256,6 +258,7 @@ def test_pack_holds_downscaled_photos_a_config_inside_the_tree_and_states_its_si
     assert ignored.startswith("!!")  # the pack is ignored: it travels only when a call carries it
 
 
+@pytest.mark.slow
 def test_pack_refuses_a_budget_it_cannot_fit_and_writes_nothing(tree):
     repo, root, _ = tree
     args = ["train-pack", "--labels", "data/labels/room", "--images", str(root), "--photos", "tests/data/photos",
@@ -275,6 +278,7 @@ def test_pack_refuses_a_budget_it_cannot_fit_and_writes_nothing(tree):
     assert r.returncode == 2 and "not ignored" in r.stderr and not (repo / "data" / "not_ignored").exists()
 
 
+@pytest.mark.slow
 def test_run_sh_smoke_trains_from_the_pack_alone_without_pycolmap_and_resumes(tree, minimal_python, tmp_path):
     """`bash pack/run.sh --smoke` in the copy, in a Python with only torch, numpy, h5py and OpenCV,
     with no ../shared and FMRT_SHARED_DATA unset; then a second call resumes from the returned
@@ -329,6 +333,7 @@ def test_run_sh_smoke_trains_from_the_pack_alone_without_pycolmap_and_resumes(tr
 
 
 # -- downscaled photos keep the labels' pixels ---------------------------------------------------
+@pytest.mark.slow
 def test_a_downscaled_pack_shows_the_labelled_pixels_where_the_full_photos_do(tree, tmp_path):
     """The real-pair source on the pack's 320 px copies: the same warps and labels as on the
     640 px photos, and the warped images line up with the full-size ones to a fraction of a pixel."""
@@ -428,6 +433,7 @@ def test_cosine_time_schedule_warms_up_each_run_and_ends_at_its_floor(tmp_path):
         _tiny_cfg(tmp_path, lr_schedule="cosine_time")
 
 
+@pytest.mark.slow
 def test_the_cpu_preset_trains_under_bf16_autocast(tree):
     """The window trains in bf16 autocast; CPU autocast runs the same dtype paths (the loss, the
     supervision and the fine stage in mixed precision): finite losses and gradients that agree
@@ -462,6 +468,7 @@ def test_the_cpu_preset_trains_under_bf16_autocast(tree):
 
 
 # -- back on the CPU: score, and ship only a winner -------------------------------------------------
+@pytest.mark.slow
 def test_train_score_ships_weights_only_when_they_win(tree, tmp_path):
     """`fmrt-sfm train score` in the copy of the tree (its shipped weights are the copy's): weights
     that beat the ones named by --against by the margin are shipped with their scores in the card;

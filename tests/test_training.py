@@ -44,6 +44,7 @@ def test_homographic_pairs_are_deterministic_and_consistent():
     assert (w - jc).abs().max() <= 4.0 + 1e-4
 
 
+@pytest.mark.slow
 def test_loss_decreases_when_fitting_one_batch():
     torch.manual_seed(0)
     cfg = get_config("tiny")
@@ -153,6 +154,7 @@ def test_resume_refuses_a_different_model_config(tmp_path):
         train(_cfg(tmp_path / "r", max_steps=4, model_overrides={"l1": 2}))
 
 
+@pytest.mark.slow
 def test_two_gloo_processes_agree(tmp_path):
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29533",

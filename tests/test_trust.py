@@ -374,6 +374,7 @@ def test_inloc_mat_and_megadepth_depth_files_never_read_another_file(tmp_path, e
     assert "external link" in _one_line(e.value)
 
 
+@pytest.mark.slow
 def test_colmap_logs_into_out_and_writes_no_log_files_elsewhere(tmp_path):
     """glog (inside pycolmap) would write .INFO/.WARNING files into $TMPDIR; the run's COLMAP lines,
     INFO included (registrations, structure-less fallbacks), go to OUT/colmap.log instead."""
