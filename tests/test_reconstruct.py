@@ -318,3 +318,25 @@ def test_single_threaded_mapping_is_bit_reproducible(tmp_path):
         sparse = tmp_path / f"r{i}" / "sparse"
         models.append({str(p.relative_to(sparse)): p.read_bytes() for p in sorted(sparse.rglob("*.bin"))})
     assert models[0] and models[0] == models[1]
+
+
+def test_a_per_pair_matcher_on_a_sequence_maps_with_the_sequence_order_first(tmp_path):
+    """(#41) FMRT on numbered frames starts with forward motion and distortion held (one attempt on
+    Lund instead of 2-4, no structure-less storm); SIFT, and any matcher on unordered photos, keep
+    COLMAP's defaults first. The fallback itself is set, not left to pycolmap's default."""
+    from fmrt_sfm.matchers.registry import conf_for
+    from fmrt_sfm.sfm import colmap as C
+    from fmrt_sfm.sfm.reconstruct import per_pair_cost
+
+    assert per_pair_cost(conf_for("fmrt")) and not per_pair_cost(conf_for("sift"))
+    assert C.SEQUENCE_ORDER[0] == "forward-motion-fixed-distortion"
+    assert sorted(C.SEQUENCE_ORDER) == sorted(a["name"] for a in C.MAPPING_ATTEMPTS)
+    lund = Path(__file__).parent / "data" / "lund_320"
+    out = tmp_path / "rec"
+    reconstruct(lund, out, ReconstructOptions(matcher="sift", pairs="exhaustive"), progress=False)
+    state = json.loads((out / "reconstruct_state.json").read_text())
+    assert state["mapping_attempts"][0]["name"] == "colmap-defaults"  # SIFT: COLMAP's defaults first
+    log = []
+    C.map_scene(out / "database.db", lund, tmp_path / "sparse", attempts_log=log, order=C.SEQUENCE_ORDER)
+    assert log[0]["name"] == "forward-motion-fixed-distortion"
+    assert "Registering image" in (tmp_path / "colmap.log").read_text()

@@ -299,17 +299,28 @@ MAPPING_ATTEMPTS = (
     {"name": "forward-motion-fixed-distortion", "init_max_forward_motion": 1.0, "init_min_tri_angle": 8.0,
      "refine_extra_params": False},
 )
+# The order for a per-pair (detector-free) matcher on a numbered sequence: the attempt that maps
+# such captures first. On Lund (29 frames, FMRT, sequential:5+retrieval:5) the chain above needed
+# 2-4 attempts (the first registering 2-3 frames) and 60-99 structure-less registrations, 96-133 s;
+# this order maps it in one attempt, 39-83 s, 0-4 such registrations, the same 28-29 frames;
+# Herz-Jesu P25's cameras are the same (AUC@10 96.6 / 96.7; docs/design.md, "Reconstruction").
+SEQUENCE_ORDER = ("forward-motion-fixed-distortion", "colmap-defaults", "forward-motion", "forward-motion-narrow")
+# COLMAP's fallback to structure-less registration (2D-2D, when the 2D-3D pose fails) stays on, set
+# here rather than left to the default: without it Lund's FMRT model registers 2-16 of 29 frames
+# (an image about to be registered sees a median 4-7 % of its correspondences as 3D points).
+STRUCTURE_LESS_FALLBACK = True
 
 
 def map_scene(db_path: Path, image_dir: Path, out_dir: Path, mapper: str = "incremental",
               refine_intrinsics: bool = True, fixed_cameras: bool = False, num_threads: int = -1,
-              seed: int = 0, retry_below: float = 0.8, attempts_log: Optional[List[Dict]] = None
-              ) -> Dict[int, pycolmap.Reconstruction]:
+              seed: int = 0, retry_below: float = 0.8, attempts_log: Optional[List[Dict]] = None,
+              order: Optional[Sequence[str]] = None) -> Dict[int, pycolmap.Reconstruction]:
     """Run pycolmap's incremental (default) or global (GLOMAP) mapper; returns all models.
 
-    Incremental mapping retries with relaxed initialisation (``MAPPING_ATTEMPTS``) while the
-    largest model holds fewer than ``retry_below`` of the database's images; the attempt with the
-    most registered images wins. ``attempts_log`` (if given) receives one dict per attempt.
+    Incremental mapping retries with relaxed initialisation (``MAPPING_ATTEMPTS``, in ``order`` of
+    their names when given, e.g. :data:`SEQUENCE_ORDER`) while the largest model holds fewer than
+    ``retry_below`` of the database's images; the attempt with the most registered images wins.
+    ``attempts_log`` (if given) receives one dict per attempt.
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     with pycolmap.Database.open(db_path) as db:
@@ -330,10 +341,13 @@ def map_scene(db_path: Path, image_dir: Path, out_dir: Path, mapper: str = "incr
         raise UserError(f"--mapper must be 'incremental' or 'global', got {mapper!r}")
     best_models: Dict[int, pycolmap.Reconstruction] = {}
     best_n = -1
-    for i, att in enumerate(MAPPING_ATTEMPTS):
+    by_name = {a["name"]: a for a in MAPPING_ATTEMPTS}
+    chain = [by_name[n] for n in order] if order else list(MAPPING_ATTEMPTS)
+    for i, att in enumerate(chain):
         opts = pycolmap.IncrementalPipelineOptions()
         opts.num_threads = num_threads
         opts.random_seed = seed
+        opts.structure_less_registration_fallback = STRUCTURE_LESS_FALLBACK
         opts.ba_refine_focal_length = refine_intrinsics and not fixed_cameras
         opts.ba_refine_extra_params = refine_intrinsics and not fixed_cameras and att.get("refine_extra_params", True)
         opts.ba_refine_principal_point = False
