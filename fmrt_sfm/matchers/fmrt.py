@@ -132,12 +132,11 @@ class FMRTMatcher(BaseMatcher):
     def fingerprint(self) -> Dict[str, Any]:
         fp = super().fingerprint()
         fp["conf"].pop("weights", None)  # the file's hash identifies the weights, not its path
-        if fp["conf"].get("subpixel", "") is None:  # off (the class default): outputs of releases before the key resume
-            fp["conf"].pop("subpixel")
-        if fp["conf"].get("guided_matching", "") is None:  # off (the class default): earlier outputs resume
-            fp["conf"].pop("guided_matching")
-        if fp["conf"].get("precision") == "fp32":  # the default: outputs of releases before the key resume
-            fp["conf"].pop("precision")
+        # keys at their class default are left out, so a conf that spells a default out and one
+        # that omits it give one fingerprint (and resume one run)
+        for key, default in (("subpixel", None), ("guided_matching", None), ("precision", "fp32")):
+            if key in fp["conf"] and fp["conf"][key] == default:
+                fp["conf"].pop(key)
         fp["weights_sha256"] = self._weights_sha
         fp["model_config"] = self.model.config.to_dict()
         return fp

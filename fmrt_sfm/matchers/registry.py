@@ -46,18 +46,6 @@ DEFAULT_MAX_ERROR = 2.0
 ADJUSTMENTS = ("photometric", "none")  # --keypoint-adjustment (conf "keypoint_adjustment": the method or None)
 
 
-def default_precision_dropped(options: Mapping[str, Any]) -> Dict[str, Any]:
-    """An options dict for a stage fingerprint without ``precision`` where it is the default (None
-    or fp32): runs started before the option existed, or with it spelled out, still resume."""
-    return {k: v for k, v in options.items() if not (k == "precision" and v in (None, "fp32"))}
-
-
-def unset_adjustment_dropped(conf: Mapping[str, Any]) -> Dict[str, Any]:
-    """A conf for a stage fingerprint without ``keypoint_adjustment`` where it is None: runs started
-    before the key existed still resume."""
-    return {k: v for k, v in conf.items() if not (k == "keypoint_adjustment" and v is None)}
-
-
 # The one table of named confs: the hloc adapter derives its confs from the fmrt ones
 # (fmrt_sfm.hloc_adapter.HLOC_ALIASES: hloc's names with underscores)
 _CONFS: Dict[str, Dict[str, Any]] = {
@@ -240,7 +228,7 @@ def conf_for(name: Union[str, Mapping[str, Any]], weights: Union[str, Path, None
         if precision not in PRECISIONS:
             raise UserError(f"--precision {precision}: must be one of {', '.join(PRECISIONS)}")
         if conf["model"].get("name") == "fmrt":
-            if precision == "fp32":  # the default: a conf without the key, as before it existed
+            if precision == "fp32":  # the default: canonical confs leave it out
                 conf["model"].pop("precision", None)
             else:
                 conf["model"]["precision"] = precision
