@@ -501,6 +501,10 @@ def _add_reconstruct_args(p) -> None:
                                              "$FMRT_SHARED_DATA); only the demo runs without it")
     p.add_argument("--rerun", action="store_true", help="measure runs again that OUT/runs already holds")
     p.add_argument("--tag", default="", help="suffix of the run files, to keep a variant beside the default runs")
+    p.add_argument("--baseline", type=Path, metavar="DIR",
+                   help="another benchmark's --out (e.g. an earlier release's): its runs of the same scenes "
+                        "and matchers are shown under each row, labelled --baseline-label")
+    p.add_argument("--baseline-label", default="before", help="label of the baseline rows (default before)")
     p.add_argument("reconstruct_args", nargs="*", metavar="-- ARGS",
                    help="after --: extra `fmrt-sfm reconstruct` options for every run (e.g. -- --pairs exhaustive)")
 
@@ -513,9 +517,10 @@ def _run_reconstruct(args) -> int:
     needs = [s for s in scenes if s != "demo" and not s.startswith("walk")]
     data = require_data_dir(args.data, f"--scenes {','.join(needs)}") if needs else data_dir(args.data)
     rows = run_benchmark(args.out, scenes, [m.strip() for m in args.matchers.split(",") if m.strip()], data,
-                         rerun=args.rerun, extra=args.reconstruct_args, tag=args.tag)
+                         rerun=args.rerun, extra=args.reconstruct_args, tag=args.tag, baseline=args.baseline,
+                         baseline_label=args.baseline_label)
     print((args.out / f"benchmark{args.tag}.md").read_text())
-    return 0 if all(r.get("status") == "ok" for r in rows) else 1
+    return 0 if all(r.get("status") == "ok" for r in rows if not r.get("baseline")) else 1
 
 
 RECONSTRUCT_HELP = importlib.import_module("fmrt_sfm.sfm.benchmark").__doc__ or ""  # light: no pycolmap

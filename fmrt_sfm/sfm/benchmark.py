@@ -245,8 +245,25 @@ def format_tables(rows: Sequence[Dict[str, Any]], titles: Dict[str, str]) -> str
     return "\n".join(out)
 
 
+def _read_run(path: Path) -> Dict[str, Any]:
+    """One run file (this benchmark's own, or a baseline folder's: untrusted, bounded, checked)."""
+    from ..io.text import read_text
+
+    try:
+        row = json.loads(read_text(path, "benchmark run file", max_bytes=1 << 20))
+    except json.JSONDecodeError as e:
+        raise UserError(f"{path}: not a benchmark run file ({e}); remove it to measure the run again")
+    if not isinstance(row, dict) or not isinstance(row.get("scene"), str) or not isinstance(row.get("matcher"), str):
+        raise UserError(f"{path}: not a benchmark run file (no scene / matcher); remove it to measure the run again")
+    return row
+
+
 def run_benchmark(out: Path, scene_names: Sequence[str], matchers: Sequence[str], data: Optional[Path],
-                  rerun: bool = False, extra: Sequence[str] = (), tag: str = "") -> List[Dict[str, Any]]:
+                  rerun: bool = False, extra: Sequence[str] = (), tag: str = "",
+                  baseline: Optional[Path] = None, baseline_label: str = "before") -> List[Dict[str, Any]]:
+    """Each (scene, matcher) run, kept in ``out/runs``; with ``baseline`` (another benchmark's OUT,
+    e.g. the same command run by an earlier release) its run of the same scene and matcher follows
+    each row as ``<matcher> (<baseline_label>)``, so the table shows before and after."""
     out = Path(out)
     found = scenes(scene_names, out, data)
     rows = []
@@ -254,7 +271,7 @@ def run_benchmark(out: Path, scene_names: Sequence[str], matchers: Sequence[str]
         for m in matchers:
             res = out / "runs" / f"{sc.name}-{m.replace('+', '-')}{tag}.json"
             if res.is_file() and not rerun:
-                row = json.loads(res.read_text())
+                row = _read_run(res)
                 logger.info("%s / %s: kept from %s (--rerun measures again)", sc.name, m, res)
             else:
                 logger.info("%s / %s: reconstructing %s", sc.name, m, sc.images)
@@ -262,6 +279,9 @@ def run_benchmark(out: Path, scene_names: Sequence[str], matchers: Sequence[str]
                 write_json_atomic(res, row)
             print(json.dumps({k: v for k, v in row.items() if k != "unregistered"}), flush=True)
             rows.append(row)
+            base = Path(baseline) / "runs" / f"{sc.name}-{m.replace('+', '-')}.json" if baseline else None
+            if base is not None and base.is_file():
+                rows.append({**_read_run(base), "matcher": f"{m} ({baseline_label})", "baseline": True})
     titles = {sc.name: sc.title for sc in found}
     text = format_tables(rows, titles)
     write_json_atomic(out / f"benchmark{tag}.json", {"rows": rows, "titles": titles, "cpu_count": os.cpu_count()})
