@@ -2,7 +2,6 @@
 not installed with the package). Each reads top to bottom as a methods section and uses only
 fmrt_sfm's public API; real data comes from $FMRT_SHARED_DATA or ../shared/data next to the clone.
 
-    python -m pipelines.reconstruct_benchmark   the demo and Sceaux, every matcher (README "Reconstruction")
     python -m pipelines.localize_benchmark      the three below, every matcher (README "Localization")
     python -m pipelines.localize_inloc          InLoc layout, DUC1/DUC2: rendered, or a real InLoc root
     python -m pipelines.localize_sceaux         Sceaux: 2 photos against a model of the 9 others

@@ -70,3 +70,34 @@ def test_benchmark_runs_reconstruct_on_the_demo_and_resumes(tmp_path):
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "kept from" in again.stderr
     assert json.loads((out / "runs" / "demo-sift.json").read_text()) == row
+
+
+def test_camera_scores_are_perfect_for_the_reference_model_itself(tmp_path):
+    """Known answer: a model scored against its own cameras, moved by a similarity, has AUC 100
+    and no centre error; one camera displaced shows in the max error."""
+    import numpy as np
+    import pycolmap
+
+    from fmrt_sfm.datasets.sfm_labels import model_poses
+    from fmrt_sfm.sfm.benchmark import camera_auc, centre_error_pct
+    from fmrt_sfm.synthetic.generate import generate_colmap
+
+    generate_colmap(tmp_path / "walk", seed=1, scene="street", trajectory="walk", n_views=8, size=(160, 120))
+    model = tmp_path / "walk" / "sparse" / "0"
+    Q = pycolmap.Rotation3d(np.array([0.1, -0.2, 0.3])).matrix()  # the reference world: turned,
+    scale, shift = 2.5, np.array([4.0, -1.0, 2.0])                   # scaled 2.5× and moved
+
+    def pose(R, centre):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, -R @ centre
+        return T
+    gt = {n: pose(T[:3, :3] @ Q.T, scale * Q @ (-T[:3, :3].T @ T[:3, 3]) + shift)
+          for n, T in model_poses(model).items()}
+    assert camera_auc(model, gt) == [100.0, 100.0, 100.0]
+    assert centre_error_pct(model, gt) == [0.0, 0.0]
+    first = sorted(gt)[0]
+    moved = {n: T.copy() for n, T in gt.items()}
+    R = moved[first][:3, :3]
+    moved[first] = pose(R, -R.T @ moved[first][:3, 3] + [0.0, 0.0, 50.0])  # its centre 50 units off
+    med, worst = centre_error_pct(model, moved)
+    assert med < 1.0 and worst > 5.0

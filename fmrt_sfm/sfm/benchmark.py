@@ -2,20 +2,23 @@
 
 Each (scene, matcher) is one ``fmrt-sfm reconstruct --overwrite`` in a child process, so its wall
 time and peak memory are the command's own. Per run the table gives the pairs matched, the stage
-times (matching, database + verification, mapping), the peak resident memory, images registered,
-3D points, mean track length, how often COLMAP fell back to structure-less registration and the
-median share of an image's correspondences that were triangulated when it was registered (both
-read from the run's colmap.log), and — where the scene has reference cameras — the relative-pose
-AUC@5/10/20 over all pairs of reference images (a pair with an unregistered image counts as a
-failure). A closing table gives, per matcher, seconds and pairs per photo against the photo count
-(how time grows with the scene) and the ratio of each matcher's wall time to the first one's.
+times (matching, database + verification, mapping), the peak resident memory, images registered, 3D
+points, mean track length, how often COLMAP fell back to structure-less registration and the median
+share of an image's correspondences that were triangulated when it was registered (both read from
+the run's colmap.log), and — where the scene has reference cameras — the relative-pose AUC@5/10/20
+over all pairs of reference images (a pair with an unregistered image counts as a failure) and the
+camera-centre error after a similarity alignment (median / max, % of the reference cameras' spread).
+A closing table gives, per matcher, seconds and pairs per photo against the photo count (how time
+grows with the scene) and the ratio of each matcher's wall time to the first one's.
 
 Scenes (``--scenes``): ``demo`` (the bundled Lund frames, 12), and from the data folder (``--data``
-or ``$FMRT_SHARED_DATA``) ``lund`` (29 frames of a street walk), ``castle_p30`` (Strecha, 30, ground
-truth), ``temple_ring`` (Middlebury, 47, ground truth), and ``walk50`` / ``walk100``: one rendered
-street walk (fmrt_sfm.synthetic, exact cameras) at two frame rates — 100 frames, and every second
-one of them. Results are kept per run in ``OUT/runs/<scene>-<matcher>.json``: an interrupted
-benchmark resumes (``--rerun`` measures again).
+or ``$FMRT_SHARED_DATA``) ``sceaux`` (the Sceaux castle test set, 11 photos at 1024 px, reference
+poses), ``lund`` (29 frames of a street walk), ``castle_p30`` (Strecha, 30, ground truth),
+``temple_ring`` (Middlebury, 47, ground truth), and ``walk50`` / ``walk100``: one rendered street
+walk (fmrt_sfm.synthetic, exact cameras) at two frame rates — 100 frames, and every second one of
+them; ``tm:NAME`` any train_multiview scene, ``walk:FRAMES:SEED`` another walk. Results are kept per
+run in ``OUT/runs/<scene>-<matcher>.json``: an interrupted benchmark resumes (``--rerun`` measures
+again).
 """
 from __future__ import annotations
 
@@ -44,7 +47,8 @@ _WRAP = ("import json, resource, sys\nfrom fmrt_sfm.cli import main\nrc = 1\ntry
          "finally:\n    m = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, "
          "resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)\n"
          "    open(sys.argv[1], 'w').write(json.dumps({'maxrss_kib': m}))\nsys.exit(rc)\n")
-SCENES = ("demo", "lund", "castle_p30", "temple_ring", "walk50", "walk100")
+SCENES = ("demo", "sceaux", "lund", "castle_p30", "temple_ring", "walk50", "walk100")
+SCEAUX_SIDE = 1024  # Sceaux's 3072 px photos are matched downscaled to this long side
 
 
 @dataclass
@@ -97,6 +101,36 @@ def _walk(out: Path, data: Optional[Path], every: int, frames: int = WALK_FRAMES
                  f"exact cameras)", gt, "single")
 
 
+def _sceaux(out: Path, data: Path) -> Scene:
+    """Sceaux castle (the eval set: 11 photos, openMVG reference poses), downscaled once into
+    OUT/scenes/sceaux/images."""
+    import cv2
+
+    from ..datasets.multiview import MultiViewDataset
+
+    src = data / "eval" / "multiview" / "sceaux"
+    if not src.is_dir():
+        raise UserError(f"--scenes sceaux: {src} not found; check --data")
+    images = out / "scenes" / "sceaux" / "images"
+    if not images.is_dir():
+        tmp = images.parent / ".images.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        for f in sorted(src.glob("*.JPG")):
+            im = cv2.imread(str(f))
+            if im is None:
+                raise UserError(f"{f}: not a readable image")
+            k = SCEAUX_SIDE / max(im.shape[:2])
+            cv2.imwrite(str(tmp / f.name), cv2.resize(im, None, fx=k, fy=k, interpolation=cv2.INTER_AREA),
+                        [cv2.IMWRITE_JPEG_QUALITY, 92])
+        tmp.rename(images)
+
+    def gt():
+        return {n: c["cam_from_world"] for n, c in MultiViewDataset(src).cameras().items()}
+    return Scene("sceaux", images, f"Sceaux castle, 11 photos at {SCEAUX_SIDE} px (test set; reference poses)", gt,
+                 "single")
+
+
 def scenes(names: Sequence[str], out: Path, data: Optional[Path]) -> List[Scene]:
     from .demo import DEMO_DIR
 
@@ -127,7 +161,9 @@ def scenes(names: Sequence[str], out: Path, data: Optional[Path]) -> List[Scene]
             raise UserError(f"--scenes: unknown scene {s!r}; known: {', '.join(SCENES)}")
         if data is None:
             raise UserError(f"--scenes {s}: needs the data folder; pass --data DIR or set FMRT_SHARED_DATA")
-        if s == "lund":
+        if s == "sceaux":
+            found.append(_sceaux(out, data))
+        elif s == "lund":
             found.append(Scene("lund", data / "scenes" / "lund", "Lund street walk, 29 frames (no reference)"))
         elif s in ("castle_p30", "temple_ring"):
             d = data / "train_multiview" / {"castle_p30": "strecha_castle_p30", "temple_ring": "middlebury_temple_ring"}[s]
@@ -165,6 +201,23 @@ def camera_auc(model_dir: Path, gt: Dict[str, np.ndarray]) -> List[float]:
     return [round(100 * auc[f"auc@{t}"], 1) for t in (5, 10, 20)]
 
 
+def centre_error_pct(model_dir: Path, gt: Dict[str, np.ndarray]) -> Optional[List[float]]:
+    """Median and max camera-centre error after a similarity alignment to the reference cameras
+    (pycolmap's LO-RANSAC), in % of their spread (the largest distance of a reference centre from
+    their centroid); None with fewer than 3 shared cameras."""
+    from ..io.colmap_model import read_model
+    from .colmap import align_to_reference_centres
+
+    centres = {n: -T[:3, :3].T @ T[:3, 3] for n, T in gt.items()}
+    _, err = align_to_reference_centres(read_model(model_dir), centres)
+    if not err:
+        return None
+    c = np.stack(list(centres.values()))
+    spread = float(np.linalg.norm(c - c.mean(0), axis=1).max())
+    return [round(100 * float(np.median(list(err.values()))) / spread, 2),
+            round(100 * float(max(err.values())) / spread, 2)]
+
+
 def run_one(scene: Scene, matcher: str, out: Path, extra: Sequence[str] = ()) -> Dict[str, Any]:
     """One ``reconstruct`` in a child process; the row of the table."""
     rec_out = out / "work" / f"{scene.name}-{matcher.replace('+', '-')}"
@@ -195,7 +248,9 @@ def run_one(scene: Scene, matcher: str, out: Path, extra: Sequence[str] = ()) ->
                mapping_s=sec.get("mapping"), unregistered=s.get("unregistered", []))
     row.update(_log_stats(rec_out / "colmap.log"))
     if scene.gt is not None:
-        row["camera_auc"] = camera_auc(rec_out / "model", scene.gt())
+        gt = scene.gt()
+        row["camera_auc"] = camera_auc(rec_out / "model", gt)
+        row["centre_err_pct"] = centre_error_pct(rec_out / "model", gt)
     return row
 
 
@@ -209,7 +264,7 @@ def _fmt(v: Any) -> str:
 
 def format_tables(rows: Sequence[Dict[str, Any]], titles: Dict[str, str]) -> str:
     head = ["matcher", "pairs", "reg./photos", "3D points", "track", "fallbacks", "sees", "match s", "verif. s",
-            "map s", "total s", "× first", "peak GB", "AUC@5/10/20"]
+            "map s", "total s", "× first", "peak GB", "AUC@5/10/20", "centre err. %"]
     out = []
     by_scene: Dict[str, List[Dict[str, Any]]] = {}
     for r in rows:
@@ -223,10 +278,11 @@ def format_tables(rows: Sequence[Dict[str, Any]], titles: Dict[str, str]) -> str
                 continue
             ratio = f"{r['wall_s'] / first:.1f}×" if first else "–"
             auc = " / ".join(_fmt(a) for a in r["camera_auc"]) if "camera_auc" in r else "–"
+            centre = " / ".join(_fmt(a) for a in r["centre_err_pct"]) if r.get("centre_err_pct") else "–"
             sees = f"{100 * r['sees_triangulated_median']:.0f} %" if r.get("sees_triangulated_median") else "–"
             vals = [r["matcher"], f"{r['pairs']} ({r['pair_spec']})", f"{r['registered']}/{r['photos']}",
                     r["points3D"], r["track_length"], r.get("structure_less_fallbacks"), sees, r.get("matching_s"),
-                    r.get("verification_s"), r.get("mapping_s"), r["wall_s"], ratio, r.get("peak_gb"), auc]
+                    r.get("verification_s"), r.get("mapping_s"), r["wall_s"], ratio, r.get("peak_gb"), auc, centre]
             out.append("| " + " | ".join(_fmt(v) for v in vals) + " |")
         out.append("")
     ok = [r for r in rows if r.get("status") == "ok"]
