@@ -113,9 +113,10 @@ def test_compare_with_gt_is_zero_for_a_similar_copy_and_sees_a_wrong_camera():
 def test_label_command_writes_a_checked_label_set(labels, mv_root):
     out, index = labels
     root, true = mv_root
-    assert index["format"] == "fmrt-sfm-sfm-labels/2" and index["teacher"] == "sift"
+    assert index["format"] == "fmrt-sfm-sfm-labels/2" and index["teachers"] == ["sift"]
     assert list(index["scenes"]) == ["room"]  # the folder without images/ is not a scene
     s = index["scenes"]["room"]
+    assert s["teacher"] == "sift"
     assert s["images"] == s["images_given"] == 10 and s["pairs"] > 10
     gtc = s["gt_check"]  # SfM vs the true cameras
     assert gtc["kind"] == "strecha" and gtc["centre_err_median_pct"] < 2 and gtc["rel_pose_err_median_deg"] < 3
@@ -134,6 +135,21 @@ def test_label_command_writes_a_checked_label_set(labels, mv_root):
     # a re-run reuses everything
     again = label_scenes(root, out, matcher="sift", progress=False)
     assert again["scenes"]["room"]["sha256"] == s["sha256"]
+
+
+def test_a_label_set_records_each_scenes_teacher_and_takes_a_second_one(tmp_path):
+    """A set written when the index named one teacher for all its scenes reads as those scenes'
+    teacher, so the set can grow with scenes labelled by another one."""
+    root = tmp_path / "root"
+    (root / "a" / "images").mkdir(parents=True)
+    out = tmp_path / "labels"
+    out.mkdir()
+    (out / "a.h5").write_bytes(b"")  # labelled already: the command keeps it
+    (out / "index.json").write_text(json.dumps({"format": "fmrt-sfm-sfm-labels/2", "teacher": "disk+lightglue",
+                                                "scenes": {"a": {"images": 3}, "b": {"images": 4, "teacher": "sift"}}}))
+    index = label_scenes(root, out, matcher="sift", scenes=["a"], progress=False)
+    assert "teacher" not in index and index["teachers"] == ["disk+lightglue", "sift"]
+    assert index["scenes"]["a"]["teacher"] == "disk+lightglue" and index["scenes"]["b"]["teacher"] == "sift"
 
 
 def test_label_command_refuses_a_root_without_scenes(tmp_path):

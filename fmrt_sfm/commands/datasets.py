@@ -109,7 +109,7 @@ def _add_label(dsub) -> None:
                         description="Reconstruct every scene of a multi-view folder (<scene>/images/, "
                                     "datasets_spec/train_multiview.json) with `reconstruct` and the teacher matcher, "
                                     "then write OUT/<scene>.h5 (cameras, 3D points, observations, co-visible pairs "
-                                    "with overlap and correspondences) and OUT/index.json (teacher, versions, and "
+                                    "with overlap and correspondences) and OUT/index.json (each scene's teacher, versions, and "
                                     "the check against ground-truth cameras where a scene has them). Resumable.")
     p.add_argument("--root", type=Path, required=True, help="multi-view folder (e.g. DATA/train_multiview)")
     p.add_argument("--out", type=Path, required=True, help="label set folder")

@@ -7,7 +7,7 @@ datasets_spec/train_multiview.json) with the project's own :func:`~fmrt_sfm.sfm.
 and the strongest offline matcher (``disk+lightglue`` by default), then writes one HDF5 label file
 per scene (datasets_spec/sfm_labels.json)::
 
-    LABELS/index.json            format, teacher, versions, per-scene summary and GT check
+    LABELS/index.json            format, teachers, versions, per-scene summary (its teacher) and GT check
     LABELS/<scene>.h5
         attrs      format, scene, teacher (JSON), pycolmap, fmrt_sfm, images_root
         images/<k> attrs name, camera_model, width, height, params (COLMAP camera), cam_from_world (3×4)

@@ -97,9 +97,21 @@ def label_scenes(root: Path, out: Path, work: Optional[Path] = None, matcher: st
             index = {}
     if index.get("format") not in (None, LABEL_FORMAT):
         raise UserError(f"{index_path}: a label set of another format ({index.get('format')}); use another --out")
-    index.update(format=LABEL_FORMAT, teacher=matcher, fmrt_sfm=__version__, pycolmap=pycolmap.__version__,
-                 min_shared=min_shared, root=str(root.resolve()))
     index.setdefault("scenes", {})
+    # each scene records its own teacher: a set can be extended with another one (a set written
+    # before scenes carried it names one teacher at the top, which all its scenes had)
+    for entry in index["scenes"].values():
+        if isinstance(entry, dict) and "teacher" not in entry and isinstance(index.get("teacher"), str):
+            entry["teacher"] = index["teacher"]
+    index.pop("teacher", None)
+    index.update(format=LABEL_FORMAT, fmrt_sfm=__version__, pycolmap=pycolmap.__version__,
+                 min_shared=min_shared, root=str(root.resolve()))
+
+    def set_teachers():
+        index["teachers"] = sorted({e["teacher"] for e in index["scenes"].values()
+                                    if isinstance(e, dict) and isinstance(e.get("teacher"), str)})
+
+    set_teachers()
     for s in names:
         label_path = out / f"{s}.h5"
         if label_path.is_file() and not overwrite and s in index["scenes"]:
@@ -148,7 +160,9 @@ def label_scenes(root: Path, out: Path, work: Optional[Path] = None, matcher: st
                 best = (err, md, summ)
         if best is None:
             logger.warning("%s: no model (%s); no labels", s, tried)
-            index["scenes"][s] = {"error": "; ".join(f"{k}: {v['error']}" for k, v in tried.items())}
+            index["scenes"][s] = {"error": "; ".join(f"{k}: {v['error']}" for k, v in tried.items()),
+                                  "teacher": matcher}
+            set_teachers()
             write_json_atomic(index_path, index, indent=1, sort_keys=True)
             continue
         _, mode, summ = best
@@ -159,13 +173,15 @@ def label_scenes(root: Path, out: Path, work: Optional[Path] = None, matcher: st
                    "mapping_attempts": summ.get("mapping_attempts")}
         info = write_scene_labels(rec, label_path, s, teacher, images_root=f"{s}/images", min_shared=min_shared,
                                   gt=gt)
-        info.update(images_given=summ["images_given"], camera_mode=mode, unregistered=summ.get("unregistered", []))
+        info.update(images_given=summ["images_given"], camera_mode=mode, unregistered=summ.get("unregistered", []),
+                    teacher=matcher)
         if gt is not None:
             info["gt_check"] = {"kind": kind, **compare_with_gt(model_poses(rec), gt)}
         else:
             info["gt_check"] = {"kind": kind}
         info["sha256"] = file_sha256(label_path)
         index["scenes"][s] = info
+        set_teachers()
         write_json_atomic(index_path, index, indent=1, sort_keys=True)
         logger.info("%s: %d/%d images, %d points, %d pairs%s", s, info["images"], info["images_given"],
                     info["points3D"], info["pairs"],
