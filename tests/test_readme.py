@@ -34,6 +34,14 @@ def test_every_block_is_marked_or_runs():
     assert marks and all(m == "" or m.startswith(("skip (", "run")) for m in marks), marks
 
 
+def test_readme_is_a_short_reference():
+    """The README stays a reference a newcomer reads (≤ 250 lines), and how to run one's own photos
+    is on its first screen (the first 40 lines)."""
+    lines = (REPO / "README.md").read_text().splitlines()
+    assert len(lines) <= 250, f"README.md has {len(lines)} lines; move detail to docs/"
+    assert any("fmrt-sfm reconstruct --images" in ln for ln in lines[:40])
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("lang,code,mark", blocks())
 def test_readme_block(lang, code, mark, tmp_path):
