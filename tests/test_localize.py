@@ -175,6 +175,7 @@ def test_a_state_of_an_earlier_release_is_refused(sift_run, inloc, tmp_path):
     assert (out / "poses.txt").read_bytes() == sift_run.poses_path.read_bytes()
 
 
+@pytest.mark.slow  # its fixture builds a model (10-20 s)
 def test_other_options_on_the_same_output_need_overwrite(sift_run, inloc, tmp_path):
     before = sift_run.poses_path.read_bytes()
     with pytest.raises(UserError, match=r"other inputs or options \(differs in options\).*--overwrite"):
@@ -191,6 +192,7 @@ def test_other_options_on_the_same_output_need_overwrite(sift_run, inloc, tmp_pa
     assert (busy / "poses.txt").read_text() == "someone else's poses\n"
 
 
+@pytest.mark.slow  # its fixture builds a model (10-20 s)
 def test_a_corrupt_query_and_a_broken_scan_do_not_stop_the_batch(sift_run, inloc, tmp_path):
     from fmrt_sfm.synthetic.writers import write_mat
 

@@ -220,6 +220,7 @@ def test_compare_names_the_turned_camera_and_the_missing_one(room, tmp_path, cap
     assert abs(res["auc@20"] - 100 * 28 / 45) < 0.1  # 17 of the 45 pairs hold the turned or the missing camera
 
 
+@pytest.mark.slow  # its fixture builds a model (10-20 s)
 def test_compare_refuses_bad_input_in_one_line_before_writing(room, tmp_path, capfd):
     gt, rec, _ = room
     model = rec / "model"

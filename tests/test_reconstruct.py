@@ -333,10 +333,13 @@ def test_a_per_pair_matcher_on_a_sequence_maps_with_the_sequence_order_first(tmp
     assert sorted(C.SEQUENCE_ORDER) == sorted(a["name"] for a in C.MAPPING_ATTEMPTS)
     lund = Path(__file__).parent / "data" / "lund_320"
     out = tmp_path / "rec"
-    reconstruct(lund, out, ReconstructOptions(matcher="sift", pairs="exhaustive"), progress=False)
+    reconstruct(lund, out, ReconstructOptions(matcher="sift", pairs="exhaustive", mapping_threads=1), progress=False)
     state = json.loads((out / "reconstruct_state.json").read_text())
     assert state["mapping_attempts"][0]["name"] == "colmap-defaults"  # SIFT: COLMAP's defaults first
     log = []
-    C.map_scene(out / "database.db", lund, tmp_path / "sparse", attempts_log=log, order=C.SEQUENCE_ORDER)
+    C.map_scene(out / "database.db", lund, tmp_path / "sparse", attempts_log=log, order=C.SEQUENCE_ORDER,
+                num_threads=1)
     assert log[0]["name"] == "forward-motion-fixed-distortion"
-    assert "Registering image" in (tmp_path / "colmap.log").read_text()
+    # COLMAP's INFO lines reach the run's own log (how many frames register here varies with the
+    # 320 px frames; the mapper's search for an initial pair is logged every time)
+    assert "Finding good initial image pair" in (tmp_path / "colmap.log").read_text()
