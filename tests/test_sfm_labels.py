@@ -138,18 +138,24 @@ def test_label_command_writes_a_checked_label_set(labels, mv_root):
 
 
 def test_a_label_set_records_each_scenes_teacher_and_takes_a_second_one(tmp_path):
-    """A set written when the index named one teacher for all its scenes reads as those scenes'
-    teacher, so the set can grow with scenes labelled by another one."""
+    """Each scene names its teacher, so a set can grow with scenes labelled by another one; the
+    committed sets name one for every scene."""
     root = tmp_path / "root"
     (root / "a" / "images").mkdir(parents=True)
     out = tmp_path / "labels"
     out.mkdir()
     (out / "a.h5").write_bytes(b"")  # labelled already: the command keeps it
-    (out / "index.json").write_text(json.dumps({"format": "fmrt-sfm-sfm-labels/2", "teacher": "disk+lightglue",
-                                                "scenes": {"a": {"images": 3}, "b": {"images": 4, "teacher": "sift"}}}))
+    (out / "index.json").write_text(json.dumps({"format": "fmrt-sfm-sfm-labels/2", "scenes": {
+        "a": {"images": 3, "teacher": "disk+lightglue"}, "b": {"images": 4, "teacher": "sift"}}}))
     index = label_scenes(root, out, matcher="sift", scenes=["a"], progress=False)
     assert "teacher" not in index and index["teachers"] == ["disk+lightglue", "sift"]
-    assert index["scenes"]["a"]["teacher"] == "disk+lightglue" and index["scenes"]["b"]["teacher"] == "sift"
+    assert index["scenes"]["a"]["teacher"] == "disk+lightglue"
+    assert index["scenes"]["b"]["teacher"] == "sift"
+    repo = Path(__file__).resolve().parents[1] / "data" / "labels"
+    for name in ("train_multiview", "photo_pool"):
+        committed = read_index(repo / name)
+        assert "teacher" not in committed
+        assert committed["teachers"] == sorted({e["teacher"] for e in committed["scenes"].values()})
 
 
 def test_label_command_refuses_a_root_without_scenes(tmp_path):

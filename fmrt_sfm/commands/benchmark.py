@@ -371,12 +371,12 @@ def _run_model(args) -> int:
         for p in args.images:
             if not p.is_file():
                 raise UserError(f"{p}: image not found")
-    elif data_dir() is not None and all((data_dir() / p).is_file() for p in DEFAULT_PAIR):
-        images = [str(data_dir() / p) for p in DEFAULT_PAIR]
+    elif (data := data_dir()) is not None and all((data / p).is_file() for p in DEFAULT_PAIR):
+        images = [str(data / p) for p in DEFAULT_PAIR]
     else:
         images = []
         logger.warning("no ScanNet pair in the shared data (%s): using a synthetic texture pair (pass --images)",
-                       data_dir() or f"{DATA_ENV} unset")
+                       data or f"{DATA_ENV} unset")
     threads = args.threads or (os.cpu_count() or 1)
     import torch
 

@@ -37,6 +37,7 @@ import numpy as np
 
 from ..errors import UserError
 from ..io.atomic import write_json_atomic
+from ..io.paths import HOW
 from ..log import logger
 
 FALLBACK_LINE = "Registering image with structure-less fallback"
@@ -148,7 +149,7 @@ def scenes(names: Sequence[str], out: Path, data: Optional[Path]) -> List[Scene]
             continue
         if s.startswith("tm:"):  # any scene of the data folder's train_multiview/
             if data is None:
-                raise UserError(f"--scenes {s}: needs the data folder; pass --data DIR or set FMRT_SHARED_DATA")
+                raise UserError(f"--scenes {s}: needs the data folder; {HOW}")
             from .labels import choose_camera_mode
 
             d = data / "train_multiview" / s[3:]
@@ -160,7 +161,7 @@ def scenes(names: Sequence[str], out: Path, data: Optional[Path]) -> List[Scene]
         if s not in SCENES:
             raise UserError(f"--scenes: unknown scene {s!r}; known: {', '.join(SCENES)}")
         if data is None:
-            raise UserError(f"--scenes {s}: needs the data folder; pass --data DIR or set FMRT_SHARED_DATA")
+            raise UserError(f"--scenes {s}: needs the data folder; {HOW}")
         if s == "sceaux":
             found.append(_sceaux(out, data))
         elif s == "lund":

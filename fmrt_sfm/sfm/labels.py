@@ -98,20 +98,20 @@ def label_scenes(root: Path, out: Path, work: Optional[Path] = None, matcher: st
     if index.get("format") not in (None, LABEL_FORMAT):
         raise UserError(f"{index_path}: a label set of another format ({index.get('format')}); use another --out")
     index.setdefault("scenes", {})
-    # each scene records its own teacher: a set can be extended with another one (a set written
-    # before scenes carried it names one teacher at the top, which all its scenes had)
-    for entry in index["scenes"].values():
-        if isinstance(entry, dict) and "teacher" not in entry and isinstance(index.get("teacher"), str):
-            entry["teacher"] = index["teacher"]
-    index.pop("teacher", None)
     index.update(format=LABEL_FORMAT, fmrt_sfm=__version__, pycolmap=pycolmap.__version__,
                  min_shared=min_shared, root=str(root.resolve()))
 
-    def set_teachers():
+    def list_teachers() -> None:
         index["teachers"] = sorted({e["teacher"] for e in index["scenes"].values()
                                     if isinstance(e, dict) and isinstance(e.get("teacher"), str)})
 
-    set_teachers()
+    def save(scene: str, entry: Dict[str, Any]) -> None:
+        """Record a scene (with its teacher: a set can grow with another one) and write the index."""
+        index["scenes"][scene] = {**entry, "teacher": matcher}
+        list_teachers()
+        write_json_atomic(index_path, index, indent=1, sort_keys=True)
+
+    list_teachers()
     for s in names:
         label_path = out / f"{s}.h5"
         if label_path.is_file() and not overwrite and s in index["scenes"]:
@@ -160,10 +160,7 @@ def label_scenes(root: Path, out: Path, work: Optional[Path] = None, matcher: st
                 best = (err, md, summ)
         if best is None:
             logger.warning("%s: no model (%s); no labels", s, tried)
-            index["scenes"][s] = {"error": "; ".join(f"{k}: {v['error']}" for k, v in tried.items()),
-                                  "teacher": matcher}
-            set_teachers()
-            write_json_atomic(index_path, index, indent=1, sort_keys=True)
+            save(s, {"error": "; ".join(f"{k}: {v['error']}" for k, v in tried.items())})
             continue
         _, mode, summ = best
         rec = read_model(summ["model"])
@@ -173,16 +170,13 @@ def label_scenes(root: Path, out: Path, work: Optional[Path] = None, matcher: st
                    "mapping_attempts": summ.get("mapping_attempts")}
         info = write_scene_labels(rec, label_path, s, teacher, images_root=f"{s}/images", min_shared=min_shared,
                                   gt=gt)
-        info.update(images_given=summ["images_given"], camera_mode=mode, unregistered=summ.get("unregistered", []),
-                    teacher=matcher)
+        info.update(images_given=summ["images_given"], camera_mode=mode, unregistered=summ.get("unregistered", []))
         if gt is not None:
             info["gt_check"] = {"kind": kind, **compare_with_gt(model_poses(rec), gt)}
         else:
             info["gt_check"] = {"kind": kind}
         info["sha256"] = file_sha256(label_path)
-        index["scenes"][s] = info
-        set_teachers()
-        write_json_atomic(index_path, index, indent=1, sort_keys=True)
+        save(s, info)
         logger.info("%s: %d/%d images, %d points, %d pairs%s", s, info["images"], info["images_given"],
                     info["points3D"], info["pairs"],
                     f"; vs GT: {info['gt_check']}" if "rel_pose_auc" in info["gt_check"] else "")
