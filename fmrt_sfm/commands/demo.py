@@ -16,7 +16,7 @@ def add_parser(sub):
     p.add_argument("--overwrite", action="store_true", help="start over instead of reusing a previous demo run")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--device", help="torch device for the matcher (default: cpu)")
-    add_precision_arg(p)
+    add_precision_arg(p, auto=True)
     p.set_defaults(func=run)
 
 

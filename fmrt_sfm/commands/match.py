@@ -24,10 +24,17 @@ Pair specs (--pairs):
 """
 
 
-def add_precision_arg(p) -> None:
-    """``--precision`` of the commands that run a matcher (match, reconstruct, localize, demo)."""
+def add_precision_arg(p, auto: bool = False) -> None:
+    """``--precision`` of the commands that run a matcher (match, localize: default fp32;
+    reconstruct, demo: ``auto``, their default)."""
     from ..matchers.registry import PRECISIONS
 
+    if auto:
+        p.add_argument("--precision", choices=[*PRECISIONS, "auto"], default="auto",
+                       help="FMRT compute precision (default auto: bf16 on a CPU with AMX / AVX512-BF16, about "
+                            "1.5-2x faster, else fp32): bf16 runs the backbone and transformer layers in bfloat16, "
+                            "its matches close to fp32's; fp32 gives matches that do not depend on the CPU")
+        return
     p.add_argument("--precision", choices=list(PRECISIONS),
                    help="FMRT compute precision (default fp32): bf16 runs the backbone and transformer "
                         "layers in bfloat16, faster on CPUs with AMX / AVX512-BF16, matches close to fp32's")

@@ -27,17 +27,17 @@ def add_parser(sub):
                    help="COLMAP threads for mapping (default -1: all cores; multi-threaded mapping can differ "
                         "from run to run, 1 makes the reconstruction bit-reproducible)")
     p.add_argument("--camera-mode", choices=["auto", "single", "per_image", "per_folder"], default="auto",
-                   help="how images share cameras (auto: by EXIF and size)")
+                   help="how images share cameras (auto: one camera per folder, image size and EXIF camera and focal length)")
     p.add_argument("--camera-model", help="COLMAP camera model for EXIF-inferred cameras (e.g. SIMPLE_RADIAL, PINHOLE)")
     p.add_argument("--intrinsics", type=Path, help="file with 'name MODEL W H params...' lines (fixed in BA)")
     p.add_argument("--reference", type=Path, help="COLMAP model with known poses: triangulate into them")
     p.add_argument("--matches", type=Path, metavar="DIR",
                    help="match-stage folder to reuse or fill (e.g. written by `fmrt-sfm match` with the same "
-                        "--pairs and --matcher); default OUT/matches. Lets mapping options change without "
+                        "--pairs, --matcher and --precision); default OUT/matches. Lets mapping options change without "
                         "matching again")
     p.add_argument("--weights", type=Path, help="FMRT weight file (default: the shipped fmrt_cpu.pt)")
     p.add_argument("--resize", type=O.image_side, help="longer side given to the matcher (default: the conf's)")
-    add_precision_arg(p)
+    add_precision_arg(p, auto=True)
     add_adjustment_arg(p)
     p.add_argument("--min-inliers", type=O.positive_int, default=15, help="verified matches a pair needs (default 15)")
     p.add_argument("--max-keypoints", type=O.int_at_least(100), metavar="N",

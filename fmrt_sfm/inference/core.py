@@ -153,6 +153,14 @@ def cpu_has_native_bf16() -> Optional[bool]:
     return bool(flags & {"avx512_bf16", "amx_bf16", "bf16"})
 
 
+def resolve_precision(precision: str, device: Optional[str] = None) -> str:
+    """``auto``: bf16 where the matcher runs on a CPU with native bfloat16, else fp32; the others as given."""
+    if precision != "auto":
+        return precision
+    on_cpu = device is None or torch.device(device).type == "cpu"
+    return "bf16" if on_cpu and cpu_has_native_bf16() else "fp32"
+
+
 def bf16_transformers(model: FMRT) -> FMRT:
     """``model`` with the weights of its RecFormer stacks (the RTB's and the FMB's) in bfloat16,
     converted in place: those layers then run their branches in bf16 while the residual stream

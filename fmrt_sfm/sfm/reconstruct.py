@@ -67,7 +67,8 @@ class ReconstructOptions:
     matches: Optional[str] = None  # a match-stage folder to reuse (or fill) instead of OUT/matches
     weights: Optional[str] = None  # FMRT weight file (fmrt matcher)
     resize: Optional[int] = None  # longer side at the matcher (None: the conf's)
-    precision: Optional[str] = None  # FMRT compute precision, fp32 | bf16 (None: the conf's, fp32)
+    # FMRT compute precision, fp32 | bf16 | auto (bf16 on a CPU with native bfloat16, else fp32; docs/design.md)
+    precision: str = "auto"
     keypoint_adjustment: Optional[str] = None  # photometric | none (None: the conf's; fmrt_sfm.keypoint_adjustment)
     min_num_inliers: int = 15
     # two-view verification RANSAC (COLMAP's defaults; hloc uses 0.1 and 20000: see sfm/colmap.py)
@@ -107,6 +108,10 @@ class ReconstructOptions:
             bad("--mapping-threads", self.mapping_threads, "-1 (all cores) or an integer ≥ 1")
         if self.resize is not None and (not is_int(self.resize) or self.resize < 32):
             bad("--resize", self.resize, "an integer ≥ 32 (pixels)")
+        from ..inference import PRECISIONS
+
+        if self.precision not in (*PRECISIONS, "auto"):
+            bad("--precision", self.precision, f"one of {', '.join(PRECISIONS)}, auto")
         if not (isinstance(self.verify_min_inlier_ratio, (int, float)) and 0 < self.verify_min_inlier_ratio <= 1):
             bad("verify_min_inlier_ratio", self.verify_min_inlier_ratio, "a number in (0, 1]")
         if not is_int(self.verify_max_num_trials) or self.verify_max_num_trials < 1:
@@ -122,10 +127,23 @@ def _sha(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+def matcher_precision(opts: ReconstructOptions) -> Optional[str]:
+    """The compute precision the run's matcher gets: ``auto`` resolved for an FMRT conf
+    (fmrt_sfm.inference.resolve_precision), None for a matcher without one."""
+    from ..inference import resolve_precision
+    from ..matchers.registry import get_conf
+
+    if opts.precision != "auto":
+        return opts.precision
+    if get_conf(opts.matcher)["model"].get("name") != "fmrt":
+        return None
+    return resolve_precision("auto", opts.device)
+
+
 def matcher_conf(opts: ReconstructOptions) -> Dict[str, Any]:
     from ..matchers.registry import conf_for
 
-    return conf_for(opts.matcher, opts.weights, opts.resize, precision=opts.precision,
+    return conf_for(opts.matcher, opts.weights, opts.resize, precision=matcher_precision(opts),
                     keypoint_adjustment=opts.keypoint_adjustment)
 
 
@@ -281,7 +299,10 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
     conf = matcher_conf(opts)
     options_fp = {k: v for k, v in asdict(opts).items()
                   if k not in ("plots", "verbose", "device", "mapping_threads", "follow_links")}
-    options_fp["precision"] = opts.precision or "fp32"  # the default spelled out is the same run
+    options_fp["precision"] = matcher_precision(opts) or "fp32"  # the precision the run has, however asked for
+    if opts.precision == "auto" and options_fp["precision"] == "bf16":
+        logger.info("precision: auto → bf16 (this CPU computes bfloat16 natively); --precision fp32 gives "
+                    "matches that do not depend on the CPU")
     options_fp.update(images=sorted(names), version=__version__, image_dir=str(image_dir.resolve()))
     inputs: List[Path] = [image_dir]
     ref = None
