@@ -187,6 +187,52 @@ def test_bad_inputs_give_one_line_errors(tmp_path):
     assert (damaged / "reconstruct_state.json").read_text().startswith('{"options"')
 
 
+
+def test_camera_mode_auto_shares_a_camera_per_folder_size_and_exif_camera(tmp_path):
+    """--camera-mode auto: the demo's frames (one phone, EXIF focal) share one camera with its EXIF
+    focal as prior; a frame without EXIF, one of another size and one in another folder get their own
+    (pycolmap's AUTO alone gives every image its own camera)."""
+    from fmrt_sfm.sfm.colmap import create_database
+    from fmrt_sfm.sfm.demo import DEMO_DIR
+
+    imgs = tmp_path / "images"
+    (imgs / "other").mkdir(parents=True)
+    src = sorted((DEMO_DIR / "images").glob("*.jpg"))
+    for f in src[:4]:
+        shutil.copy(f, imgs / f.name)
+    shutil.copy(src[4], imgs / "other" / src[4].name)
+    im = cv2.imread(str(src[5]))
+    cv2.imwrite(str(imgs / "no_exif.jpg"), im)  # re-encoded: no EXIF
+    cv2.imwrite(str(imgs / "small.jpg"), cv2.resize(im, (320, 240)))
+    names = sorted(str(p.relative_to(imgs)) for p in imgs.rglob("*.jpg"))
+    ids = create_database(tmp_path / "db.db", imgs, names, "auto")
+    with pycolmap.Database.open(tmp_path / "db.db") as db:
+        cam_of = {im.name: db.read_camera(im.camera_id) for im in db.read_all_images()}
+    assert set(ids) == set(names) and len({c.camera_id for c in cam_of.values()}) == 4
+    assert len({cam_of[f.name].camera_id for f in src[:4]}) == 1
+    phone = cam_of[src[0].name]
+    assert phone.has_prior_focal_length and not cam_of["no_exif.jpg"].has_prior_focal_length
+    assert phone.params[0] == pytest.approx(pycolmap.infer_camera_from_image(src[0]).params[0])
+    assert cam_of["small.jpg"].width == 320 and cam_of[f"other/{src[4].name}"].camera_id != phone.camera_id
+
+def test_precision_auto_is_bf16_only_for_fmrt_on_a_cpu_with_native_bfloat16(monkeypatch):
+    """reconstruct's default precision: bf16 where FMRT runs on a CPU that computes it natively, fp32 on
+    any other device or CPU; matchers without a precision get none; an explicit value is kept."""
+    import fmrt_sfm.inference.core as core
+    from fmrt_sfm.sfm.reconstruct import matcher_conf
+
+    assert ReconstructOptions().precision == "auto"
+    monkeypatch.setattr(core, "cpu_has_native_bf16", lambda: True)
+    assert matcher_conf(ReconstructOptions())["model"]["precision"] == "bf16"
+    assert "precision" not in matcher_conf(ReconstructOptions(device="cuda"))["model"]
+    assert "precision" not in matcher_conf(ReconstructOptions(precision="fp32"))["model"]
+    assert "precision" not in matcher_conf(ReconstructOptions(matcher="sift"))["model"]
+    monkeypatch.setattr(core, "cpu_has_native_bf16", lambda: False)
+    assert "precision" not in matcher_conf(ReconstructOptions())["model"]
+    assert matcher_conf(ReconstructOptions(precision="bf16"))["model"]["precision"] == "bf16"
+    with pytest.raises(UserError, match=r"--precision 'fp16': expected one of fp32, bf16, auto"):
+        ReconstructOptions(precision="fp16").validate()
+
 # -- real photographs with reference poses (../shared/data/eval/multiview/sceaux) -------------
 def _sceaux(shared_data: Path, tmp: Path, side: int, names=None):
     from fmrt_sfm.datasets.multiview import MultiViewDataset  # reference poses (openMVG frame)
@@ -320,26 +366,18 @@ def test_single_threaded_mapping_is_bit_reproducible(tmp_path):
     assert models[0] and models[0] == models[1]
 
 
-def test_a_per_pair_matcher_on_a_sequence_maps_with_the_sequence_order_first(tmp_path):
-    """(#41) FMRT on numbered frames starts with forward motion and distortion held (one attempt on
-    Lund instead of 2-4, no structure-less storm); SIFT, and any matcher on unordered photos, keep
-    COLMAP's defaults first. The fallback itself is set, not left to pycolmap's default."""
-    from fmrt_sfm.matchers.registry import conf_for
+def test_every_matcher_maps_with_colmaps_defaults_first_and_the_log_reaches_the_run(tmp_path):
+    """(#41) The retry chain starts with COLMAP's defaults for every matcher and photo naming (with one
+    camera per physical camera, Lund maps in the chain's own order: design.md); COLMAP's INFO lines
+    reach the run's own colmap.log."""
     from fmrt_sfm.sfm import colmap as C
-    from fmrt_sfm.sfm.reconstruct import per_pair_cost
 
-    assert per_pair_cost(conf_for("fmrt")) and not per_pair_cost(conf_for("sift"))
-    assert C.SEQUENCE_ORDER[0] == "forward-motion-fixed-distortion"
-    assert sorted(C.SEQUENCE_ORDER) == sorted(a["name"] for a in C.MAPPING_ATTEMPTS)
+    assert C.MAPPING_ATTEMPTS[0] == {"name": "colmap-defaults"} and C.STRUCTURE_LESS_FALLBACK is True
     lund = Path(__file__).parent / "data" / "lund_320"
     out = tmp_path / "rec"
     reconstruct(lund, out, ReconstructOptions(matcher="sift", pairs="exhaustive", mapping_threads=1), progress=False)
     state = json.loads((out / "reconstruct_state.json").read_text())
-    assert state["mapping_attempts"][0]["name"] == "colmap-defaults"  # SIFT: COLMAP's defaults first
-    log = []
-    C.map_scene(out / "database.db", lund, tmp_path / "sparse", attempts_log=log, order=C.SEQUENCE_ORDER,
-                num_threads=1)
-    assert log[0]["name"] == "forward-motion-fixed-distortion"
-    # COLMAP's INFO lines reach the run's own log (how many frames register here varies with the
-    # 320 px frames; the mapper's search for an initial pair is logged every time)
-    assert "Finding good initial image pair" in (tmp_path / "colmap.log").read_text()
+    assert state["mapping_attempts"][0]["name"] == "colmap-defaults"
+    # how many frames register here varies with the 320 px frames; the mapper's search for an
+    # initial pair is logged every time
+    assert "Finding good initial image pair" in (out / "colmap.log").read_text()

@@ -17,7 +17,7 @@ import stat
 import sys
 import threading
 from pathlib import Path
-from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 import pycolmap
@@ -153,14 +153,29 @@ def remove_database(db_path: Path) -> None:
             p.unlink()
 
 
+def camera_groups(image_dir: Path, image_names: Sequence[str], options: pycolmap.ImageReaderOptions
+                  ) -> List[List[str]]:
+    """The images that share a camera in ``--camera-mode auto``: same folder, same size and the
+    same camera from EXIF (pycolmap.infer_camera_from_image: model, focal length in pixels, whether
+    EXIF gave it), as OpenSfM groups by make, model, focal and size. A zoom or another camera gets
+    a camera of its own; photos without EXIF share one per folder and size."""
+    groups: Dict[Tuple[Any, ...], List[str]] = {}
+    for n in image_names:
+        cam = pycolmap.infer_camera_from_image(image_dir / n, options)
+        key = (str(Path(n).parent), cam.model.name, int(cam.width), int(cam.height),
+               tuple(round(float(v), 3) for v in cam.params), bool(cam.has_prior_focal_length))
+        groups.setdefault(key, []).append(n)
+    return list(groups.values())
+
+
 def create_database(db_path: Path, image_dir: Path, image_names: Sequence[str], camera_mode: str = "auto",
                     intrinsics: Optional[Dict[str, pycolmap.Camera]] = None,
                     camera_model: Optional[str] = None) -> Dict[str, int]:
     """New COLMAP database with one entry per image (cameras from EXIF via pycolmap, or given).
 
-    ``camera_mode``: auto (group by EXIF/size), single, per_image, per_folder. ``intrinsics``:
-    name → pycolmap.Camera overriding the EXIF guess (kept fixed in mapping only if the caller says
-    so). Returns name → image_id.
+    ``camera_mode``: auto (:func:`camera_groups`: one camera per folder, size and EXIF camera),
+    single, per_image, per_folder. ``intrinsics``: name → pycolmap.Camera overriding the EXIF guess
+    (kept fixed in mapping only if the caller says so). Returns name → image_id.
     """
     if camera_mode not in CAMERA_MODES:
         raise UserError(f"--camera-mode must be one of {sorted(CAMERA_MODES)}, got {camera_mode!r}")
@@ -170,7 +185,11 @@ def create_database(db_path: Path, image_dir: Path, image_names: Sequence[str], 
     if camera_model:
         opts.camera_model = camera_model
     with colmap_log(db_path.parent / "colmap.log"):
-        pycolmap.import_images(db_path, image_dir, CAMERA_MODES[camera_mode], list(image_names), opts)
+        if camera_mode == "auto":  # pycolmap's AUTO gives every image its own camera
+            for group in camera_groups(image_dir, image_names, opts):
+                pycolmap.import_images(db_path, image_dir, pycolmap.CameraMode.SINGLE, group, opts)
+        else:
+            pycolmap.import_images(db_path, image_dir, CAMERA_MODES[camera_mode], list(image_names), opts)
     ids = {}
     with pycolmap.Database.open(db_path) as db:
         for im in db.read_all_images():
@@ -299,26 +318,21 @@ MAPPING_ATTEMPTS = (
     {"name": "forward-motion-fixed-distortion", "init_max_forward_motion": 1.0, "init_min_tri_angle": 8.0,
      "refine_extra_params": False},
 )
-# The order for a per-pair (detector-free) matcher on a numbered sequence: the attempt that maps
-# such captures first. On Lund (29 frames, FMRT, sequential:5+retrieval:5) the chain above needed
-# 2-4 attempts (the first registering 2-3 frames) and 60-99 structure-less registrations, 96-133 s;
-# this order maps it in one attempt, 39-83 s, 0-4 such registrations, the same 28-29 frames;
-# Herz-Jesu P25's cameras are the same (AUC@10 96.6 / 96.7; docs/design.md, "Reconstruction").
-SEQUENCE_ORDER = ("forward-motion-fixed-distortion", "colmap-defaults", "forward-motion", "forward-motion-narrow")
-# COLMAP's fallback to structure-less registration (2D-2D, when the 2D-3D pose fails) stays on, set
-# here rather than left to the default: without it Lund's FMRT model registers 2-16 of 29 frames
-# (an image about to be registered sees a median 4-7 % of its correspondences as 3D points).
+# COLMAP's fallback to structure-less registration (2D-2D, when the 2D-3D pose fails) stays on, as
+# pycolmap's default, set here so that a change of that default does not change the mapping: with
+# one camera per physical camera (--camera-mode auto) Lund's FMRT model is the same with it or
+# without it (29 of 29 frames, the same 3 581 points; docs/design.md, "Reconstruction").
 STRUCTURE_LESS_FALLBACK = True
 
 
 def map_scene(db_path: Path, image_dir: Path, out_dir: Path, mapper: str = "incremental",
               refine_intrinsics: bool = True, fixed_cameras: bool = False, num_threads: int = -1,
               seed: int = 0, retry_below: float = 0.8, attempts_log: Optional[List[Dict]] = None,
-              order: Optional[Sequence[str]] = None) -> Dict[int, pycolmap.Reconstruction]:
+              ) -> Dict[int, pycolmap.Reconstruction]:
     """Run pycolmap's incremental (default) or global (GLOMAP) mapper; returns all models.
 
-    Incremental mapping retries with relaxed initialisation (``MAPPING_ATTEMPTS``, in ``order`` of
-    their names when given, e.g. :data:`SEQUENCE_ORDER`) while the largest model holds fewer than
+    Incremental mapping retries with relaxed initialisation (``MAPPING_ATTEMPTS``) while the
+    largest model holds fewer than
     ``retry_below`` of the database's images; the attempt with the most registered images wins.
     ``attempts_log`` (if given) receives one dict per attempt.
     """
@@ -341,9 +355,7 @@ def map_scene(db_path: Path, image_dir: Path, out_dir: Path, mapper: str = "incr
         raise UserError(f"--mapper must be 'incremental' or 'global', got {mapper!r}")
     best_models: Dict[int, pycolmap.Reconstruction] = {}
     best_n = -1
-    by_name = {a["name"]: a for a in MAPPING_ATTEMPTS}
-    chain = [by_name[n] for n in order] if order else list(MAPPING_ATTEMPTS)
-    for i, att in enumerate(chain):
+    for i, att in enumerate(MAPPING_ATTEMPTS):
         opts = pycolmap.IncrementalPipelineOptions()
         opts.num_threads = num_threads
         opts.random_seed = seed
