@@ -366,18 +366,26 @@ def test_single_threaded_mapping_is_bit_reproducible(tmp_path):
     assert models[0] and models[0] == models[1]
 
 
-def test_every_matcher_maps_with_colmaps_defaults_first_and_the_log_reaches_the_run(tmp_path):
-    """(#41) The retry chain starts with COLMAP's defaults for every matcher and photo naming (with one
-    camera per physical camera, Lund maps in the chain's own order: design.md); COLMAP's INFO lines
-    reach the run's own colmap.log."""
+def test_a_per_pair_matcher_on_a_sequence_maps_with_forward_motion_first(tmp_path):
+    """(#41) FMRT on numbered frames starts with the forward-motion initialisation, distortion refined
+    (COLMAP's defaults spent minutes on Lund growing models that failed); SIFT, and any matcher on
+    unordered photos, keep COLMAP's defaults first. The fallback itself is set, not left to pycolmap."""
+    from fmrt_sfm.matchers.registry import conf_for
     from fmrt_sfm.sfm import colmap as C
+    from fmrt_sfm.sfm.reconstruct import per_pair_cost
 
-    assert C.MAPPING_ATTEMPTS[0] == {"name": "colmap-defaults"} and C.STRUCTURE_LESS_FALLBACK is True
+    assert per_pair_cost(conf_for("fmrt")) and not per_pair_cost(conf_for("sift"))
+    assert C.SEQUENCE_ORDER[0] == "forward-motion" and C.STRUCTURE_LESS_FALLBACK is True
+    assert sorted(C.SEQUENCE_ORDER) == sorted(a["name"] for a in C.MAPPING_ATTEMPTS)
     lund = Path(__file__).parent / "data" / "lund_320"
     out = tmp_path / "rec"
     reconstruct(lund, out, ReconstructOptions(matcher="sift", pairs="exhaustive", mapping_threads=1), progress=False)
     state = json.loads((out / "reconstruct_state.json").read_text())
-    assert state["mapping_attempts"][0]["name"] == "colmap-defaults"
-    # how many frames register here varies with the 320 px frames; the mapper's search for an
-    # initial pair is logged every time
-    assert "Finding good initial image pair" in (out / "colmap.log").read_text()
+    assert state["mapping_attempts"][0]["name"] == "colmap-defaults"  # SIFT: COLMAP's defaults first
+    log = []
+    C.map_scene(out / "database.db", lund, tmp_path / "sparse", attempts_log=log, order=C.SEQUENCE_ORDER,
+                num_threads=1)
+    assert log[0]["name"] == "forward-motion"
+    # COLMAP's INFO lines reach the run's own log (how many frames register here varies with the
+    # 320 px frames; the mapper's search for an initial pair is logged every time)
+    assert "Finding good initial image pair" in (tmp_path / "colmap.log").read_text()

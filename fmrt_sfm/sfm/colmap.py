@@ -318,6 +318,12 @@ MAPPING_ATTEMPTS = (
     {"name": "forward-motion-fixed-distortion", "init_max_forward_motion": 1.0, "init_min_tri_angle": 8.0,
      "refine_extra_params": False},
 )
+# The order for a per-pair (detector-free) matcher on a numbered sequence: forward motion first. On
+# Lund's FMRT database (29 frames, one camera, bf16) COLMAP's defaults spent 6 of 6.5 minutes
+# growing models from a wide initial pair that then failed (2 frames kept) before forward motion
+# mapped all 29; forward motion first maps them in one attempt. Herz-Jesu P25's cameras are the
+# same (AUC@10 96.7), the 60-frame walk's 97.5 against 98.0 (docs/design.md, "Reconstruction").
+SEQUENCE_ORDER = ("forward-motion", "colmap-defaults", "forward-motion-narrow", "forward-motion-fixed-distortion")
 # COLMAP's fallback to structure-less registration (2D-2D, when the 2D-3D pose fails) stays on, as
 # pycolmap's default, set here so that a change of that default does not change the mapping: with
 # one camera per physical camera (--camera-mode auto) Lund's FMRT model is the same with it or
@@ -328,11 +334,11 @@ STRUCTURE_LESS_FALLBACK = True
 def map_scene(db_path: Path, image_dir: Path, out_dir: Path, mapper: str = "incremental",
               refine_intrinsics: bool = True, fixed_cameras: bool = False, num_threads: int = -1,
               seed: int = 0, retry_below: float = 0.8, attempts_log: Optional[List[Dict]] = None,
-              ) -> Dict[int, pycolmap.Reconstruction]:
+              order: Optional[Sequence[str]] = None) -> Dict[int, pycolmap.Reconstruction]:
     """Run pycolmap's incremental (default) or global (GLOMAP) mapper; returns all models.
 
-    Incremental mapping retries with relaxed initialisation (``MAPPING_ATTEMPTS``) while the
-    largest model holds fewer than
+    Incremental mapping retries with relaxed initialisation (``MAPPING_ATTEMPTS``, in ``order`` of
+    their names when given, e.g. :data:`SEQUENCE_ORDER`) while the largest model holds fewer than
     ``retry_below`` of the database's images; the attempt with the most registered images wins.
     ``attempts_log`` (if given) receives one dict per attempt.
     """
@@ -355,7 +361,9 @@ def map_scene(db_path: Path, image_dir: Path, out_dir: Path, mapper: str = "incr
         raise UserError(f"--mapper must be 'incremental' or 'global', got {mapper!r}")
     best_models: Dict[int, pycolmap.Reconstruction] = {}
     best_n = -1
-    for i, att in enumerate(MAPPING_ATTEMPTS):
+    by_name = {a["name"]: a for a in MAPPING_ATTEMPTS}
+    chain = [by_name[n] for n in order] if order else list(MAPPING_ATTEMPTS)
+    for i, att in enumerate(chain):
         opts = pycolmap.IncrementalPipelineOptions()
         opts.num_threads = num_threads
         opts.random_seed = seed

@@ -387,7 +387,10 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
 
         # 4. mapping / triangulation
         t = time.time()
-        map_fp = _sha([db_fp, opts.mapper, opts.reference, C.MAPPING_ATTEMPTS])
+        from ..pairs import is_sequence
+
+        mapping_order = C.SEQUENCE_ORDER if per_pair_cost(conf) and is_sequence(names) else None
+        map_fp = _sha([db_fp, opts.mapper, opts.reference, C.MAPPING_ATTEMPTS, mapping_order])
         model_dir = out / "model"
         rec = _reusable_model(model_dir, names) if stages.get("mapping", {}).get("fp") == map_fp else None
         if rec is not None:
@@ -402,7 +405,8 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
             else:
                 attempts: List[Dict[str, Any]] = []
                 models = C.map_scene(db_path, image_dir, sparse, opts.mapper, fixed_cameras=intr is not None,
-                                     num_threads=opts.mapping_threads, attempts_log=attempts)
+                                     num_threads=opts.mapping_threads, attempts_log=attempts,
+                                     order=mapping_order)
                 run.save(mapping_attempts=attempts)
             rec = C.largest(models)
             if rec is None or rec.num_reg_images() < 2:
