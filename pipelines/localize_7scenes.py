@@ -88,7 +88,7 @@ def run(matcher: str, out: Path, data: Path = DATA, resize: Optional[int] = None
     try:
         s = reconstruct(data, out / f"triangulated-{tag}",
                         ReconstructOptions(matcher=matcher, pairs="exhaustive", reference=str(p["reference"]),
-                                           resize=resize, weights=weights))
+                                           resize=resize, weights=weights, precision="fp32"))
         result["sfm_model"] = {"points3D": s["points3D"], "verified_pairs": s["verified_pairs"]}
         res = localize_sfm_model(p["queries"], out / f"triangulated-{tag}", data, out / f"localize-sfm-{tag}", opts,
                                  overwrite=True)

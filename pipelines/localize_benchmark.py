@@ -105,7 +105,8 @@ def main(argv=None):
              "7scenes": localize_7scenes.run(m, a.out / "7scenes", resize=resize, weights=weights),
              "seconds": round(time.time() - t, 1),
              "conf": {"localize": localize_conf(LocalizeOptions(matcher=m, resize=resize, weights=weights)),
-                      "reconstruct": reconstruct_conf(ReconstructOptions(matcher=m, resize=resize, weights=weights))}}
+                      "reconstruct": reconstruct_conf(ReconstructOptions(matcher=m, resize=resize, weights=weights,
+                                                                         precision="fp32"))}}
         results[m] = r
         print(f"\n=== {m} ({r['seconds']} s) ===")
         print(localize_inloc.format_result(m, r["inloc"]) + "\n")

@@ -84,7 +84,7 @@ def run(matcher: str, out: Path, data: Path = DATA, resize: Optional[int] = None
     try:
         s = reconstruct(db, out / f"model-{tag}", ReconstructOptions(matcher=matcher, pairs="exhaustive",
                                                                      camera_mode="single", resize=resize,
-                                                                     weights=weights))
+                                                                     weights=weights, precision="fp32"))
     except UserError as e:
         return {**result, "error": f"reconstruction failed: {e}"}
     result["model"] = {"registered": s["images_registered"], "of": s["images_given"], "points3D": s["points3D"]}

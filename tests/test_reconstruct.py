@@ -214,6 +214,13 @@ def test_camera_mode_auto_shares_a_camera_per_folder_size_and_exif_camera(tmp_pa
     assert phone.has_prior_focal_length and not cam_of["no_exif.jpg"].has_prior_focal_length
     assert phone.params[0] == pytest.approx(pycolmap.infer_camera_from_image(src[0]).params[0])
     assert cam_of["small.jpg"].width == 320 and cam_of[f"other/{src[4].name}"].camera_id != phone.camera_id
+    # an image with given intrinsics gets a camera of its own; its group keeps the EXIF guess
+    given = pycolmap.Camera(model="PINHOLE", width=phone.width, height=phone.height, params=[500, 500, 320, 240])
+    create_database(tmp_path / "db2.db", imgs, names, "auto", intrinsics={src[0].name: given})
+    with pycolmap.Database.open(tmp_path / "db2.db") as db:
+        cam_of = {im.name: db.read_camera(im.camera_id) for im in db.read_all_images()}
+    assert len({c.camera_id for c in cam_of.values()}) == 5 and list(cam_of[src[0].name].params) == [500, 500, 320, 240]
+    assert len({cam_of[f.name].camera_id for f in src[1:4]}) == 1 and cam_of[src[1].name].params[0] == phone.params[0]
 
 def test_precision_auto_is_bf16_only_for_fmrt_on_a_cpu_with_native_bfloat16(monkeypatch):
     """reconstruct's default precision: bf16 where FMRT runs on a CPU that computes it natively, fp32 on

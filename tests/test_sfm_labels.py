@@ -120,7 +120,7 @@ def test_label_command_writes_a_checked_label_set(labels, mv_root):
     assert s["images"] == s["images_given"] == 10 and s["pairs"] > 10
     gtc = s["gt_check"]  # SfM vs the true cameras
     assert gtc["kind"] == "strecha" and gtc["centre_err_median_pct"] < 2 and gtc["rel_pose_err_median_deg"] < 3
-    assert s["camera_mode"] == "auto"  # the rendered views have different focal lengths: GT picks per-image cameras
+    assert s["camera_mode"] == "per_image"  # the rendered views have different focal lengths: GT picks per-image cameras
     assert read_index(out) == json.loads((out / "index.json").read_text())
     lab = SceneLabels(out / "room.h5")
     assert len(lab.images) == 10 and len(lab.pairs) == s["pairs"]

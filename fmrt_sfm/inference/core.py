@@ -157,7 +157,7 @@ def resolve_precision(precision: str, device: Optional[str] = None) -> str:
     """``auto``: bf16 where the matcher runs on a CPU with native bfloat16, else fp32; the others as given."""
     if precision != "auto":
         return precision
-    on_cpu = device is None or torch.device(device).type == "cpu"
+    on_cpu = device is None or str(device).split(":")[0] == "cpu"  # a bad device is refused where it is opened
     return "bf16" if on_cpu and cpu_has_native_bf16() else "fp32"
 
 

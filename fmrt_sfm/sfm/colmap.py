@@ -17,7 +17,7 @@ import stat
 import sys
 import threading
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Collection, Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 import pycolmap
@@ -153,17 +153,21 @@ def remove_database(db_path: Path) -> None:
             p.unlink()
 
 
-def camera_groups(image_dir: Path, image_names: Sequence[str], options: pycolmap.ImageReaderOptions
-                  ) -> List[List[str]]:
+def camera_groups(image_dir: Path, image_names: Sequence[str], options: pycolmap.ImageReaderOptions,
+                  own: Collection[str] = ()) -> List[List[str]]:
     """The images that share a camera in ``--camera-mode auto``: same folder, same size and the
-    same camera from EXIF (pycolmap.infer_camera_from_image: model, focal length in pixels, whether
-    EXIF gave it), as OpenSfM groups by make, model, focal and size. A zoom or another camera gets
-    a camera of its own; photos without EXIF share one per folder and size."""
+    same camera guessed from EXIF (pycolmap.infer_camera_from_image: model, focal length in pixels,
+    whether EXIF gave it; not the make or model, which pycolmap does not expose). A zoom or another
+    focal length gets a camera of its own; photos without EXIF share one per folder and size. Images
+    in ``own`` (given intrinsics) and images pycolmap cannot read (refused later, by name) get one each."""
     groups: Dict[Tuple[Any, ...], List[str]] = {}
     for n in image_names:
-        cam = pycolmap.infer_camera_from_image(image_dir / n, options)
-        key = (str(Path(n).parent), cam.model.name, int(cam.width), int(cam.height),
-               tuple(round(float(v), 3) for v in cam.params), bool(cam.has_prior_focal_length))
+        try:
+            cam = None if n in own else pycolmap.infer_camera_from_image(image_dir / n, options)
+        except Exception:  # unreadable: import_images skips it and create_database names it
+            cam = None
+        key = (n,) if cam is None else (str(Path(n).parent), cam.model.name, int(cam.width), int(cam.height),
+                                        tuple(round(float(v), 3) for v in cam.params), bool(cam.has_prior_focal_length))
         groups.setdefault(key, []).append(n)
     return list(groups.values())
 
@@ -173,7 +177,7 @@ def create_database(db_path: Path, image_dir: Path, image_names: Sequence[str], 
                     camera_model: Optional[str] = None) -> Dict[str, int]:
     """New COLMAP database with one entry per image (cameras from EXIF via pycolmap, or given).
 
-    ``camera_mode``: auto (:func:`camera_groups`: one camera per folder, size and EXIF camera),
+    ``camera_mode``: auto (:func:`camera_groups`: one camera per folder, size and EXIF focal length),
     single, per_image, per_folder. ``intrinsics``: name → pycolmap.Camera overriding the EXIF guess
     (kept fixed in mapping only if the caller says so). Returns name → image_id.
     """
@@ -186,7 +190,7 @@ def create_database(db_path: Path, image_dir: Path, image_names: Sequence[str], 
         opts.camera_model = camera_model
     with colmap_log(db_path.parent / "colmap.log"):
         if camera_mode == "auto":  # pycolmap's AUTO gives every image its own camera
-            for group in camera_groups(image_dir, image_names, opts):
+            for group in camera_groups(image_dir, image_names, opts, own=set(intrinsics or ())):
                 pycolmap.import_images(db_path, image_dir, pycolmap.CameraMode.SINGLE, group, opts)
         else:
             pycolmap.import_images(db_path, image_dir, CAMERA_MODES[camera_mode], list(image_names), opts)

@@ -57,7 +57,8 @@ def compare_with_gt(poses: Dict[str, np.ndarray], gt: Dict[str, np.ndarray]) -> 
 
 def choose_camera_mode(scene: Path) -> str:
     """``single`` when every image has the same size and none carries EXIF (one camera moved
-    around: turntables, video, the Strecha and Middlebury sets), else COLMAP's ``auto``."""
+    around: turntables, video, the Strecha and Middlebury sets), else ``auto`` (a camera per
+    folder, size and EXIF camera: fmrt_sfm.sfm.colmap.camera_groups)."""
     import cv2
 
     from ..pairs import list_images
@@ -132,7 +133,7 @@ def label_scenes(root: Path, out: Path, work: Optional[Path] = None, matcher: st
                                           for d in range(1, WINDOW + 1) if i < (i + d) % n or i + d >= n])
         gt, kind = gt_cameras(root / s)
         # with ground truth, both camera modes are tried and the one that agrees better is kept
-        modes = [mode] + ([m for m in ("single", "auto") if m != mode] if gt is not None else [])
+        modes = [mode] + ([m for m in ("single", "per_image") if m != mode] if gt is not None else [])
         tried: Dict[str, Any] = {}
         best = None
         for md in modes:
