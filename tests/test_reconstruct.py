@@ -190,8 +190,9 @@ def test_bad_inputs_give_one_line_errors(tmp_path):
 
 def test_camera_mode_auto_shares_a_camera_per_folder_size_and_exif_camera(tmp_path):
     """--camera-mode auto: the demo's frames (one phone, EXIF focal) share one camera with its EXIF
-    focal as prior; a frame without EXIF, one of another size and one in another folder get their own
-    (pycolmap's AUTO alone gives every image its own camera)."""
+    focal as prior; frames without EXIF (a camera each, as COLMAP: a shared camera without a focal
+    prior crashed pycolmap's verification), one of another size and one in another folder get their
+    own (pycolmap's AUTO alone gives every image its own camera)."""
     from fmrt_sfm.sfm.colmap import create_database
     from fmrt_sfm.sfm.demo import DEMO_DIR
 
@@ -202,13 +203,14 @@ def test_camera_mode_auto_shares_a_camera_per_folder_size_and_exif_camera(tmp_pa
         shutil.copy(f, imgs / f.name)
     shutil.copy(src[4], imgs / "other" / src[4].name)
     im = cv2.imread(str(src[5]))
-    cv2.imwrite(str(imgs / "no_exif.jpg"), im)  # re-encoded: no EXIF
+    cv2.imwrite(str(imgs / "no_exif.jpg"), im)  # re-encoded: no EXIF, no focal prior: a camera each
+    cv2.imwrite(str(imgs / "no_exif2.jpg"), im)
     cv2.imwrite(str(imgs / "small.jpg"), cv2.resize(im, (320, 240)))
     names = sorted(str(p.relative_to(imgs)) for p in imgs.rglob("*.jpg"))
     ids = create_database(tmp_path / "db.db", imgs, names, "auto")
     with pycolmap.Database.open(tmp_path / "db.db") as db:
         cam_of = {im.name: db.read_camera(im.camera_id) for im in db.read_all_images()}
-    assert set(ids) == set(names) and len({c.camera_id for c in cam_of.values()}) == 4
+    assert set(ids) == set(names) and len({c.camera_id for c in cam_of.values()}) == 5
     assert len({cam_of[f.name].camera_id for f in src[:4]}) == 1
     phone = cam_of[src[0].name]
     assert phone.has_prior_focal_length and not cam_of["no_exif.jpg"].has_prior_focal_length
@@ -219,7 +221,7 @@ def test_camera_mode_auto_shares_a_camera_per_folder_size_and_exif_camera(tmp_pa
     create_database(tmp_path / "db2.db", imgs, names, "auto", intrinsics={src[0].name: given})
     with pycolmap.Database.open(tmp_path / "db2.db") as db:
         cam_of = {im.name: db.read_camera(im.camera_id) for im in db.read_all_images()}
-    assert len({c.camera_id for c in cam_of.values()}) == 5 and list(cam_of[src[0].name].params) == [500, 500, 320, 240]
+    assert len({c.camera_id for c in cam_of.values()}) == 6 and list(cam_of[src[0].name].params) == [500, 500, 320, 240]
     assert len({cam_of[f.name].camera_id for f in src[1:4]}) == 1 and cam_of[src[1].name].params[0] == phone.params[0]
 
 def test_precision_auto_is_bf16_only_for_fmrt_on_a_cpu_with_native_bfloat16(monkeypatch):

@@ -27,7 +27,7 @@ def add_parser(sub):
                    help="COLMAP threads for mapping (default -1: all cores; multi-threaded mapping can differ "
                         "from run to run, 1 makes the reconstruction bit-reproducible)")
     p.add_argument("--camera-mode", choices=["auto", "single", "per_image", "per_folder"], default="auto",
-                   help="how images share cameras (auto: one camera per folder, image size and EXIF focal length)")
+                   help="how images share cameras (auto: photos with the same EXIF focal length, size and folder share one; single: one for all)")
     p.add_argument("--camera-model", help="COLMAP camera model for EXIF-inferred cameras (e.g. SIMPLE_RADIAL, PINHOLE)")
     p.add_argument("--intrinsics", type=Path, help="file with 'name MODEL W H params...' lines (fixed in BA)")
     p.add_argument("--reference", type=Path, help="COLMAP model with known poses: triangulate into them")

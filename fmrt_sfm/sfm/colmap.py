@@ -155,16 +155,21 @@ def remove_database(db_path: Path) -> None:
 
 def camera_groups(image_dir: Path, image_names: Sequence[str], options: pycolmap.ImageReaderOptions,
                   own: Collection[str] = ()) -> List[List[str]]:
-    """The images that share a camera in ``--camera-mode auto``: same folder, same size and the
-    same camera guessed from EXIF (pycolmap.infer_camera_from_image: model, focal length in pixels,
-    whether EXIF gave it; not the make or model, which pycolmap does not expose). A zoom or another
-    focal length gets a camera of its own; photos without EXIF share one per folder and size. Images
-    in ``own`` (given intrinsics) and images pycolmap cannot read (refused later, by name) get one each."""
+    """The images that share a camera in ``--camera-mode auto``: those whose EXIF gave a focal
+    length (pycolmap.infer_camera_from_image), with the same folder, size, camera model and focal
+    length in pixels (not the make or model, which pycolmap does not expose). A zoom or another
+    focal length gets a camera of its own. Photos without an EXIF focal keep one camera each, as
+    COLMAP's AUTO: a shared camera without a focal prior sends two-view verification to COLMAP's
+    6-point shared-focal solver, which crashed pycolmap 4.2 (poselib::relpose_6pt_shared_focal,
+    three 320 px Lund frames matched by trunk-mnn). Images in ``own`` (given intrinsics) and
+    images pycolmap cannot read (refused later, by name) get one each."""
     groups: Dict[Tuple[Any, ...], List[str]] = {}
     for n in image_names:
         try:
             cam = None if n in own else pycolmap.infer_camera_from_image(image_dir / n, options)
         except Exception:  # unreadable: import_images skips it and create_database names it
+            cam = None
+        if cam is not None and not cam.has_prior_focal_length:
             cam = None
         key = (n,) if cam is None else (str(Path(n).parent), cam.model.name, int(cam.width), int(cam.height),
                                         tuple(round(float(v), 3) for v in cam.params), bool(cam.has_prior_focal_length))
@@ -177,7 +182,8 @@ def create_database(db_path: Path, image_dir: Path, image_names: Sequence[str], 
                     camera_model: Optional[str] = None) -> Dict[str, int]:
     """New COLMAP database with one entry per image (cameras from EXIF via pycolmap, or given).
 
-    ``camera_mode``: auto (:func:`camera_groups`: one camera per folder, size and EXIF focal length),
+    ``camera_mode``: auto (:func:`camera_groups`: one camera per folder, size and EXIF focal length;
+    photos without one get a camera each),
     single, per_image, per_folder. ``intrinsics``: name → pycolmap.Camera overriding the EXIF guess
     (kept fixed in mapping only if the caller says so). Returns name → image_id.
     """

@@ -57,8 +57,8 @@ def compare_with_gt(poses: Dict[str, np.ndarray], gt: Dict[str, np.ndarray]) -> 
 
 def choose_camera_mode(scene: Path) -> str:
     """``single`` when every image has the same size and none carries EXIF (one camera moved
-    around: turntables, video, the Strecha and Middlebury sets), else ``auto`` (a camera per
-    folder, size and EXIF camera: fmrt_sfm.sfm.colmap.camera_groups)."""
+    around: turntables, video, the Strecha and Middlebury sets), else ``auto`` (photos of one EXIF
+    focal, size and folder share a camera: fmrt_sfm.sfm.colmap.camera_groups)."""
     import cv2
 
     from ..pairs import list_images
