@@ -31,8 +31,8 @@ def add_precision_arg(p, auto: bool = False) -> None:
 
     if auto:
         p.add_argument("--precision", choices=[*PRECISIONS, "auto"], default="auto",
-                       help="FMRT compute precision (default auto: bf16 on a CPU with AMX / AVX512-BF16, about "
-                            "1.5-2x faster, else fp32): bf16 runs the backbone and transformer layers in bfloat16, "
+                       help="FMRT compute precision (default auto: bf16 on a CPU with AMX / AVX512-BF16, matching "
+                            "1.3-2x faster, else fp32): bf16 runs the backbone and transformer layers in bfloat16, "
                             "its matches close to fp32's; fp32 gives matches that do not depend on the CPU")
         return
     p.add_argument("--precision", choices=list(PRECISIONS),

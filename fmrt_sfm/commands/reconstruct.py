@@ -27,14 +27,15 @@ def add_parser(sub):
                    help="COLMAP threads for mapping (default -1: all cores; multi-threaded mapping can differ "
                         "from run to run, 1 makes the reconstruction bit-reproducible)")
     p.add_argument("--camera-mode", choices=["auto", "single", "per_image", "per_folder"], default="auto",
-                   help="how images share cameras (auto: photos with the same EXIF focal length, size and folder share one; single: one for all)")
+                   help="how images share cameras (auto: photos with the same EXIF focal length, size and folder "
+                        "share one, others get one each; single: one for all)")
     p.add_argument("--camera-model", help="COLMAP camera model for EXIF-inferred cameras (e.g. SIMPLE_RADIAL, PINHOLE)")
     p.add_argument("--intrinsics", type=Path, help="file with 'name MODEL W H params...' lines (fixed in BA)")
     p.add_argument("--reference", type=Path, help="COLMAP model with known poses: triangulate into them")
     p.add_argument("--matches", type=Path, metavar="DIR",
                    help="match-stage folder to reuse or fill (e.g. written by `fmrt-sfm match` with the same "
-                        "--pairs, --matcher and --precision); default OUT/matches. Lets mapping options change without "
-                        "matching again")
+                        "--pairs, --matcher and --precision); default OUT/matches. Lets mapping options change "
+                        "without matching again")
     p.add_argument("--weights", type=Path, help="FMRT weight file (default: the shipped fmrt_cpu.pt)")
     p.add_argument("--resize", type=O.image_side, help="longer side given to the matcher (default: the conf's)")
     add_precision_arg(p, auto=True)

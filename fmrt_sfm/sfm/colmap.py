@@ -169,10 +169,9 @@ def camera_groups(image_dir: Path, image_names: Sequence[str], options: pycolmap
             cam = None if n in own else pycolmap.infer_camera_from_image(image_dir / n, options)
         except Exception:  # unreadable: import_images skips it and create_database names it
             cam = None
-        if cam is not None and not cam.has_prior_focal_length:
-            cam = None
-        key = (n,) if cam is None else (str(Path(n).parent), cam.model.name, int(cam.width), int(cam.height),
-                                        tuple(round(float(v), 3) for v in cam.params), bool(cam.has_prior_focal_length))
+        key = (n,) if cam is None or not cam.has_prior_focal_length else (
+            str(Path(n).parent), cam.model.name, int(cam.width), int(cam.height),
+            tuple(round(float(v), 3) for v in cam.params))
         groups.setdefault(key, []).append(n)
     return list(groups.values())
 
@@ -183,9 +182,9 @@ def create_database(db_path: Path, image_dir: Path, image_names: Sequence[str], 
     """New COLMAP database with one entry per image (cameras from EXIF via pycolmap, or given).
 
     ``camera_mode``: auto (:func:`camera_groups`: one camera per folder, size and EXIF focal length;
-    photos without one get a camera each),
-    single, per_image, per_folder. ``intrinsics``: name → pycolmap.Camera overriding the EXIF guess
-    (kept fixed in mapping only if the caller says so). Returns name → image_id.
+    photos without one get a camera each), single, per_image, per_folder. ``intrinsics``: name →
+    pycolmap.Camera overriding the EXIF guess (kept fixed in mapping only if the caller says so).
+    Returns name → image_id.
     """
     if camera_mode not in CAMERA_MODES:
         raise UserError(f"--camera-mode must be one of {sorted(CAMERA_MODES)}, got {camera_mode!r}")

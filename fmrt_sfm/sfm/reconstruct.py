@@ -299,13 +299,13 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
     conf = matcher_conf(opts)
     options_fp = {k: v for k, v in asdict(opts).items()
                   if k not in ("plots", "verbose", "device", "mapping_threads", "follow_links")}
-    options_fp["precision"] = matcher_precision(opts) or "fp32"  # the precision the run has, however asked for
-    if opts.precision == "auto" and matcher_precision(opts):
-        logger.info("precision: auto → %s%s", options_fp["precision"],
-                    " (this CPU computes bfloat16 natively; --precision fp32 gives matches that do not depend on "
-                    "the CPU)" if options_fp["precision"] == "bf16" else "")
+    precision = matcher_precision(opts)
+    options_fp["precision"] = precision or "fp32"  # the precision the run has, however asked for
+    if opts.precision == "auto" and precision:
+        logger.info("precision: auto → %s%s", precision, " (this CPU computes bfloat16 natively; --precision "
+                    "fp32 gives matches that do not depend on the CPU)" if precision == "bf16" else "")
     if opts.camera_mode == "auto":  # its grouping (sfm.colmap.camera_groups) is part of the run
-        options_fp["camera_groups"] = "folder+size+exif-camera"
+        options_fp["camera_groups"] = "folder+size+exif-focal"
     options_fp.update(images=sorted(names), version=__version__, image_dir=str(image_dir.resolve()))
     inputs: List[Path] = [image_dir]
     ref = None
