@@ -291,9 +291,6 @@ def test_fmrt_reconstructs_sceaux_close_to_the_reference_poses(shared_data, tmp_
     s = reconstruct(imgs, tmp_path / "rec", ReconstructOptions(matcher="fmrt", pairs="exhaustive", resize=640,
                                                               camera_mode="single"), progress=False)
     assert s["images_registered"] == s["images_given"] == 6
-    # a per-pair matcher's database: one pass per global bundle adjustment (sfm.colmap, #41)
-    state = json.loads((tmp_path / "rec" / "reconstruct_state.json").read_text())
-    assert [a["global_ba_refinements"] for a in state["mapping_attempts"]] == [1] * len(state["mapping_attempts"])
     ref = _reference_centres(poses, names)
     _, err = align_to_reference_centres(pycolmap.Reconstruction(str(tmp_path / "rec" / "model")), ref)
     # stated tolerance at 640 px (image-0 points are 8-px cell centres, quantized to 4-px cells):
@@ -394,11 +391,10 @@ def test_a_per_pair_matcher_on_a_sequence_maps_with_forward_motion_first(tmp_pat
     reconstruct(lund, out, ReconstructOptions(matcher="sift", pairs="exhaustive", mapping_threads=1), progress=False)
     state = json.loads((out / "reconstruct_state.json").read_text())
     assert state["mapping_attempts"][0]["name"] == "colmap-defaults"  # SIFT: COLMAP's defaults first
-    assert state["mapping_attempts"][0]["global_ba_refinements"] == 5  # and COLMAP's global BA passes
     log = []
     C.map_scene(out / "database.db", lund, tmp_path / "sparse", attempts_log=log, order=C.SEQUENCE_ORDER,
-                num_threads=1, global_ba_refinements=C.DENSE_GLOBAL_BA_REFINEMENTS)
-    assert log[0]["name"] == "forward-motion" and log[0]["global_ba_refinements"] == 1
+                num_threads=1)
+    assert log[0]["name"] == "forward-motion"
     # COLMAP's INFO lines reach the run's own log (how many frames register here varies with the
     # 320 px frames; the mapper's search for an initial pair is logged every time)
     assert "Finding good initial image pair" in (tmp_path / "colmap.log").read_text()

@@ -338,27 +338,18 @@ SEQUENCE_ORDER = ("forward-motion", "colmap-defaults", "forward-motion-narrow", 
 # one camera per physical camera (--camera-mode auto) Lund's FMRT model is the same with it or
 # without it (29 of 29 frames, the same 3 581 points; docs/design.md, "Reconstruction").
 STRUCTURE_LESS_FALLBACK = True
-# Global bundle adjustments for a per-pair (detector-free) matcher's database: one pass each, not
-# COLMAP's up to 5 (each re-runs the adjustment after merging, completing and filtering the tracks).
-# Measured on its databases of Lund, Herz-Jesu P25 and the 60-frame walk, seeds 0-2 on Lund (study
-# `mapping_refinements`, docs/logs/mapping_refinements.json): the same cameras on P25 and the walk,
-# 12-41 % less mapping time; on Lund 15-27 s against 33-130 s, and every seed's cameras agree with
-# SIFT's model (AUC@10 76-84) where COLMAP's default gives three different models (3, 2, 41).
-DENSE_GLOBAL_BA_REFINEMENTS = 1
 
 
 def map_scene(db_path: Path, image_dir: Path, out_dir: Path, mapper: str = "incremental",
               refine_intrinsics: bool = True, fixed_cameras: bool = False, num_threads: int = -1,
               seed: int = 0, retry_below: float = 0.8, attempts_log: Optional[List[Dict]] = None,
-              order: Optional[Sequence[str]] = None, global_ba_refinements: Optional[int] = None
-              ) -> Dict[int, pycolmap.Reconstruction]:
+              order: Optional[Sequence[str]] = None) -> Dict[int, pycolmap.Reconstruction]:
     """Run pycolmap's incremental (default) or global (GLOMAP) mapper; returns all models.
 
     Incremental mapping retries with relaxed initialisation (``MAPPING_ATTEMPTS``, in ``order`` of
     their names when given, e.g. :data:`SEQUENCE_ORDER`) while the largest model holds fewer than
     ``retry_below`` of the database's images; the attempt with the most registered images wins.
-    ``attempts_log`` (if given) receives one dict per attempt. ``global_ba_refinements``: passes of
-    each global bundle adjustment (None: COLMAP's, 5; :data:`DENSE_GLOBAL_BA_REFINEMENTS`).
+    ``attempts_log`` (if given) receives one dict per attempt.
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     with pycolmap.Database.open(db_path) as db:
@@ -386,8 +377,6 @@ def map_scene(db_path: Path, image_dir: Path, out_dir: Path, mapper: str = "incr
         opts.num_threads = num_threads
         opts.random_seed = seed
         opts.structure_less_registration_fallback = STRUCTURE_LESS_FALLBACK
-        if global_ba_refinements is not None:
-            opts.ba_global_max_refinements = int(global_ba_refinements)
         opts.ba_refine_focal_length = refine_intrinsics and not fixed_cameras
         opts.ba_refine_extra_params = refine_intrinsics and not fixed_cameras and att.get("refine_extra_params", True)
         opts.ba_refine_principal_point = False
@@ -402,8 +391,7 @@ def map_scene(db_path: Path, image_dir: Path, out_dir: Path, mapper: str = "incr
         n = rec.num_reg_images() if rec else 0
         logger.info("mapping attempt %d (%s): %d / %d images registered", i, att["name"], n, n_images)
         if attempts_log is not None:
-            attempts_log.append({"name": att["name"], "registered": n,
-                                 "global_ba_refinements": int(opts.ba_global_max_refinements)})
+            attempts_log.append({"name": att["name"], "registered": n})
         if n > best_n:
             best_n, best_models = n, models
         if best_n >= retry_below * n_images:

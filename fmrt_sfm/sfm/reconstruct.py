@@ -393,9 +393,7 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
         from ..pairs import is_sequence
 
         mapping_order = C.SEQUENCE_ORDER if per_pair_cost(conf) and is_sequence(names) else None
-        refinements = C.DENSE_GLOBAL_BA_REFINEMENTS if per_pair_cost(conf) else None
-        map_fp = _sha([db_fp, opts.mapper, opts.reference, C.MAPPING_ATTEMPTS, mapping_order]
-                      + ([] if refinements is None else [{"global_ba_refinements": refinements}]))
+        map_fp = _sha([db_fp, opts.mapper, opts.reference, C.MAPPING_ATTEMPTS, mapping_order])
         model_dir = out / "model"
         rec = _reusable_model(model_dir, names) if stages.get("mapping", {}).get("fp") == map_fp else None
         if rec is not None:
@@ -411,7 +409,7 @@ def reconstruct(image_dir: os.PathLike, out_dir: os.PathLike, opts: Optional[Rec
                 attempts: List[Dict[str, Any]] = []
                 models = C.map_scene(db_path, image_dir, sparse, opts.mapper, fixed_cameras=intr is not None,
                                      num_threads=opts.mapping_threads, attempts_log=attempts,
-                                     order=mapping_order, global_ba_refinements=refinements)
+                                     order=mapping_order)
                 run.save(mapping_attempts=attempts)
             rec = C.largest(models)
             if rec is None or rec.num_reg_images() < 2:
