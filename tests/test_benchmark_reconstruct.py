@@ -101,3 +101,37 @@ def test_camera_scores_are_perfect_for_the_reference_model_itself(tmp_path):
     moved[first] = pose(R, -R.T @ moved[first][:3, 3] + [0.0, 0.0, 50.0])  # its centre 50 units off
     med, worst = centre_error_pct(model, moved)
     assert med < 1.0 and worst > 5.0
+
+
+def test_a_scene_without_reference_cameras_scores_each_model_against_the_other_matchers(tmp_path):
+    """Lund has no reference cameras: each matcher's model is scored against the next matcher's
+    (its FMRT model registered 29/29 with cameras far from SIFT's, which 'registered' hid)."""
+    import shutil
+
+    import numpy as np
+    import pycolmap
+
+    from fmrt_sfm.synthetic.generate import generate_colmap
+
+    generate_colmap(tmp_path / "walk", seed=1, scene="street", trajectory="walk", n_views=8, size=(160, 120))
+    out = tmp_path / "bench"
+    (out / "runs").mkdir(parents=True)
+    for m in ("fmrt", "sift"):
+        (out / "runs" / f"demo-{m}.json").write_text(json.dumps(_row("demo", m, 9.0, photos=8, registered=8)))
+        shutil.copytree(tmp_path / "walk" / "sparse" / "0", out / "work" / f"demo-{m}" / "model")
+    rows = run_benchmark(out, ["demo"], ["fmrt", "sift"], None)
+    assert [r["auc_vs"] for r in rows] == [["sift", [100.0, 100.0, 100.0]], ["fmrt", [100.0, 100.0, 100.0]]]
+    assert "| 100.0 / 100.0 / 100.0 vs sift |" in (out / "benchmark.md").read_text()
+    # one camera of sift's model turned by 30°: the pairs with it fail, the others still agree
+    rec = pycolmap.Reconstruction(str(out / "work" / "demo-sift" / "model"))
+    im = rec.images[min(rec.images)]
+    frame = rec.frames[im.frame_id]
+    turn = pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([0.0, np.deg2rad(30.0), 0.0])), np.zeros(3))
+    frame.rig_from_world = turn * frame.rig_from_world
+    rec.write(str(out / "work" / "demo-sift" / "model"))
+    rows = run_benchmark(out, ["demo"], ["fmrt", "sift"], None)
+    assert rows[0]["auc_vs"][0] == "sift" and 60.0 < rows[0]["auc_vs"][1][2] < 100.0
+    # a run without a model (failed, or its folder removed) gets no score, and gives none
+    shutil.rmtree(out / "work" / "demo-sift")
+    rows = run_benchmark(out, ["demo"], ["fmrt", "sift"], None)
+    assert all("auc_vs" not in r for r in rows)

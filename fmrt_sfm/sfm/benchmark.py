@@ -7,7 +7,8 @@ points, mean track length, how often COLMAP fell back to structure-less registra
 share of an image's correspondences that were triangulated when it was registered (both read from
 the run's colmap.log), and — where the scene has reference cameras — the relative-pose AUC@5/10/20
 over all pairs of reference images (a pair with an unregistered image counts as a failure) and the
-camera-centre error after a similarity alignment (median / max, % of the reference cameras' spread).
+camera-centre error after a similarity alignment (median / max, % of the reference cameras' spread);
+where it has none, the same AUC against the next matcher's model ("vs sift": agreement, not accuracy).
 A closing table gives, per matcher, seconds and pairs per photo against the photo count (how time
 grows with the scene) and the ratio of each matcher's wall time to the first one's.
 
@@ -219,9 +220,30 @@ def centre_error_pct(model_dir: Path, gt: Dict[str, np.ndarray]) -> Optional[Lis
             round(100 * float(max(err.values())) / spread, 2)]
 
 
+def _run_dir(out: Path, scene: str, matcher: str) -> Path:
+    """The ``reconstruct --out`` folder of one (scene, matcher) run."""
+    return out / "work" / f"{scene}-{matcher.replace('+', '-')}"
+
+
+def agreement(rows: Sequence[Dict[str, Any]], out: Path) -> None:
+    """For a scene without reference cameras: each run's AUC@5/10/20 against the cameras of the next
+    matcher's model (``auc_vs``: [matcher, AUC]) — agreement between two pipelines, not accuracy;
+    a model far from every other one is suspect (registered is not right)."""
+    from ..datasets.sfm_labels import model_poses
+
+    ok = [r for r in rows if r.get("status") == "ok" and not r.get("baseline")
+          and (_run_dir(out, r["scene"], r["matcher"]) / "model").is_dir()]
+    for i, r in enumerate(ok):
+        other = next((ok[(i + k) % len(ok)] for k in range(1, len(ok))), None)
+        if other is None:
+            continue
+        ref = model_poses(_run_dir(out, other["scene"], other["matcher"]) / "model")
+        r["auc_vs"] = [other["matcher"], camera_auc(_run_dir(out, r["scene"], r["matcher"]) / "model", ref)]
+
+
 def run_one(scene: Scene, matcher: str, out: Path, extra: Sequence[str] = ()) -> Dict[str, Any]:
     """One ``reconstruct`` in a child process; the row of the table."""
-    rec_out = out / "work" / f"{scene.name}-{matcher.replace('+', '-')}"
+    rec_out = _run_dir(out, scene.name, matcher)
     rss = out / "work" / f".{scene.name}-{matcher.replace('+', '-')}.rss.json"
     cmd = [sys.executable, "-c", _WRAP, str(rss), "reconstruct", "--images", str(scene.images), "--out", str(rec_out),
            "--matcher", matcher, "--camera-mode", scene.camera_mode, "--overwrite", "--no-progress", *extra]
@@ -278,7 +300,8 @@ def format_tables(rows: Sequence[Dict[str, Any]], titles: Dict[str, str]) -> str
                 out.append(f"| {r['matcher']} | {r.get('status')} |" + " |" * (len(head) - 2))
                 continue
             ratio = f"{r['wall_s'] / first:.1f}×" if first else "–"
-            auc = " / ".join(_fmt(a) for a in r["camera_auc"]) if "camera_auc" in r else "–"
+            auc = (" / ".join(_fmt(a) for a in r["camera_auc"]) if "camera_auc" in r else
+                   " / ".join(_fmt(a) for a in r["auc_vs"][1]) + f" vs {r['auc_vs'][0]}" if r.get("auc_vs") else "–")
             centre = " / ".join(_fmt(a) for a in r["centre_err_pct"]) if r.get("centre_err_pct") else "–"
             sees = f"{100 * r['sees_triangulated_median']:.0f} %" if r.get("sees_triangulated_median") else "–"
             vals = [r["matcher"], f"{r['pairs']} ({r['pair_spec']})", f"{r['registered']}/{r['photos']}",
@@ -325,6 +348,7 @@ def run_benchmark(out: Path, scene_names: Sequence[str], matchers: Sequence[str]
     found = scenes(scene_names, out, data)
     rows = []
     for sc in found:
+        first = len(rows)
         for m in matchers:
             res = out / "runs" / f"{sc.name}-{m.replace('+', '-')}{tag}.json"
             if res.is_file() and not rerun:
@@ -339,6 +363,8 @@ def run_benchmark(out: Path, scene_names: Sequence[str], matchers: Sequence[str]
             base = Path(baseline) / "runs" / f"{sc.name}-{m.replace('+', '-')}.json" if baseline else None
             if base is not None and base.is_file():
                 rows.append({**_read_run(base), "matcher": f"{m} ({baseline_label})", "baseline": True})
+        if sc.gt is None:  # not kept in the run files: the models may be replaced by a --rerun
+            agreement(rows[first:], out)
     titles = {sc.name: sc.title for sc in found}
     text = format_tables(rows, titles)
     write_json_atomic(out / f"benchmark{tag}.json", {"rows": rows, "titles": titles, "cpu_count": os.cpu_count()})
