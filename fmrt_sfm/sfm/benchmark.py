@@ -231,20 +231,20 @@ def agreement(rows: Sequence[Dict[str, Any]], out: Path) -> None:
     a model far from every other one is suspect (registered is not right)."""
     from ..datasets.sfm_labels import model_poses
 
-    ok = [r for r in rows if r.get("status") == "ok" and not r.get("baseline")
-          and (_run_dir(out, r["scene"], r["matcher"]) / "model").is_dir()]
-    for i, r in enumerate(ok):
-        other = next((ok[(i + k) % len(ok)] for k in range(1, len(ok))), None)
-        if other is None:
-            continue
-        ref = model_poses(_run_dir(out, other["scene"], other["matcher"]) / "model")
-        r["auc_vs"] = [other["matcher"], camera_auc(_run_dir(out, r["scene"], r["matcher"]) / "model", ref)]
+    ok = [(r, _run_dir(out, r["scene"], r["matcher"]) / "model") for r in rows
+          if r.get("status") == "ok" and not r.get("baseline")]
+    ok = [(r, m) for r, m in ok if m.is_dir()]
+    if len(ok) < 2:
+        return
+    for i, (r, model) in enumerate(ok):
+        other, ref = ok[(i + 1) % len(ok)]
+        r["auc_vs"] = [other["matcher"], camera_auc(model, model_poses(ref))]
 
 
 def run_one(scene: Scene, matcher: str, out: Path, extra: Sequence[str] = ()) -> Dict[str, Any]:
     """One ``reconstruct`` in a child process; the row of the table."""
     rec_out = _run_dir(out, scene.name, matcher)
-    rss = out / "work" / f".{scene.name}-{matcher.replace('+', '-')}.rss.json"
+    rss = rec_out.parent / f".{rec_out.name}.rss.json"
     cmd = [sys.executable, "-c", _WRAP, str(rss), "reconstruct", "--images", str(scene.images), "--out", str(rec_out),
            "--matcher", matcher, "--camera-mode", scene.camera_mode, "--overwrite", "--no-progress", *extra]
     rss.parent.mkdir(parents=True, exist_ok=True)
@@ -300,8 +300,12 @@ def format_tables(rows: Sequence[Dict[str, Any]], titles: Dict[str, str]) -> str
                 out.append(f"| {r['matcher']} | {r.get('status')} |" + " |" * (len(head) - 2))
                 continue
             ratio = f"{r['wall_s'] / first:.1f}×" if first else "–"
-            auc = (" / ".join(_fmt(a) for a in r["camera_auc"]) if "camera_auc" in r else
-                   " / ".join(_fmt(a) for a in r["auc_vs"][1]) + f" vs {r['auc_vs'][0]}" if r.get("auc_vs") else "–")
+            if "camera_auc" in r:
+                auc = " / ".join(_fmt(a) for a in r["camera_auc"])
+            elif r.get("auc_vs"):  # no reference cameras: agreement with the other matcher's model
+                auc = " / ".join(_fmt(a) for a in r["auc_vs"][1]) + f" vs {r['auc_vs'][0]}"
+            else:
+                auc = "–"
             centre = " / ".join(_fmt(a) for a in r["centre_err_pct"]) if r.get("centre_err_pct") else "–"
             sees = f"{100 * r['sees_triangulated_median']:.0f} %" if r.get("sees_triangulated_median") else "–"
             vals = [r["matcher"], f"{r['pairs']} ({r['pair_spec']})", f"{r['registered']}/{r['photos']}",
@@ -348,7 +352,7 @@ def run_benchmark(out: Path, scene_names: Sequence[str], matchers: Sequence[str]
     found = scenes(scene_names, out, data)
     rows = []
     for sc in found:
-        first = len(rows)
+        scene_rows = len(rows)  # this scene's rows start here
         for m in matchers:
             res = out / "runs" / f"{sc.name}-{m.replace('+', '-')}{tag}.json"
             if res.is_file() and not rerun:
@@ -364,7 +368,7 @@ def run_benchmark(out: Path, scene_names: Sequence[str], matchers: Sequence[str]
             if base is not None and base.is_file():
                 rows.append({**_read_run(base), "matcher": f"{m} ({baseline_label})", "baseline": True})
         if sc.gt is None:  # not kept in the run files: the models may be replaced by a --rerun
-            agreement(rows[first:], out)
+            agreement(rows[scene_rows:], out)
     titles = {sc.name: sc.title for sc in found}
     text = format_tables(rows, titles)
     write_json_atomic(out / f"benchmark{tag}.json", {"rows": rows, "titles": titles, "cpu_count": os.cpu_count()})
