@@ -45,7 +45,9 @@ def room(tmp_path_factory):
     from fmrt_sfm.synthetic.generate import generate_colmap
 
     tmp = tmp_path_factory.mktemp("room")
-    generate_colmap(tmp / "render", seed=3, scene="room", n_views=8, size=(640, 480), photos=str(PHOTOS),
+    # seed 1: 5 pairs pass the validation filter (overlap 0.1-0.7, ≥ 50 shared), stable over
+    # relabelling; seed 3 left one pair, whose score moved with the teacher's nondeterministic mapping
+    generate_colmap(tmp / "render", seed=1, scene="room", n_views=8, size=(640, 480), photos=str(PHOTOS),
                     n_points=500)
     root = tmp / "root"
     for scene in ("room", VAL_SCENE):
@@ -242,7 +244,11 @@ def test_pack_holds_downscaled_photos_a_config_inside_the_tree_and_states_its_si
     m = json.loads((pack / "manifest.json").read_text())
     assert "pack: pack" in stdout and "tree:" in stdout and "MiB" in stdout
     assert m["labels"]["train_scenes"] == ["room"] and m["labels"]["validation_scenes"] == [VAL_SCENE]
-    assert m["jpeg"]["max_side"] == 320 and m["images"]["photos"] == 16
+    labelled = 0
+    for f in (repo / "data" / "labels" / "room").glob("*.h5"):
+        with h5py.File(f, "r") as h:
+            labelled += len(h["images"])
+    assert m["jpeg"]["max_side"] == 320 and m["images"]["photos"] == labelled >= 14  # every labelled image
     img = cv2.imread(str(pack / "train_multiview" / "room" / "images" / sorted(os.listdir(root / "room" / "images"))[0]))
     assert img.shape[:2] == (240, 320)
     assert sorted(p.name for p in (pack / "photos").iterdir()) == sorted(p.name for p in PHOTOS.iterdir())
@@ -485,11 +491,11 @@ def test_train_score_ships_weights_only_when_they_win(tree, tmp_path):
     base = ["train", "score", "--labels", "data/labels/room", "--images", str(root), "--threads", "1", "--ship"]
     before = shipped.read_bytes()
     r = _cli([*base, str(tmp_path / "random.pt")], cwd=repo, pythonpath=repo, timeout=1800)
-    assert r.returncode == 1 and "does not win" in r.stdout and "not shipped" in r.stdout, r.stderr[-2000:]
+    assert r.returncode == 1 and "does not win" in r.stdout and "not shipped" in r.stdout, r.stdout[-3000:] + r.stderr[-2000:]
     assert shipped.read_bytes() == before
     r = _cli([*base, str(cand), "--against", str(tmp_path / "random.pt"), "--json", str(tmp_path / "s.json")],
              cwd=repo, pythonpath=repo, timeout=1800)
-    assert r.returncode == 0 and "WINS" in r.stdout and "shipped:" in r.stdout, r.stderr[-2000:]
+    assert r.returncode == 0 and "WINS" in r.stdout and "shipped:" in r.stdout, r.stdout[-3000:] + r.stderr[-2000:]
     card = json.loads((repo / "fmrt_sfm" / "weights" / "fmrt_cpu.pt.json").read_text())["card"]
     got = json.loads((tmp_path / "s.json").read_text())["scores"]
     assert card["shipped_on"]["scores"] == got[str(cand)]
