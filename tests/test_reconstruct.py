@@ -241,6 +241,9 @@ def test_precision_auto_is_bf16_only_for_fmrt_on_a_cpu_with_native_bfloat16(monk
     assert matcher_conf(ReconstructOptions(precision="bf16"))["model"]["precision"] == "bf16"
     with pytest.raises(UserError, match=r"--precision 'fp16': expected one of fp32, bf16, auto"):
         ReconstructOptions(precision="fp16").validate()
+    assert core.resolve_precision("fp32", "cuda") == "fp32" and core.resolve_precision("bf16") == "bf16"
+    with pytest.raises(ValueError, match="'fp16'"):  # the library call refuses what it cannot run
+        core.resolve_precision("fp16")
 
 # -- real photographs with reference poses (../shared/data/eval/multiview/sceaux) -------------
 def _sceaux(shared_data: Path, tmp: Path, side: int, names=None):

@@ -154,8 +154,11 @@ def cpu_has_native_bf16() -> Optional[bool]:
 
 
 def resolve_precision(precision: str, device: Optional[str] = None) -> str:
-    """``auto``: bf16 where the matcher runs on a CPU with native bfloat16, else fp32; the others as given."""
+    """``auto``: bf16 where the matcher runs on a CPU with native bfloat16, else fp32; fp32 and bf16
+    as given; anything else is refused."""
     if precision != "auto":
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {precision!r}")
         return precision
     on_cpu = device is None or str(device).split(":")[0] == "cpu"  # a bad device is refused where it is opened
     return "bf16" if on_cpu and cpu_has_native_bf16() else "fp32"
