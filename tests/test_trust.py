@@ -381,7 +381,10 @@ def test_colmap_logs_into_out_and_writes_no_log_files_elsewhere(tmp_path):
     import subprocess
     import sys
 
-    imgs = _images(tmp_path, 8)
+    # the demo's 12 frames: SIFT maps them 12/12 on every run; on the 8 frames at 320 px it
+    # registered 0-3, and a run that registered none logged no registration
+    imgs = tmp_path / "images"
+    shutil.copytree(REPO / "fmrt_sfm" / "demo" / "lund" / "images", imgs)
     tmpdir = tmp_path / "tmpdir"
     tmpdir.mkdir()
     env = {**os.environ, "TMPDIR": str(tmpdir), "OMP_NUM_THREADS": "1"}
