@@ -402,3 +402,48 @@ def test_searches_run_on_a_preset_without_a_pretrained_trunk(tiny_weights):
     img = cv2.imread(str(LUND / "01.jpg"), cv2.IMREAD_GRAYSCALE)
     out = m({"image0": img, "image1": img[::-1, ::-1].copy()})
     assert set(out) == {"keypoints0", "keypoints1", "scores"} and out["keypoints0"].shape[1] == 2
+
+
+def test_pairs_matched_at_once_give_the_files_of_one_at_a_time(images, tiny_weights, tmp_path, monkeypatch):
+    """With two torch threads FMRT's pairs are matched two at a time, one thread each: the files are
+    byte for byte those of a one-thread run, torch's thread count is restored, and an error in one
+    pair reaches the caller with the pairs before it kept, so a re-run resumes to the same files."""
+    from fmrt_sfm.match import pair_concurrency
+
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = run_match_stage(images, "exhaustive", conf(tiny_weights), tmp_path / "one", progress=False)
+        assert "concurrent_pairs" not in one.stats
+        torch.set_num_threads(2)
+        two = run_match_stage(images, "exhaustive", conf(tiny_weights), tmp_path / "two", progress=False)
+        assert two.stats["concurrent_pairs"] == 2 and torch.get_num_threads() == 2
+        for name in ("features.h5", "matches.h5"):
+            assert (tmp_path / "two" / name).read_bytes() == (tmp_path / "one" / name).read_bytes()
+
+        calls = []
+        match = FMRTMatcher.match
+
+        def fails_on_the_fifth(self, f0, f1):
+            calls.append(1)
+            if len(calls) == 5:
+                raise RuntimeError("pair 5 failed")
+            return match(self, f0, f1)
+
+        monkeypatch.setattr(FMRTMatcher, "match", fails_on_the_fifth)
+        with pytest.raises(RuntimeError, match="pair 5 failed"):
+            run_match_stage(images, "exhaustive", conf(tiny_weights), tmp_path / "err", progress=False)
+        assert torch.get_num_threads() == 2
+        monkeypatch.setattr(FMRTMatcher, "match", match)
+        again = run_match_stage(images, "exhaustive", conf(tiny_weights), tmp_path / "err", progress=False)
+        assert 3 <= again.stats["pairs_done_before"] < 15  # the pairs finished before the error, in order
+        for name in ("features.h5", "matches.h5"):
+            assert (tmp_path / "err" / name).read_bytes() == (tmp_path / "one" / name).read_bytes()
+
+        # one at a time where the matcher does not allow more, or the memory holds one pair
+        sift = type("Sift", (), {"concurrent_pairs": False})()
+        fmrt = FMRTMatcher({"weights": str(tiny_weights), "preprocessing": {"resize_max": 320}})
+        assert pair_concurrency(sift, 10, None) == 1 and pair_concurrency(fmrt, 1, None) == 1
+        assert pair_concurrency(fmrt, 10, None) == 2 and pair_concurrency(fmrt, 10, 2 ** 60) == 1
+    finally:
+        torch.set_num_threads(threads)
