@@ -339,7 +339,7 @@ def run_match_stage(image_dir: PathLike, pairs: Union[str, Sequence[Pair]], conf
                     canonical_json(fingerprint["quantization"]))
         (raw / "pairs").mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
-        stats = _raw_stage(matcher, image_dir, pairs, raw, cache_mb, progress, client, conf, pair_bytes=need)
+        stats = _raw_stage(matcher, image_dir, pairs, raw, cache_mb, progress, client, conf)
         stats["raw_stage_s"] = time.perf_counter() - t0
         t1 = time.perf_counter()
         _final_stage(matcher, image_dir, pairs, raw, features_path, matches_path, cell_size, max_error, unquantized,
@@ -422,8 +422,7 @@ def _raw_pair_names(path: Path) -> Optional[Tuple[str, str]]:
 
 
 def _raw_stage(matcher: BaseMatcher, image_dir: Path, pairs: List[Pair], raw: Path, cache_mb: float,
-               progress: bool, client=None, conf: Optional[Mapping[str, Any]] = None,
-               pair_bytes: Optional[int] = None) -> Dict[str, Any]:
+               progress: bool, client=None, conf: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
     pair_file = [raw / "pairs" / f"{_hash_name(a, b)}.npz" for a, b in pairs]
     need = PAIR_KEYS if matcher.detector_free else PAIR_KEYS + ("matches0", "matching_scores0")
     todo = [i for i, p in enumerate(pair_file) if not _npz_ok(p, need, pairs[i])]
@@ -463,8 +462,13 @@ def _raw_stage(matcher: BaseMatcher, image_dir: Path, pairs: List[Pair], raw: Pa
         cache = FeatureCache(lambda n: _npz(feat_path(n)), budget, None)
         stats["images_extracted"] = len(missing)
 
-    def save(i: int, f0, f1, r) -> None:
+    t_match = 0.0
+    for i in tqdm(todo, desc="matching pairs", disable=not progress):
         a, b = pairs[i]
+        f0, f1 = cache.get(a), cache.get(b)
+        t = time.perf_counter()
+        r = matcher.match(f0, f1)
+        t_match += time.perf_counter() - t
         arrays = {"names": np.array([a, b]), "keypoints0": r["keypoints0"], "keypoints1": r["keypoints1"],
                   "scores": r["scores"],
                   "image_size0": np.asarray(f0["image_size"], np.int64),
@@ -472,76 +476,10 @@ def _raw_stage(matcher: BaseMatcher, image_dir: Path, pairs: List[Pair], raw: Pa
         if not matcher.detector_free:
             arrays.update(matches0=r["matches0"], matching_scores0=r["matching_scores0"])
         _save_npz_atomic(pair_file[i], arrays)
-
-    n_conc = pair_concurrency(matcher, len(todo), pair_bytes)
-    t_match = 0.0
-    if n_conc == 1:
-        for i in tqdm(todo, desc="matching pairs", disable=not progress):
-            f0, f1 = cache.get(pairs[i][0]), cache.get(pairs[i][1])
-            t = time.perf_counter()
-            r = matcher.match(f0, f1)
-            t_match += time.perf_counter() - t
-            save(i, f0, f1, r)
-    else:
-        t_match = _concurrent_pairs(matcher, todo, pairs, cache, save, n_conc, progress)
-        stats["concurrent_pairs"] = n_conc
     if matcher.detector_free:
         stats.update({f"images_{k}": v for k, v in cache.stats.items()})
     stats.update(extract_s=round(t_extract[0], 3), pair_match_s=round(t_match, 3))
     return stats
-
-
-def pair_concurrency(matcher: BaseMatcher, num_pairs: int, pair_bytes: Optional[int]) -> int:
-    """How many pairs the in-process stage matches at once: one per torch thread (each pair then
-    runs on one thread) for a matcher that allows it (``concurrent_pairs``), no more than the
-    available memory holds at ``pair_bytes`` each (the largest image's estimate); 1 (the pairs one
-    after the other, on all threads) otherwise. On 2 cores two one-thread FMRT pairs match 1.39×
-    faster than one two-thread pair (docs/design.md, "CPU speed")."""
-    from .memory import available_memory
-
-    n = torch.get_num_threads()
-    if n < 2 or num_pairs < 2 or not getattr(matcher, "concurrent_pairs", False):
-        return 1
-    mem = available_memory()
-    if pair_bytes and mem:
-        n = min(n, max(1, int(mem // pair_bytes)))
-    return n
-
-
-def _concurrent_pairs(matcher: BaseMatcher, todo: Sequence[int], pairs: Sequence[Pair], cache: "FeatureCache",
-                      save: Callable, n: int, progress: bool) -> float:
-    """The pairs ``todo`` matched ``n`` at a time on ``n`` threads with one torch thread each (the
-    per-image features are read, and extracted, here between submissions; results are saved here in
-    order, so an interruption leaves a prefix of the pairs done). Returns the loop's wall seconds."""
-    from collections import deque
-    from concurrent.futures import ThreadPoolExecutor
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    t0 = time.perf_counter()
-    inflight: deque = deque()
-    bar = tqdm(total=len(todo), desc="matching pairs", disable=not progress)
-    try:
-        with ThreadPoolExecutor(n, thread_name_prefix="fmrt-sfm-pair") as pool:
-            try:
-                for i in todo:
-                    if len(inflight) >= n:
-                        j, f0, f1, fut = inflight.popleft()
-                        save(j, f0, f1, fut.result())
-                        bar.update(1)
-                    f0, f1 = cache.get(pairs[i][0]), cache.get(pairs[i][1])
-                    inflight.append((i, f0, f1, pool.submit(matcher.match, f0, f1)))
-                while inflight:
-                    j, f0, f1, fut = inflight.popleft()
-                    save(j, f0, f1, fut.result())
-                    bar.update(1)
-            finally:
-                for *_, fut in inflight:  # an error: the pairs in flight finish (or never start), unsaved
-                    fut.cancel()
-    finally:
-        bar.close()
-        torch.set_num_threads(threads)
-    return time.perf_counter() - t0
 
 
 def _raw_stage_cluster(client, conf, matcher: BaseMatcher, image_dir: Path, pairs: List[Pair], todo: List[int],

@@ -122,9 +122,6 @@ class BaseMatcher(nn.Module):
     #: and pair budgets; never a promise).
     cost_model: str = "per-image"
     seconds_per_pair: Optional[float] = None
-    #: True where :meth:`match` may run on several threads at once on one instance (the match
-    #: stage then matches that many pairs concurrently, one torch thread each); a plugin opts in.
-    concurrent_pairs: bool = False
 
     def __init__(self, conf: Optional[Mapping[str, Any]] = None):
         super().__init__()

@@ -120,13 +120,6 @@ class FMRTMatcher(BaseMatcher):
         self.inference = FMRTInference(model, options, convert_in_place=not given)
         self.model = self.inference.model.eval()
 
-    @property
-    def concurrent_pairs(self) -> bool:
-        """On a CPU the match stage may run several pairs at once, one torch thread each: a pair
-        reads the model and its two feature dicts and writes nothing shared (autocast and inference
-        mode are per thread)."""
-        return self.inference.device.type == "cpu"
-
     def _autocast(self):
         """The inference path's autocast (bfloat16 for ``precision: bf16``, else nothing)."""
         return self.inference.autocast()
