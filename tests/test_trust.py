@@ -22,11 +22,16 @@ SIFT = {"model": {"name": "sift", "backend": "opencv", "max_num_features": 500},
 SENTINEL = b"another user's file\n"
 
 
-def _images(tmp_path: Path, n: int = 4, name: str = "images") -> Path:
+# the demo's frames at 640×480, for tests that need a model: SIFT maps 8 of them 8/8 on every run,
+# where on lund_320's 8 frames at 320 px it registers 0-3 from run to run
+MAPPABLE = REPO / "fmrt_sfm" / "demo" / "lund" / "images"
+
+
+def _images(tmp_path: Path, n: int = 4, name: str = "images", src: Path = LUND) -> Path:
     d = tmp_path / name
     d.mkdir(parents=True)
     for i in range(1, n + 1):
-        shutil.copy(LUND / f"{i:02d}.jpg", d / f"{i:02d}.jpg")
+        shutil.copy(src / f"{i:02d}.jpg", d / f"{i:02d}.jpg")
     return d
 
 
@@ -139,7 +144,7 @@ def test_reconstruct_writes_nothing_through_links_in_out(tmp_path, elsewhere, pl
 
 
 def test_reconstruct_with_a_stale_foreign_state_deletes_nothing_outside(tmp_path, elsewhere):
-    imgs = _images(tmp_path, 8)
+    imgs = _images(tmp_path, 8, src=MAPPABLE)
     out = tmp_path / "out"
     out.mkdir()
     (out / "link").symlink_to(elsewhere, target_is_directory=True)
@@ -381,10 +386,7 @@ def test_colmap_logs_into_out_and_writes_no_log_files_elsewhere(tmp_path):
     import subprocess
     import sys
 
-    # the demo's 12 frames: SIFT maps them 12/12 on every run; on the 8 frames at 320 px it
-    # registered 0-3, and a run that registered none logged no registration
-    imgs = tmp_path / "images"
-    shutil.copytree(REPO / "fmrt_sfm" / "demo" / "lund" / "images", imgs)
+    imgs = _images(tmp_path, 8, src=MAPPABLE)  # a run that registered none would log no registration
     tmpdir = tmp_path / "tmpdir"
     tmpdir.mkdir()
     env = {**os.environ, "TMPDIR": str(tmpdir), "OMP_NUM_THREADS": "1"}
