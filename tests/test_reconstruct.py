@@ -401,3 +401,18 @@ def test_a_per_pair_matcher_on_a_sequence_maps_with_forward_motion_first(tmp_pat
     # COLMAP's INFO lines reach the run's own log (how many frames register here varies with the
     # 320 px frames; the mapper's search for an initial pair is logged every time)
     assert "Finding good initial image pair" in (tmp_path / "colmap.log").read_text()
+
+
+@pytest.mark.parametrize("points, thin", [(100, False), (16, False), (14, True)])
+def test_a_model_whose_images_see_few_3d_points_is_thin(points, thin):
+    """(#41) A model whose images average fewer than half of COLMAP's minimum 2D-3D inliers (30)
+    observed points neither stops the mapping chain nor beats one that is not thin: on one-thread
+    numbers the demo mapped 11 of 12 frames with 9 points and the chain stopped there."""
+    from fmrt_sfm.sfm import colmap as C
+
+    o = pycolmap.SyntheticDatasetOptions()
+    o.num_points3D, o.num_points2D_without_point3D = points, 10
+    rec = pycolmap.synthesize_dataset(o)  # 10 images, every point seen by all of them
+    assert rec.compute_mean_observations_per_reg_image() == points
+    assert C.is_thin(rec, pycolmap.IncrementalPipelineOptions().mapper.abs_pose_min_num_inliers) is thin
+    assert not C.is_thin(None, 30) and not C.is_thin(pycolmap.Reconstruction(), 30)

@@ -340,6 +340,17 @@ SEQUENCE_ORDER = ("forward-motion", "colmap-defaults", "forward-motion-narrow", 
 STRUCTURE_LESS_FALLBACK = True
 
 
+def is_thin(rec: Optional[pycolmap.Reconstruction], min_observations: int) -> bool:
+    """A model registered mostly without structure: its images average fewer than half of
+    ``min_observations`` (COLMAP's fewest 2D-3D inliers for a pose, ``abs_pose_min_num_inliers``)
+    observed 3D points. The demo's frames with one-thread numbers mapped 11 of 12 frames with 9
+    3D points in one attempt; a real model holds far more (SIFT's 3 of Lund's 8 frames at 320 px:
+    49 points, 33 observations per image)."""
+    if rec is None or rec.num_reg_images() == 0:
+        return False
+    return rec.compute_mean_observations_per_reg_image() < 0.5 * min_observations
+
+
 def map_scene(db_path: Path, image_dir: Path, out_dir: Path, mapper: str = "incremental",
               refine_intrinsics: bool = True, fixed_cameras: bool = False, num_threads: int = -1,
               seed: int = 0, retry_below: float = 0.8, attempts_log: Optional[List[Dict]] = None,
@@ -349,6 +360,7 @@ def map_scene(db_path: Path, image_dir: Path, out_dir: Path, mapper: str = "incr
     Incremental mapping retries with relaxed initialisation (``MAPPING_ATTEMPTS``, in ``order`` of
     their names when given, e.g. :data:`SEQUENCE_ORDER`) while the largest model holds fewer than
     ``retry_below`` of the database's images; the attempt with the most registered images wins.
+    A thin model (:func:`is_thin`) neither stops the chain nor beats one that is not thin.
     ``attempts_log`` (if given) receives one dict per attempt.
     """
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -369,7 +381,7 @@ def map_scene(db_path: Path, image_dir: Path, out_dir: Path, mapper: str = "incr
     if mapper != "incremental":
         raise UserError(f"--mapper must be 'incremental' or 'global', got {mapper!r}")
     best_models: Dict[int, pycolmap.Reconstruction] = {}
-    best_n = -1
+    best_key: Tuple[bool, int] = (False, -1)  # (not thin, registered images)
     by_name = {a["name"]: a for a in MAPPING_ATTEMPTS}
     chain = [by_name[n] for n in order] if order else list(MAPPING_ATTEMPTS)
     for i, att in enumerate(chain):
@@ -389,12 +401,16 @@ def map_scene(db_path: Path, image_dir: Path, out_dir: Path, mapper: str = "incr
             models = dict(pycolmap.incremental_mapping(db_path, image_dir, sub, options=opts))
         rec = largest(models)
         n = rec.num_reg_images() if rec else 0
-        logger.info("mapping attempt %d (%s): %d / %d images registered", i, att["name"], n, n_images)
+        thin = is_thin(rec, opts.mapper.abs_pose_min_num_inliers)
+        logger.info("mapping attempt %d (%s): %d / %d images registered%s", i, att["name"], n, n_images,
+                    f", thin ({rec.num_points3D()} 3D points, {rec.compute_mean_observations_per_reg_image():.1f}"
+                    " observations per image)" if thin else "")
         if attempts_log is not None:
-            attempts_log.append({"name": att["name"], "registered": n})
-        if n > best_n:
-            best_n, best_models = n, models
-        if best_n >= retry_below * n_images:
+            attempts_log.append({"name": att["name"], "registered": n, "thin": thin})
+        key = (not thin, n)
+        if key > best_key:
+            best_key, best_models = key, models
+        if best_key[0] and best_key[1] >= retry_below * n_images:
             break
     return best_models
 
