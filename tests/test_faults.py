@@ -50,7 +50,7 @@ def _tree_hashes(root: Path):
 
 # the demo's frames at 640×480, for tests that need a model: SIFT maps 8 of them 8/8 on every run,
 # where on lund_320's 8 frames at 320 px it registers 0-3 from run to run
-MAPPABLE = REPO / "fmrt_sfm" / "demo" / "lund" / "images"
+DEMO = REPO / "fmrt_sfm" / "demo" / "lund" / "images"
 
 
 def _images(tmp_path: Path, n: int = 4, name: str = "images", src: Path = LUND) -> Path:
@@ -72,7 +72,7 @@ ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 @pytest.mark.slow
 def test_reconstruct_overwrite_into_the_images_parent_keeps_every_input(tmp_path):
     scene = tmp_path / "scene"
-    imgs = _images(scene, 8, src=MAPPABLE)
+    imgs = _images(scene, 8, src=DEMO)
     (scene / "notes.txt").write_text("the user's notes")
     before = _tree_hashes(scene)
     opts = ReconstructOptions(matcher="sift", pairs="exhaustive")
@@ -351,7 +351,7 @@ def test_disk_full_names_the_file_and_the_free_space(tmp_path):
 
 # -- smaller findings ---------------------------------------------------------------------------
 def test_a_rejected_reconstruct_leaves_no_state_behind(tmp_path):
-    imgs = _images(tmp_path, 8, src=MAPPABLE)
+    imgs = _images(tmp_path, 8, src=DEMO)
     out = tmp_path / "rec"
     with pytest.raises(UserError, match="pairs file not found"):
         reconstruct(imgs, out, ReconstructOptions(matcher="sift", pairs=f"file:{tmp_path / 'nope.txt'}"),
@@ -404,7 +404,7 @@ def test_webp_and_pbm_are_found_by_match_and_reconstruct_alike(tmp_path):
 def test_a_killed_reconstruct_leaves_no_orphan_pairs_list(tmp_path):
     from fmrt_sfm.sfm import colmap as C
 
-    imgs = _images(tmp_path, 8, src=MAPPABLE)
+    imgs = _images(tmp_path, 8, src=DEMO)
     out = tmp_path / "rec"
     reconstruct(imgs, out, ReconstructOptions(matcher="sift", pairs="exhaustive"), progress=False)
     assert not (out / C.VERIFY_PAIRS_FILE).exists()
@@ -423,7 +423,6 @@ def test_foreign_outputs_are_never_replaced_without_overwrite(tmp_path):
 
 
 # -- issue 38: damaged models and databases, full disks --------------------------------------------
-DEMO = REPO / "fmrt_sfm" / "demo" / "lund" / "images"
 DEMO_OPTS = dict(matcher="sift", pairs="exhaustive", mapping_threads=1)  # one thread: the model is bit-reproducible
 AS_LIMIT = 4 << 30  # address-space cap of the processes that read damaged files (pycolmap took 22 GB)
 

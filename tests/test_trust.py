@@ -24,7 +24,7 @@ SENTINEL = b"another user's file\n"
 
 # the demo's frames at 640×480, for tests that need a model: SIFT maps 8 of them 8/8 on every run,
 # where on lund_320's 8 frames at 320 px it registers 0-3 from run to run
-MAPPABLE = REPO / "fmrt_sfm" / "demo" / "lund" / "images"
+DEMO = REPO / "fmrt_sfm" / "demo" / "lund" / "images"
 
 
 def _images(tmp_path: Path, n: int = 4, name: str = "images", src: Path = LUND) -> Path:
@@ -144,7 +144,7 @@ def test_reconstruct_writes_nothing_through_links_in_out(tmp_path, elsewhere, pl
 
 
 def test_reconstruct_with_a_stale_foreign_state_deletes_nothing_outside(tmp_path, elsewhere):
-    imgs = _images(tmp_path, 8, src=MAPPABLE)
+    imgs = _images(tmp_path, 8, src=DEMO)
     out = tmp_path / "out"
     out.mkdir()
     (out / "link").symlink_to(elsewhere, target_is_directory=True)
@@ -386,7 +386,7 @@ def test_colmap_logs_into_out_and_writes_no_log_files_elsewhere(tmp_path):
     import subprocess
     import sys
 
-    imgs = _images(tmp_path, 8, src=MAPPABLE)  # a run that registered none would log no registration
+    imgs = _images(tmp_path, 8, src=DEMO)  # a run that registered none would log no registration
     tmpdir = tmp_path / "tmpdir"
     tmpdir.mkdir()
     env = {**os.environ, "TMPDIR": str(tmpdir), "OMP_NUM_THREADS": "1"}
